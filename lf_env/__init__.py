@@ -1,0 +1,49 @@
+"""lf_env: the leader-follower world (pure math core, batched world, Gymnasium/PettingZoo faces).
+
+``import lf_env`` registers ``LeaderFollower-v0`` with Gymnasium, so
+``gym.make("lf_env:LeaderFollower-v0")`` works. It imports neither torch nor cvxpy.
+"""
+
+from __future__ import annotations
+
+from lf_env.config import (
+    CameraConfig,
+    ControllerGains,
+    RobotLimits,
+    SafeSetConfig,
+    ScenarioConfig,
+    Segment,
+    SensorConfig,
+    WorldConfig,
+)
+from lf_env.controllers import FormationController, formation_control
+from lf_env.core import OBS_DIM, OBS_FIELDS, OBS_INDEX, Snapshot, World
+from lf_env.model import LeaderFollowerModel
+from lf_env.registration import ENV_IDS, register_envs
+
+register_envs()
+
+from lf_env import leader_follower_v0  # noqa: E402
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "CameraConfig",
+    "ControllerGains",
+    "ENV_IDS",
+    "FormationController",
+    "LeaderFollowerModel",
+    "OBS_DIM",
+    "OBS_FIELDS",
+    "OBS_INDEX",
+    "RobotLimits",
+    "SafeSetConfig",
+    "ScenarioConfig",
+    "Segment",
+    "SensorConfig",
+    "Snapshot",
+    "World",
+    "WorldConfig",
+    "formation_control",
+    "leader_follower_v0",
+]

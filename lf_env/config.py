@@ -1,0 +1,372 @@
+"""Configuration of the leader-follower world as frozen, validated dataclasses.
+
+Every class checks its values in ``__post_init__`` and raises :class:`ValueError`
+saying what was received and what is allowed. Defaults are the paper's
+(Section V): camera offset d = 0.254 m, D_min = 0.3 m, D_max = 3.0 m,
+2 psi_max = 1.52 rad, K_L = 3.0, K_alpha = 1.85, control at 20 Hz.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+
+__all__ = [
+    "CameraConfig",
+    "ControllerGains",
+    "RobotLimits",
+    "SafeSetConfig",
+    "ScenarioConfig",
+    "SensorConfig",
+    "Segment",
+    "WorldConfig",
+    "replace",
+]
+
+
+def _finite(name: str, value: float) -> None:
+    if not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise ValueError(f"{name} must be a finite number, got {value!r}")
+
+
+def _positive(name: str, value: float) -> None:
+    _finite(name, value)
+    if value <= 0:
+        raise ValueError(f"{name} must be > 0, got {value!r}")
+
+
+def _non_negative(name: str, value: float) -> None:
+    _finite(name, value)
+    if value < 0:
+        raise ValueError(f"{name} must be >= 0, got {value!r}")
+
+
+@dataclass(frozen=True)
+class SafeSetConfig:
+    """Perception-safe set C = {d_min <= L <= d_max, |phi| <= psi_max} (eq:fov-safe-set).
+
+    Attributes:
+        d_min_m: Minimum camera-to-leader distance D_min in metres.
+        d_max_m: Maximum camera-to-leader distance D_max in metres.
+        psi_max_rad: Half of the horizontal field of view, in (0, pi/2) rad.
+    """
+
+    d_min_m: float = 0.3
+    d_max_m: float = 3.0
+    psi_max_rad: float = 0.76
+
+    def __post_init__(self) -> None:
+        _positive("d_min_m", self.d_min_m)
+        _positive("d_max_m", self.d_max_m)
+        if self.d_min_m >= self.d_max_m:
+            raise ValueError(
+                f"d_min_m must be < d_max_m, got d_min_m={self.d_min_m!r}, d_max_m={self.d_max_m!r}"
+            )
+        _finite("psi_max_rad", self.psi_max_rad)
+        if not 0.0 < self.psi_max_rad < math.pi / 2:
+            raise ValueError(f"psi_max_rad must be in (0, pi/2), got {self.psi_max_rad!r}")
+
+
+@dataclass(frozen=True)
+class CameraConfig:
+    """Onboard camera of a follower.
+
+    Attributes:
+        offset_m: Distance d of the camera ahead of the follower's centre, metres (> 0, the
+            feedback-linearising controller needs d > 0).
+        fov_rad: Horizontal field of view 2 psi_max in rad, in (0, pi).
+        width_px: Image width in pixels (camera backend).
+        height_px: Image height in pixels (camera backend).
+        height_m: Mounting height above the ground, metres (camera backend).
+    """
+
+    offset_m: float = 0.254
+    fov_rad: float = 1.52
+    width_px: int = 96
+    height_px: int = 72
+    height_m: float = 0.3
+
+    def __post_init__(self) -> None:
+        _positive("offset_m", self.offset_m)
+        _finite("fov_rad", self.fov_rad)
+        if not 0.0 < self.fov_rad < math.pi:
+            raise ValueError(f"fov_rad must be in (0, pi), got {self.fov_rad!r}")
+        for name in ("width_px", "height_px"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or value < 8:
+                raise ValueError(f"{name} must be an int >= 8, got {value!r}")
+        _positive("height_m", self.height_m)
+
+
+@dataclass(frozen=True)
+class RobotLimits:
+    """Box limits U on a unicycle's control u = [v, omega].
+
+    Attributes:
+        v_min_mps: Lowest forward speed, m/s.
+        v_max_mps: Highest forward speed, m/s.
+        omega_max_radps: Largest absolute yaw rate, rad/s (the box is symmetric in omega).
+    """
+
+    v_min_mps: float = -0.5
+    v_max_mps: float = 2.0
+    omega_max_radps: float = 2.5
+
+    def __post_init__(self) -> None:
+        _finite("v_min_mps", self.v_min_mps)
+        _finite("v_max_mps", self.v_max_mps)
+        if self.v_min_mps >= self.v_max_mps:
+            raise ValueError(
+                f"v_min_mps must be < v_max_mps, got {self.v_min_mps!r} >= {self.v_max_mps!r}"
+            )
+        _positive("omega_max_radps", self.omega_max_radps)
+
+    @property
+    def lower(self) -> tuple[float, float]:
+        """Lower corner of the box, ``(v_min, -omega_max)``."""
+        return (self.v_min_mps, -self.omega_max_radps)
+
+    @property
+    def upper(self) -> tuple[float, float]:
+        """Upper corner of the box, ``(v_max, omega_max)``."""
+        return (self.v_max_mps, self.omega_max_radps)
+
+
+@dataclass(frozen=True)
+class ControllerGains:
+    """Gains of the feedback-linearising formation controller (eq:controller).
+
+    Attributes:
+        k_l: Distance gain K_L (> 0).
+        k_alpha: Leader-bearing gain K_alpha (> 0).
+    """
+
+    k_l: float = 3.0
+    k_alpha: float = 1.85
+
+    def __post_init__(self) -> None:
+        _positive("k_l", self.k_l)
+        _positive("k_alpha", self.k_alpha)
+
+
+@dataclass(frozen=True)
+class Segment:
+    """One piece of the leader's script and the followers' formation setpoint during it.
+
+    Attributes:
+        duration_s: How long the segment lasts, seconds (> 0).
+        v_mps: Leader forward speed, m/s.
+        omega_radps: Leader yaw rate, rad/s (v / R on an arc of radius R).
+        l_d_m: Formation setpoint L_d, metres.
+        alpha_d_rad: Formation setpoint alpha_d, rad. In steady straight-line motion the
+            follower bearing settles at phi = -alpha_d, so |alpha_d| >= psi_max puts the
+            leader at or beyond the FOV edge.
+        regime: Label of the intended perception-risk regime ("low", "medium", "high").
+    """
+
+    duration_s: float
+    v_mps: float
+    omega_radps: float
+    l_d_m: float
+    alpha_d_rad: float
+    regime: str = "low"
+
+    def __post_init__(self) -> None:
+        _positive("duration_s", self.duration_s)
+        _finite("v_mps", self.v_mps)
+        _finite("omega_radps", self.omega_radps)
+        _positive("l_d_m", self.l_d_m)
+        _finite("alpha_d_rad", self.alpha_d_rad)
+        if self.regime not in ("low", "medium", "high"):
+            raise ValueError(f"regime must be 'low', 'medium' or 'high', got {self.regime!r}")
+
+
+@dataclass(frozen=True)
+class ScenarioConfig:
+    """The oval race track, the leader's script on it and the randomised initial states.
+
+    The track is two straights of ``straight_m`` joined by half circles of ``radius_m``,
+    driven counter-clockwise. The default script runs four segments: a low-risk straight
+    (alpha_d = 0), a medium-risk sustained turn, a high-risk straight with the setpoint
+    beyond the FOV edge (so the safe set binds), and a turn back to low risk.
+
+    Attributes:
+        straight_m: Length of each straight, metres.
+        radius_m: Radius of the half circles, metres.
+        speed_mps: Nominal leader speed, m/s.
+        speed_jitter: Per-episode relative leader speed randomisation (uniform +-).
+        l_d_m: Formation distance setpoint, metres.
+        alpha_d_turn_rad: alpha_d during the medium-risk turn.
+        alpha_d_high_rad: alpha_d during the high-risk straight (|.| >= psi_max to bind).
+        init_l_range_m: Range of the initial distance L(0).
+        init_alpha_range_rad: Range of alpha(0).
+        init_phi_range_rad: Range of phi(0).
+        segments: Explicit script; ``None`` builds the default oval script from the fields
+            above (see :func:`lf_env.scenarios.oval_segments`).
+    """
+
+    straight_m: float = 8.0
+    radius_m: float = 3.0
+    speed_mps: float = 0.6
+    speed_jitter: float = 0.1
+    l_d_m: float = 1.5
+    alpha_d_turn_rad: float = 0.0
+    alpha_d_high_rad: float = 0.9
+    init_l_range_m: tuple[float, float] = (1.2, 1.8)
+    init_alpha_range_rad: tuple[float, float] = (-0.15, 0.15)
+    init_phi_range_rad: tuple[float, float] = (-0.15, 0.15)
+    segments: tuple[Segment, ...] | None = None
+
+    def __post_init__(self) -> None:
+        _positive("straight_m", self.straight_m)
+        _positive("radius_m", self.radius_m)
+        _positive("speed_mps", self.speed_mps)
+        _non_negative("speed_jitter", self.speed_jitter)
+        if self.speed_jitter >= 1:
+            raise ValueError(f"speed_jitter must be in [0, 1), got {self.speed_jitter!r}")
+        _positive("l_d_m", self.l_d_m)
+        _finite("alpha_d_turn_rad", self.alpha_d_turn_rad)
+        _finite("alpha_d_high_rad", self.alpha_d_high_rad)
+        for name in ("init_l_range_m", "init_alpha_range_rad", "init_phi_range_rad"):
+            lo, hi = _pair(name, getattr(self, name))
+            if lo > hi:
+                raise ValueError(f"{name} must be (low, high) with low <= high, got {(lo, hi)!r}")
+        if self.init_l_range_m[0] <= 0:
+            raise ValueError(f"init_l_range_m must be positive, got {self.init_l_range_m!r}")
+        if self.segments is not None:
+            if len(self.segments) == 0 or not all(isinstance(s, Segment) for s in self.segments):
+                raise ValueError(
+                    f"segments must be a non-empty tuple of Segment, got {self.segments!r}"
+                )
+
+
+def _pair(name: str, value: object) -> tuple[float, float]:
+    if not isinstance(value, tuple) or len(value) != 2:
+        raise ValueError(f"{name} must be a tuple (low, high), got {value!r}")
+    for v in value:
+        _finite(name, v)
+    return value  # type: ignore[return-value]
+
+
+@dataclass(frozen=True)
+class SensorConfig:
+    """Surrogate camera-perception error model of the fast backend (see lf_env.sensors).
+
+    The error structure follows SPEC section 9: the leader's image is cut by the FOV edge,
+    which biases the bounding-box bearing toward the image centre and widens its spread;
+    depth noise grows with L^2 and mixes in background once the box is cut; the bearing is
+    quantised into ``num_bearing_bins`` classes over the FOV; errors are AR(1)-correlated.
+
+    Attributes:
+        leader_half_width_m: Half width of the leader's visible body, metres (ROSbot 2 Pro
+            is about 0.2 m wide and 0.24 m long; seen from a bearing its silhouette is wider).
+        num_bearing_bins: Bearing classes over the FOV (paper: 21).
+        bearing_noise_rad: Std of the classifier's pre-quantisation bearing noise when the
+            leader is fully visible.
+        bearing_noise_cut_rad: Extra std when the leader is cut, scaled by the cut fraction.
+        misclass_prob: Per-step probability of a one-bin misclassification when fully visible.
+        misclass_prob_cut: Same when fully cut (interpolated by cut fraction).
+        range_noise_m: Range noise std at L = 0 (metres).
+        range_noise_quad: Coefficient of the L^2 growth of the range std (1/m).
+        range_bias_cut: Relative over-estimate of range from background pixels when cut
+            (fraction of L at full cut).
+        correlation: AR(1) coefficient of the error processes per control step, in [0, 1).
+        heading_noise_rad: Std of the IMU heading noise (own and broadcast).
+        detect_min_visible: Smallest visible fraction of the leader's angular width that
+            still gives a detection; below it the estimate is flagged invalid.
+        fov_margin_rad: Safety-independent cap: estimates are clipped to the image,
+            |phi_hat| <= psi_max (a bin centre cannot lie outside the image).
+    """
+
+    leader_half_width_m: float = 0.14
+    num_bearing_bins: int = 21
+    bearing_noise_rad: float = 0.015
+    bearing_noise_cut_rad: float = 0.06
+    misclass_prob: float = 0.03
+    misclass_prob_cut: float = 0.25
+    range_noise_m: float = 0.01
+    range_noise_quad: float = 0.012
+    range_bias_cut: float = 0.08
+    correlation: float = 0.8
+    heading_noise_rad: float = 0.01
+    detect_min_visible: float = 0.15
+    fov_margin_rad: float = 0.0
+
+    def __post_init__(self) -> None:
+        _positive("leader_half_width_m", self.leader_half_width_m)
+        if not isinstance(self.num_bearing_bins, int) or self.num_bearing_bins < 1:
+            raise ValueError(
+                f"num_bearing_bins must be a positive int, got {self.num_bearing_bins!r}"
+            )
+        for name in (
+            "bearing_noise_rad",
+            "bearing_noise_cut_rad",
+            "range_noise_m",
+            "range_noise_quad",
+            "range_bias_cut",
+            "heading_noise_rad",
+            "fov_margin_rad",
+        ):
+            _non_negative(name, getattr(self, name))
+        for name in ("misclass_prob", "misclass_prob_cut", "detect_min_visible"):
+            value = getattr(self, name)
+            _finite(name, value)
+            if not 0.0 <= value <= 1.0:
+                raise ValueError(f"{name} must be in [0, 1], got {value!r}")
+        _finite("correlation", self.correlation)
+        if not 0.0 <= self.correlation < 1.0:
+            raise ValueError(f"correlation must be in [0, 1), got {self.correlation!r}")
+
+
+@dataclass(frozen=True)
+class WorldConfig:
+    """Everything that defines a batched leader-follower world.
+
+    Attributes:
+        num_followers: Followers in the chain (follower i sees i-1, follower 1 the leader).
+        dt_s: Control period in seconds (20 Hz by default).
+        horizon_s: Episode length in seconds (truncation); ``None`` = the scenario script's
+            duration at nominal speed (one lap of the oval by default).
+        risk_thresholds: Mondrian thresholds tau on h(x) used to label the true risk group
+            in ``info`` (the calibration has its own; these only label).
+        terminate_on_violation: End the episode when the true state leaves the safe set.
+        camera, safe_set, follower_limits, leader_limits, gains, scenario, sensor: parts.
+    """
+
+    num_followers: int = 1
+    dt_s: float = 0.05
+    horizon_s: float | None = None
+    risk_thresholds: tuple[float, ...] = (0.1, 0.45)
+    terminate_on_violation: bool = True
+    camera: CameraConfig = field(default_factory=CameraConfig)
+    safe_set: SafeSetConfig = field(default_factory=SafeSetConfig)
+    follower_limits: RobotLimits = field(default_factory=RobotLimits)
+    leader_limits: RobotLimits = field(
+        default_factory=lambda: RobotLimits(v_min_mps=-0.5, v_max_mps=1.5, omega_max_radps=2.0)
+    )
+    gains: ControllerGains = field(default_factory=ControllerGains)
+    scenario: ScenarioConfig = field(default_factory=ScenarioConfig)
+    sensor: SensorConfig = field(default_factory=SensorConfig)
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.num_followers, int) or self.num_followers < 1:
+            raise ValueError(f"num_followers must be an int >= 1, got {self.num_followers!r}")
+        _positive("dt_s", self.dt_s)
+        if self.horizon_s is not None:
+            _positive("horizon_s", self.horizon_s)
+        if self.horizon_s is not None and self.horizon_s < self.dt_s:
+            raise ValueError(
+                f"horizon_s must be >= dt_s, got horizon_s={self.horizon_s!r}, dt_s={self.dt_s!r}"
+            )
+        taus = self.risk_thresholds
+        if not isinstance(taus, tuple) or any(
+            not isinstance(t, (int, float)) or not math.isfinite(t) for t in taus
+        ):
+            raise ValueError(f"risk_thresholds must be a tuple of finite numbers, got {taus!r}")
+        if any(b <= a for a, b in zip(taus, taus[1:], strict=False)):
+            raise ValueError(f"risk_thresholds must be strictly increasing, got {taus!r}")
+        if abs(self.camera.fov_rad / 2 - self.safe_set.psi_max_rad) > 1e-9:
+            raise ValueError(
+                "safe_set.psi_max_rad must be half of camera.fov_rad, got "
+                f"psi_max_rad={self.safe_set.psi_max_rad!r}, fov_rad={self.camera.fov_rad!r}"
+            )

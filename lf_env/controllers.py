@@ -1,0 +1,87 @@
+"""Scripted nominal policies: the feedback-linearising formation controller (eq:controller).
+
+u = g_z(x)^{-1} (K (z_d - z) - f_z(x, u_pred)), z = [L, alpha], with g_z, f_z the first two
+rows of g and f (SPEC section 2). det g_z = -d / L, so g_z is invertible for d > 0, L > 0.
+The angle error is wrapped.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from lf_env.config import ControllerGains
+from lf_env.dynamics import f, g
+from lf_env.geometry import wrap_angle
+
+__all__ = ["formation_control", "FormationController"]
+
+
+def formation_control(
+    x: np.ndarray,
+    u_pred: np.ndarray,
+    setpoint: np.ndarray,
+    camera_offset_m: float,
+    gains: ControllerGains,
+) -> np.ndarray:
+    """Nominal formation control.
+
+    Args:
+        x: ``[..., 3]`` (estimated) relative state [L, alpha, phi], L > 0.
+        u_pred: ``[..., 2]`` predecessor control [v, omega] (as broadcast).
+        setpoint: ``[..., 2]`` [L_d, alpha_d].
+        camera_offset_m: Camera offset d > 0.
+        gains: K_L and K_alpha.
+
+    Returns:
+        ``[..., 2]`` follower control [v, omega] (not clipped to the robot's box).
+    """
+    x = np.asarray(x, dtype=float)
+    dist = np.maximum(x[..., 0], 1e-3)
+    xs = np.concatenate([dist[..., None], x[..., 1:]], axis=-1)
+    gz = g(xs, camera_offset_m)[..., :2, :]
+    fz = f(xs, u_pred)[..., :2]
+    e = np.stack(
+        [
+            gains.k_l * (setpoint[..., 0] - dist),
+            gains.k_alpha * wrap_angle(setpoint[..., 1] - x[..., 1]),
+        ],
+        axis=-1,
+    )
+    rhs = e - fz
+    # Closed-form 2x2 inverse: [[a, b], [c, d]]^-1 = [[d, -b], [-c, a]] / det.
+    a, b, c, dd = gz[..., 0, 0], gz[..., 0, 1], gz[..., 1, 0], gz[..., 1, 1]
+    det = a * dd - b * c
+    v = (dd * rhs[..., 0] - b * rhs[..., 1]) / det
+    w = (-c * rhs[..., 0] + a * rhs[..., 1]) / det
+    return np.stack([v, w], axis=-1)
+
+
+class FormationController:
+    """The formation controller as a policy on the package's observations.
+
+    Works on the Gymnasium observation vector (``[..., OBS_DIM]``, batched or not) of
+    :mod:`lf_env.gym_env` and on each follower's observation of the PettingZoo env, whose
+    layout is :data:`lf_env.core.OBS_FIELDS`.
+
+    Args:
+        camera_offset_m: Camera offset d.
+        gains: Controller gains.
+    """
+
+    def __init__(self, camera_offset_m: float = 0.254, gains: ControllerGains | None = None):
+        self.camera_offset_m = camera_offset_m
+        self.gains = gains or ControllerGains()
+
+    def __call__(self, obs: np.ndarray) -> np.ndarray:
+        """Action ``[..., 2]`` for observations ``[..., OBS_DIM]``."""
+        from lf_env.core import OBS_INDEX
+
+        obs = np.asarray(obs, dtype=float)
+        x_hat = obs[..., OBS_INDEX["x_hat"]]
+        u_pred = obs[..., OBS_INDEX["u_pred"]]
+        setpoint = obs[..., OBS_INDEX["setpoint"]]
+        return formation_control(x_hat, u_pred, setpoint, self.camera_offset_m, self.gains)
+
+    def predict(self, obs, state=None, episode_start=None, deterministic=True):
+        """stable-baselines3-style ``predict``: ``(action, state)``."""
+        return self(obs).astype(np.float32), state

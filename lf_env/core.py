@@ -1,0 +1,424 @@
+"""The batched leader-follower world: B independent worlds x (leader + N followers).
+
+Follower i sees its predecessor i-1 (follower 1 sees the leader). Everything is held in
+arrays with a leading world axis, and :meth:`World.step` advances all worlds at once with
+no Python loop over worlds. The PettingZoo, Gymnasium and vector environments are thin
+views over this one class.
+
+Randomness is counter based (:mod:`lf_env.rng`): world b's numbers depend only on its seed,
+its episode count and the step, so world b of a batch equals a lone world seeded alike.
+
+Timing within a step ``t -> t+1`` (control period ``dt_s``):
+
+1. the followers' actions (and the leader's, when controlled) are validated and clipped to
+   their boxes; the scripted leader applies its script's command for time t;
+2. all unicycles are integrated exactly over dt (zero-order hold, arcs);
+3. the true relative states, the perception estimates and the broadcasts are computed
+   for t+1. The broadcast ``u_pred`` that follower i sees is the predecessor's command
+   for the coming step when the predecessor is the scripted leader (its plan is known),
+   and the predecessor's last applied command otherwise (one step old, as on a network).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from lf_env import rng
+from lf_env.config import WorldConfig
+from lf_env.dynamics import integrate_unicycle
+from lf_env.geometry import follower_pose_from_relative, relative_state, wrap_angle
+from lf_env.safe_set import barriers
+from lf_env.scenarios import Script
+from lf_env.sensors import NoiseState, perceive
+
+__all__ = ["OBS_DIM", "OBS_FIELDS", "OBS_INDEX", "Snapshot", "World"]
+
+#: Layout of a follower's observation vector: (name, size).
+OBS_FIELDS: tuple[tuple[str, int], ...] = (
+    ("x_hat", 3),  # perception estimate [L_hat, alpha_hat, phi_hat] (m, rad, rad)
+    ("valid", 1),  # 1.0 if the leader was detected this step, else 0.0 (estimate held)
+    ("heading_imu", 1),  # own heading from the IMU (rad)
+    ("heading_pred", 1),  # predecessor's broadcast heading (rad)
+    ("u_pred", 2),  # predecessor's broadcast control [v, omega] (m/s, rad/s)
+    ("setpoint", 2),  # formation setpoint [L_d, alpha_d] (m, rad)
+)
+
+
+def _index(fields: tuple[tuple[str, int], ...]) -> dict[str, slice]:
+    out, start = {}, 0
+    for name, size in fields:
+        out[name] = slice(start, start + size)
+        start += size
+    return out
+
+
+OBS_INDEX: dict[str, slice] = _index(OBS_FIELDS)
+OBS_DIM: int = sum(size for _, size in OBS_FIELDS)
+
+_STREAM_INIT, _STREAM_NOISE0, _STREAM_NOISE, _STREAM_SLIP = 0, 1, 2, 3
+
+
+@dataclass
+class Snapshot:
+    """Everything observable and every ground truth of the B worlds after a reset or step.
+
+    Shapes: B worlds, N followers. Arrays are owned by the snapshot (not views of state).
+
+    Attributes:
+        obs: ``[B, N, OBS_DIM]`` follower observations (layout :data:`OBS_FIELDS`).
+        x_true: ``[B, N, 3]`` true relative states [L, alpha, phi].
+        x_hat: ``[B, N, 3]`` perception estimates (held while not detected).
+        detected: ``[B, N]`` leader detected this step.
+        steps_since_detection: ``[B, N]`` 0 when detected, counts up while held.
+        poses: ``[B, N+1, 3]`` world poses, index 0 the leader.
+        applied: ``[B, N+1, 2]`` controls applied in the last step (zeros after reset).
+        u_pred: ``[B, N, 2]`` broadcast predecessor control each follower sees.
+        leader_command: ``[B, 2]`` the leader's command for the coming step.
+        barriers: ``[B, N, 4]`` h_l(x_true).
+        h: ``[B, N]`` min_l h_l(x_true).
+        safe: ``[B, N]`` x_true in the safe set.
+        risk_group: ``[B, N]`` true Mondrian group of h (0 = highest risk).
+        cost: ``[B, N]`` 1.0 on a safety violation, else 0.0.
+        reward: ``[B, N]`` formation tracking reward -(e_L^2 + e_alpha^2) on the true state.
+        action_clipped: ``[B, N]`` the follower's action was outside its box and clipped.
+        leader_action_clipped: ``[B]`` the controlled leader's action was clipped.
+        setpoint: ``[B, 2]`` [L_d, alpha_d].
+        regime: ``[B]`` intended regime of the script (0 low, 1 medium, 2 high).
+        step: ``[B]`` steps since reset.
+        time_s: ``[B]`` time since reset.
+        terminated: ``[B]`` a follower's true state left the safe set (if configured).
+        truncated: ``[B]`` the horizon was reached.
+    """
+
+    obs: np.ndarray
+    x_true: np.ndarray
+    x_hat: np.ndarray
+    detected: np.ndarray
+    steps_since_detection: np.ndarray
+    poses: np.ndarray
+    applied: np.ndarray
+    u_pred: np.ndarray
+    leader_command: np.ndarray
+    barriers: np.ndarray
+    h: np.ndarray
+    safe: np.ndarray
+    risk_group: np.ndarray
+    cost: np.ndarray
+    reward: np.ndarray
+    action_clipped: np.ndarray
+    leader_action_clipped: np.ndarray
+    setpoint: np.ndarray
+    regime: np.ndarray
+    step: np.ndarray
+    time_s: np.ndarray
+    terminated: np.ndarray
+    truncated: np.ndarray
+
+    def world(self, b: int) -> Snapshot:
+        """The snapshot of world ``b`` alone (leading axis of size 1)."""
+        return Snapshot(**{k: v[b : b + 1].copy() for k, v in self.__dict__.items()})
+
+
+class World:
+    """B batched leader-follower worlds.
+
+    Args:
+        config: The world's configuration.
+        num_worlds: B.
+        leader_mode: ``"scripted"`` (the scenario drives the leader) or ``"controlled"``
+            (the caller passes the leader's action to :meth:`step`).
+    """
+
+    def __init__(
+        self, config: WorldConfig | None = None, num_worlds: int = 1, leader_mode: str = "scripted"
+    ) -> None:
+        self.config = config or WorldConfig()
+        if not isinstance(num_worlds, (int, np.integer)) or num_worlds < 1:
+            raise ValueError(f"num_worlds must be an int >= 1, got {num_worlds!r}")
+        if leader_mode not in ("scripted", "controlled"):
+            raise ValueError(f"leader_mode must be 'scripted' or 'controlled', got {leader_mode!r}")
+        self.num_worlds = int(num_worlds)
+        self.leader_mode = leader_mode
+        self.script = Script(self.config.scenario)
+        cfg = self.config
+        horizon_s = cfg.horizon_s if cfg.horizon_s is not None else self.script.duration_s
+        self.horizon_steps = max(1, int(round(horizon_s / cfg.dt_s)))
+        self._thresholds = np.asarray(cfg.risk_thresholds, dtype=float)
+        self._f_lo = np.asarray(cfg.follower_limits.lower)
+        self._f_hi = np.asarray(cfg.follower_limits.upper)
+        self._l_lo = np.asarray(cfg.leader_limits.lower)
+        self._l_hi = np.asarray(cfg.leader_limits.upper)
+
+        b, n = self.num_worlds, cfg.num_followers
+        self._world_key = rng.seed_key(np.arange(b, dtype=np.int64))
+        self._episode = np.zeros(b, dtype=np.int64)
+        self._ep_key = rng.episode_key(self._world_key, self._episode)
+        self._poses = np.zeros((b, n + 1, 3))
+        self._applied = np.zeros((b, n + 1, 2))
+        self._speed = np.ones(b)
+        self._step = np.zeros(b, dtype=np.int64)
+        self._noise = NoiseState.fresh(np.zeros((b, n, 4)))
+        self._x_hat = np.zeros((b, n, 3))
+        self._since = np.zeros((b, n), dtype=np.int64)
+        self._seeded = False
+        self._last: Snapshot | None = None
+
+    # ------------------------------------------------------------------ reset
+    @property
+    def num_followers(self) -> int:
+        """N, the followers in each world's chain."""
+        return self.config.num_followers
+
+    def reset(
+        self, seeds: np.ndarray | list[int | None] | None = None, mask: np.ndarray | None = None
+    ) -> Snapshot:
+        """Start new episodes in the worlds selected by ``mask``.
+
+        Args:
+            seeds: ``[B]`` non-negative ints (or None entries) re-seeding each world; a world
+                given no seed starts its next episode from its current seed. On the first
+                reset with no seed, seeds are drawn from the OS's entropy.
+            mask: ``[B]`` bool, the worlds to reset (default all). Others are untouched.
+
+        Returns:
+            The snapshot of all B worlds (the untouched ones as they were).
+        """
+        b = self.num_worlds
+        mask = np.ones(b, dtype=bool) if mask is None else np.asarray(mask, dtype=bool)
+        if mask.shape != (b,):
+            raise ValueError(f"mask must have shape ({b},), got {mask.shape}")
+        self._init_episodes(mask, seeds)
+        none = np.zeros(b, dtype=bool)
+        return self._observe(
+            np.zeros((b, self.num_followers), dtype=bool), none, stepped=none, reset_mask=mask
+        )
+
+    def _init_episodes(self, mask: np.ndarray, seeds) -> None:
+        b, n, cfg = self.num_worlds, self.num_followers, self.config
+        reseed = np.zeros(b, dtype=bool)
+        if seeds is None and not self._seeded:
+            entropy = np.random.SeedSequence().generate_state(2, dtype=np.uint32)
+            base = int(entropy[0]) * (1 << 20) + int(entropy[1] % (1 << 20))
+            seeds = [base + i for i in range(b)]
+        if seeds is not None:
+            seeds = [seeds] if np.isscalar(seeds) else list(seeds)
+            if len(seeds) != b:
+                raise ValueError(f"seeds must have length {b}, got {len(seeds)}")
+            for i, s in enumerate(seeds):
+                if s is None or not mask[i]:
+                    continue
+                if not isinstance(s, (int, np.integer)) or isinstance(s, bool) or s < 0:
+                    raise ValueError(f"seeds must be non-negative ints, got {s!r} at world {i}")
+                self._world_key[i] = rng.seed_key(np.int64(s))
+                reseed[i] = True
+        self._seeded = True
+        self._episode = np.where(reseed, 0, np.where(mask, self._episode + 1, self._episode))
+        self._ep_key = np.where(mask, rng.episode_key(self._world_key, self._episode), self._ep_key)
+        key = self._ep_key[mask]
+        m = key.shape[0]
+        if m == 0:
+            return
+        zero = np.zeros(m, dtype=np.uint64)
+        u = rng.uniform(key, zero, _STREAM_INIT, 3 * n + 1)
+        sc = cfg.scenario
+
+        def span(lo_hi, draw):
+            return lo_hi[0] + (lo_hi[1] - lo_hi[0]) * draw
+
+        x0 = np.stack(
+            [
+                span(sc.init_l_range_m, u[:, 0:n]),
+                span(sc.init_alpha_range_rad, u[:, n : 2 * n]),
+                span(sc.init_phi_range_rad, u[:, 2 * n : 3 * n]),
+            ],
+            axis=-1,
+        )
+        poses = np.zeros((m, n + 1, 3))
+        for i in range(n):
+            poses[:, i + 1] = follower_pose_from_relative(
+                poses[:, i], x0[:, i], cfg.camera.offset_m
+            )
+        self._poses[mask] = poses
+        self._speed[mask] = 1.0 + sc.speed_jitter * (2.0 * u[:, 3 * n] - 1.0)
+        self._applied[mask] = 0.0
+        self._step[mask] = 0
+        draws = rng.normal(key, zero, _STREAM_NOISE0, 4 * n).reshape(m, n, 4)
+        fresh = NoiseState.fresh(draws)
+        for name in ("bearing", "range", "heading_own", "heading_pred"):
+            getattr(self._noise, name)[mask] = getattr(fresh, name)
+
+    # ------------------------------------------------------------------- step
+    def step(
+        self,
+        follower_actions: np.ndarray,
+        leader_action: np.ndarray | None = None,
+        reset_mask: np.ndarray | None = None,
+    ) -> Snapshot:
+        """Advance every world by one control step.
+
+        Args:
+            follower_actions: ``[B, N, 2]`` follower controls [v, omega]. Values outside the
+                robot's box are clipped (and flagged in the snapshot).
+            leader_action: ``[B, 2]`` leader controls, required iff ``leader_mode`` is
+                ``"controlled"``.
+            reset_mask: ``[B]`` bool: worlds that start a new episode instead of stepping
+                (their actions are ignored; used for the vector env's autoreset).
+
+        Returns:
+            The snapshot after the step.
+
+        Raises:
+            ValueError: on a wrong shape or a NaN/inf action, naming the world and agent.
+        """
+        b, n, cfg = self.num_worlds, self.num_followers, self.config
+        reset = np.zeros(b, dtype=bool) if reset_mask is None else np.asarray(reset_mask, bool)
+        act = _check_action(
+            follower_actions, (b, n, 2), "follower_actions", _follower_name, ignore=reset
+        )
+        act = np.where(reset[:, None, None], 0.0, act)
+        clipped = np.clip(act, self._f_lo, self._f_hi)
+        f_flag = np.any(clipped != act, axis=-1)
+        if self.leader_mode == "scripted":
+            if leader_action is not None:
+                raise ValueError(
+                    "leader_action was given but leader_mode is 'scripted'; "
+                    "use leader_mode='controlled' to drive the leader"
+                )
+            u_lead = self._leader_plan()
+            l_flag = np.zeros(b, dtype=bool)
+        else:
+            if leader_action is None:
+                raise ValueError("leader_mode is 'controlled': step() needs leader_action [B, 2]")
+            la = _check_action(
+                leader_action, (b, 2), "leader_action", lambda idx: "leader", ignore=reset
+            )
+            la = np.where(reset[:, None], 0.0, la)
+            u_lead = np.clip(la, self._l_lo, self._l_hi)
+            l_flag = np.any(u_lead != la, axis=-1)
+        u_all = np.concatenate([u_lead[:, None, :], clipped], axis=1)
+        self._poses = integrate_unicycle(self._poses, u_all, cfg.dt_s)
+        self._applied = u_all
+        self._step = self._step + 1
+        if reset.any():
+            self._init_episodes(reset, None)
+        return self._observe(
+            f_flag & ~reset[:, None], l_flag & ~reset, stepped=~reset, reset_mask=reset
+        )
+
+    # ---------------------------------------------------------------- helpers
+    def _leader_plan(self) -> np.ndarray:
+        return self.script.leader_command(self._step * self.config.dt_s, self._speed)
+
+    def _observe(
+        self,
+        f_flag: np.ndarray,
+        l_flag: np.ndarray,
+        stepped: np.ndarray,
+        reset_mask: np.ndarray,
+    ) -> Snapshot:
+        cfg = self.config
+        b, n = self.num_worlds, self.num_followers
+        d = cfg.camera.offset_m
+        poses = self._poses
+        x = relative_state(poses[:, :-1], poses[:, 1:], d)
+
+        if stepped.any():
+            draws = rng.normal(self._ep_key, self._step, _STREAM_NOISE, 4 * n).reshape(b, n, 4)
+            adv = self._noise.advance(cfg.sensor.correlation, draws)
+            keep = ~stepped[:, None]
+            for name in ("bearing", "range", "heading_own", "heading_pred"):
+                setattr(
+                    self._noise,
+                    name,
+                    np.where(keep, getattr(self._noise, name), getattr(adv, name)),
+                )
+        slip = rng.uniform(self._ep_key, self._step, _STREAM_SLIP, 2 * n).reshape(b, n, 2)
+        out = perceive(
+            x, poses[:, 1:, 2], poses[:, :-1, 2], self._noise, slip, cfg.sensor, cfg.safe_set
+        )
+        # A lost leader holds the last estimate; at reset there is none to hold, so the
+        # estimate is taken whatever perception gives.
+        rm, st = reset_mask[:, None], stepped[:, None]
+        self._since = np.where(
+            rm, 0, np.where(st, np.where(out.detected, 0, self._since + 1), self._since)
+        )
+        take = rm | (out.detected & (self._since == 0))
+        self._x_hat = np.where(take[..., None], out.x_hat, self._x_hat)
+
+        t_s = self._step * cfg.dt_s
+        leader_cmd = (
+            self._leader_plan() if self.leader_mode == "scripted" else self._applied[:, 0].copy()
+        )
+        u_pred = self._applied[:, :-1].copy()
+        u_pred[:, 0] = leader_cmd
+        setpoint = self.script.setpoint(t_s, self._speed)
+        hb = barriers(x, cfg.safe_set)
+        h = hb.min(axis=-1)
+        safe = h >= 0.0
+        e_l = x[..., 0] - setpoint[:, None, 0]
+        e_a = wrap_angle(x[..., 1] - setpoint[:, None, 1])
+
+        obs = np.empty((b, n, OBS_DIM))
+        obs[..., OBS_INDEX["x_hat"]] = self._x_hat
+        obs[..., OBS_INDEX["valid"]] = out.detected[..., None]
+        obs[..., OBS_INDEX["heading_imu"]] = out.heading_imu[..., None]
+        obs[..., OBS_INDEX["heading_pred"]] = out.heading_pred[..., None]
+        obs[..., OBS_INDEX["u_pred"]] = u_pred
+        obs[..., OBS_INDEX["setpoint"]] = setpoint[:, None, :]
+
+        unsafe_any = ~np.all(safe, axis=-1)
+        terminated = unsafe_any if cfg.terminate_on_violation else np.zeros(b, dtype=bool)
+        truncated = (self._step >= self.horizon_steps) & ~terminated
+        snap = Snapshot(
+            obs=obs,
+            x_true=x,
+            x_hat=self._x_hat.copy(),
+            detected=out.detected,
+            steps_since_detection=self._since.copy(),
+            poses=poses.copy(),
+            applied=self._applied.copy(),
+            u_pred=u_pred,
+            leader_command=leader_cmd,
+            barriers=hb,
+            h=h,
+            safe=safe,
+            risk_group=np.searchsorted(self._thresholds, h, side="right"),
+            cost=(~safe).astype(float),
+            reward=-(e_l * e_l + e_a * e_a),
+            action_clipped=f_flag,
+            leader_action_clipped=l_flag,
+            setpoint=setpoint,
+            regime=self.script.regime(t_s, self._speed),
+            step=self._step.copy(),
+            time_s=t_s,
+            terminated=terminated,
+            truncated=truncated,
+        )
+        self._last = snap
+        return snap
+
+
+def _follower_name(idx: tuple[int, ...]) -> str:
+    return f"follower_{idx[1] + 1}" if len(idx) > 1 else "follower"
+
+
+def _check_action(action, shape, what, name_of, ignore) -> np.ndarray:
+    try:
+        arr = np.asarray(action, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(
+            f"{what} must be a numeric array of shape {shape}, got {action!r}"
+        ) from exc
+    if arr.shape != shape:
+        raise ValueError(f"{what} must have shape {shape}, got {arr.shape}")
+    bad = ~np.isfinite(arr) & ~ignore.reshape((-1,) + (1,) * (arr.ndim - 1))
+    if bad.any():
+        idx = tuple(int(i) for i in np.argwhere(bad)[0])
+        world = idx[0]
+        raise ValueError(
+            f"{what}: non-finite action for {name_of(idx)} in world {world}: "
+            f"{arr[idx[:-1]].tolist()} (expected finite [v, omega])"
+        )
+    return arr

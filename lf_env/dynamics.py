@@ -1,0 +1,137 @@
+"""Pure, batched dynamics: unicycle integration and the relative kinematics (SPEC section 2).
+
+The relative kinematics are control affine, ``x_dot = f(x, u_leader) + g(x) u_follower``,
+with x = [L, alpha, phi], u = [v, omega]. The third row of the paper's eq:dynamic_system
+omits the ``-omega_follower`` term that differentiating ``phi = beta - theta_f`` gives; this
+module uses the corrected row. The paper's row is available only through the clearly named
+``paper_phi_row=True`` option, for comparison.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from lf_env.geometry import wrap_angle
+
+__all__ = ["f", "g", "integrate_unicycle", "relative_dynamics", "unicycle_velocity"]
+
+
+def f(x: np.ndarray, u_leader: np.ndarray) -> np.ndarray:
+    """Drift term f(x, u_leader) of the relative kinematics.
+
+    Args:
+        x: ``[..., 3]`` relative state [L (m), alpha (rad), phi (rad)], L > 0.
+        u_leader: ``[..., 2]`` predecessor control [v (m/s), omega (rad/s)].
+
+    Returns:
+        ``[..., 3]`` drift [L_dot, alpha_dot, phi_dot].
+    """
+    x = np.asarray(x, dtype=float)
+    u_leader = np.asarray(u_leader, dtype=float)
+    dist, alpha = x[..., 0], x[..., 1]
+    v_l, w_l = u_leader[..., 0], u_leader[..., 1]
+    sa = np.sin(alpha)
+    rows = np.broadcast_arrays(np.cos(alpha) * v_l, -sa / dist * v_l + w_l, sa / dist * v_l)
+    return np.stack(rows, axis=-1)
+
+
+def g(x: np.ndarray, camera_offset_m: float, *, paper_phi_row: bool = False) -> np.ndarray:
+    """Input matrix g(x) of the relative kinematics.
+
+    Args:
+        x: ``[..., 3]`` relative state [L, alpha, phi], L > 0.
+        camera_offset_m: Camera offset d, m.
+        paper_phi_row: Use the paper's (incorrect) third row ``[sin phi / L, -d cos phi / L]``
+            instead of the corrected ``[sin phi / L, -d cos phi / L - 1]``. Only for comparison.
+
+    Returns:
+        ``[..., 3, 2]`` matrix mapping [v, omega] of the follower to x_dot.
+    """
+    x = np.asarray(x, dtype=float)
+    dist, phi = x[..., 0], x[..., 2]
+    d = camera_offset_m
+    sp, cp = np.sin(phi), np.cos(phi)
+    out = np.empty(x.shape[:-1] + (3, 2))
+    out[..., 0, 0] = -cp
+    out[..., 0, 1] = -d * sp
+    out[..., 1, 0] = -sp / dist
+    out[..., 1, 1] = d * cp / dist
+    out[..., 2, 0] = sp / dist
+    out[..., 2, 1] = -d * cp / dist - (0.0 if paper_phi_row else 1.0)
+    return out
+
+
+def relative_dynamics(
+    x: np.ndarray,
+    u_follower: np.ndarray,
+    u_leader: np.ndarray,
+    camera_offset_m: float,
+    *,
+    paper_phi_row: bool = False,
+) -> np.ndarray:
+    """x_dot = f(x, u_leader) + g(x) u_follower.
+
+    Args:
+        x: ``[..., 3]`` relative state.
+        u_follower: ``[..., 2]`` follower control [v, omega].
+        u_leader: ``[..., 2]`` predecessor control [v, omega].
+        camera_offset_m: Camera offset d, m.
+        paper_phi_row: See :func:`g`.
+
+    Returns:
+        ``[..., 3]`` time derivative of x.
+    """
+    gx = g(x, camera_offset_m, paper_phi_row=paper_phi_row)
+    return f(x, u_leader) + np.einsum("...ij,...j->...i", gx, np.asarray(u_follower, float))
+
+
+def unicycle_velocity(pose: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """World-frame pose derivative of a unicycle.
+
+    Args:
+        pose: ``[..., 3]`` [x, y, theta].
+        u: ``[..., 2]`` [v, omega].
+
+    Returns:
+        ``[..., 3]`` [x_dot, y_dot, theta_dot].
+    """
+    theta = pose[..., 2]
+    return np.stack([u[..., 0] * np.cos(theta), u[..., 0] * np.sin(theta), u[..., 1]], axis=-1)
+
+
+def integrate_unicycle(pose: np.ndarray, u: np.ndarray, dt_s: float) -> np.ndarray:
+    """Integrate unicycles exactly over ``dt_s`` under a zero-order hold of ``u`` (arcs).
+
+    For |omega dt| below 1e-6 the arc formulas are replaced by their Taylor series, so the
+    result is smooth in omega through zero.
+
+    Args:
+        pose: ``[..., 3]`` [x, y, theta].
+        u: ``[..., 2]`` [v, omega], held constant over the step.
+        dt_s: Step length, s.
+
+    Returns:
+        ``[..., 3]`` new pose, theta wrapped to [-pi, pi).
+    """
+    pose = np.asarray(pose, dtype=float)
+    u = np.asarray(u, dtype=float)
+    theta = pose[..., 2]
+    v, w = u[..., 0], u[..., 1]
+    dth = w * dt_s
+    small = np.abs(dth) < 1e-6
+    safe = np.where(small, 1.0, dth)
+    # sinc-like factors: (sin(th+dth) - sin th)/dth and (cos th - cos(th+dth))/dth
+    s1 = np.where(
+        small,
+        np.cos(theta) - 0.5 * dth * np.sin(theta),
+        (np.sin(theta + dth) - np.sin(theta)) / safe,
+    )
+    s2 = np.where(
+        small,
+        np.sin(theta) + 0.5 * dth * np.cos(theta),
+        (np.cos(theta) - np.cos(theta + dth)) / safe,
+    )
+    step = v * dt_s
+    return np.stack(
+        [pose[..., 0] + step * s1, pose[..., 1] + step * s2, wrap_angle(theta + dth)], axis=-1
+    )

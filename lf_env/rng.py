@@ -1,0 +1,77 @@
+"""Counter-based random numbers, so that a world's noise does not depend on its batch.
+
+Each world owns a 64-bit key; a draw is a pure hash of (key, step counter, stream id,
+element index). World b of a batch therefore sees exactly the numbers a lone world with
+the same key sees, whatever the batch size and whatever the other worlds do. The hash is
+SplitMix64's finaliser, which passes BigCrush as a generator of its counter; that is ample
+for simulation noise and it vectorises in plain numpy.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["episode_key", "normal", "seed_key", "uniform"]
+
+_GOLDEN = np.uint64(0x9E3779B97F4A7C15)
+_MIX1 = np.uint64(0xBF58476D1CE4E5B9)
+_MIX2 = np.uint64(0x94D049BB133111EB)
+_STREAM = np.uint64(0xD1B54A32D192ED03)
+_COUNTER = np.uint64(0x8CB92BA72F3D8DD7)
+_ELEMENT = np.uint64(0xE7037ED1A0B428DB)
+_MASK64 = (1 << 64) - 1
+
+
+def _mix(z: np.ndarray) -> np.ndarray:
+    with np.errstate(over="ignore"):
+        z = z + _GOLDEN
+        z = (z ^ (z >> np.uint64(30))) * _MIX1
+        z = (z ^ (z >> np.uint64(27))) * _MIX2
+        return z ^ (z >> np.uint64(31))
+
+
+def seed_key(seed: int | np.ndarray) -> np.ndarray:
+    """64-bit world keys from non-negative integer seeds (any shape)."""
+    seed = np.asarray(seed)
+    if seed.dtype.kind not in "iu" or np.any(seed < 0):
+        raise ValueError(f"seeds must be non-negative integers, got {seed!r}")
+    return _mix(_mix(seed.astype(np.uint64) & np.uint64(_MASK64)))
+
+
+def episode_key(world_key: np.ndarray, episode: np.ndarray) -> np.ndarray:
+    """Key of one episode of a world (episode counts resets since the last seeding)."""
+    with np.errstate(over="ignore"):
+        return _mix(world_key ^ (np.asarray(episode, dtype=np.uint64) * _COUNTER))
+
+
+def _bits(key: np.ndarray, counter: np.ndarray, stream: int, size: int) -> np.ndarray:
+    """``[B, size]`` uint64 hashes for keys ``[B]`` at counters ``[B]``."""
+    with np.errstate(over="ignore"):
+        base = _mix(key ^ (np.uint64(stream + 1) * _STREAM))
+        base = _mix(base + np.asarray(counter, dtype=np.uint64) * _COUNTER)
+        elements = np.arange(1, size + 1, dtype=np.uint64) * _ELEMENT
+        return _mix(base[:, None] + elements[None, :])
+
+
+def uniform(key: np.ndarray, counter: np.ndarray, stream: int, size: int) -> np.ndarray:
+    """Uniform draws in (0, 1).
+
+    Args:
+        key: ``[B]`` uint64 episode keys.
+        counter: ``[B]`` step counters (or a scalar).
+        stream: Small integer naming what the draw is for (keeps uses independent).
+        size: Draws per world.
+
+    Returns:
+        ``[B, size]`` float64 in the open interval (0, 1).
+    """
+    counter = np.broadcast_to(np.asarray(counter, dtype=np.uint64), key.shape)
+    top = _bits(key, counter, stream, size) >> np.uint64(11)
+    return (top.astype(np.float64) + 0.5) * (1.0 / 9007199254740992.0)
+
+
+def normal(key: np.ndarray, counter: np.ndarray, stream: int, size: int) -> np.ndarray:
+    """Standard normal draws ``[B, size]`` (Box-Muller on two uniform streams)."""
+    u1 = uniform(key, counter, stream, size)
+    u2 = uniform(key, counter, stream + 7919, size)
+    return np.sqrt(-2.0 * np.log(u1)) * np.cos(2.0 * np.pi * u2)

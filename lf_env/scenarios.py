@@ -1,0 +1,117 @@
+"""The oval race track, the leader's script on it, setpoints and initial states.
+
+The leader drives a counter-clockwise oval: a straight, a half circle, a straight, a half
+circle. Its script is a sequence of :class:`~lf_env.config.Segment` (piecewise-constant
+leader control and formation setpoint), chosen to induce the paper's three regimes:
+
+1. *low risk*: the first straight, setpoint alpha_d = 0: the follower sits directly behind
+   the leader, which is near the image centre;
+2. *medium risk*: the first half circle: sustained turning puts the leader between the
+   image centre and its edge;
+3. *high risk*: the second straight with alpha_d beyond psi_max: in steady straight motion
+   phi settles at -alpha_d, so the nominal controller pushes the leader out of the image
+   and only the safety filter keeps it in (the safe set binds);
+4. back to low risk on the second half circle.
+
+A per-episode speed factor s scales the leader's speed and yaw rate and shortens time by
+1/s, so the path is the same oval for every speed. Everything here is pure and batched.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from lf_env.config import ScenarioConfig, Segment
+
+__all__ = [
+    "REGIMES",
+    "Script",
+    "oval_segments",
+    "track_centerline",
+]
+
+REGIMES = ("low", "medium", "high")
+
+
+def oval_segments(cfg: ScenarioConfig) -> tuple[Segment, ...]:
+    """The default four-segment script on the oval (see the module docstring)."""
+    if cfg.segments is not None:
+        return cfg.segments
+    v = cfg.speed_mps
+    t_straight = cfg.straight_m / v
+    t_turn = math.pi * cfg.radius_m / v
+    w = v / cfg.radius_m
+    return (
+        Segment(t_straight, v, 0.0, cfg.l_d_m, 0.0, "low"),
+        Segment(t_turn, v, w, cfg.l_d_m, cfg.alpha_d_turn_rad, "medium"),
+        Segment(t_straight, v, 0.0, cfg.l_d_m, cfg.alpha_d_high_rad, "high"),
+        Segment(t_turn, v, w, cfg.l_d_m, 0.0, "low"),
+    )
+
+
+class Script:
+    """Lookup of the leader's command and the setpoint at given times, batched.
+
+    Args:
+        cfg: Scenario configuration.
+    """
+
+    def __init__(self, cfg: ScenarioConfig) -> None:
+        self.segments = oval_segments(cfg)
+        durations = np.array([s.duration_s for s in self.segments])
+        self.ends_s = np.cumsum(durations)
+        self.duration_s = float(self.ends_s[-1])
+        self._v = np.array([s.v_mps for s in self.segments])
+        self._w = np.array([s.omega_radps for s in self.segments])
+        self._l_d = np.array([s.l_d_m for s in self.segments])
+        self._a_d = np.array([s.alpha_d_rad for s in self.segments])
+        self._regime = np.array([REGIMES.index(s.regime) for s in self.segments])
+
+    def segment_index(self, t_s: np.ndarray, speed_scale: np.ndarray) -> np.ndarray:
+        """Index of the active segment at times ``t_s [B]`` for speed factors ``[B]``.
+
+        After the last segment the last one stays active.
+        """
+        t_path = np.asarray(t_s) * np.asarray(speed_scale)
+        idx = np.searchsorted(self.ends_s, t_path, side="right")
+        return np.minimum(idx, len(self.segments) - 1)
+
+    def leader_command(self, t_s: np.ndarray, speed_scale: np.ndarray) -> np.ndarray:
+        """Leader control ``[B, 2]`` = [v, omega] at times ``t_s [B]``."""
+        idx = self.segment_index(t_s, speed_scale)
+        return np.stack([self._v[idx] * speed_scale, self._w[idx] * speed_scale], axis=-1)
+
+    def setpoint(self, t_s: np.ndarray, speed_scale: np.ndarray) -> np.ndarray:
+        """Formation setpoint ``[B, 2]`` = [L_d, alpha_d] at times ``t_s [B]``."""
+        idx = self.segment_index(t_s, speed_scale)
+        return np.stack([self._l_d[idx], self._a_d[idx]], axis=-1)
+
+    def regime(self, t_s: np.ndarray, speed_scale: np.ndarray) -> np.ndarray:
+        """Intended regime index ``[B]`` (0 low, 1 medium, 2 high) at times ``t_s``."""
+        return self._regime[self.segment_index(t_s, speed_scale)]
+
+
+def track_centerline(cfg: ScenarioConfig, num: int = 400) -> np.ndarray:
+    """Points ``[num, 2]`` along the oval's centre line (for drawing), starting at the origin.
+
+    The leader starts at the origin heading +x; the first half circle turns left around
+    ``(straight_m, radius_m)``.
+    """
+    s, r = cfg.straight_m, cfg.radius_m
+    lap = 2 * s + 2 * math.pi * r
+    arc = np.linspace(0.0, lap, num)
+    pts = np.empty((num, 2))
+    for k, a in enumerate(arc):
+        if a < s:
+            pts[k] = (a, 0.0)
+        elif a < s + math.pi * r:
+            ang = (a - s) / r
+            pts[k] = (s + r * math.sin(ang), r - r * math.cos(ang))
+        elif a < 2 * s + math.pi * r:
+            pts[k] = (s - (a - s - math.pi * r), 2 * r)
+        else:
+            ang = (a - 2 * s - math.pi * r) / r
+            pts[k] = (-r * math.sin(ang), r + r * math.cos(ang))
+    return pts

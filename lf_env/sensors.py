@@ -1,0 +1,172 @@
+"""Measurement models of the fast backend: surrogate camera perception, IMU, broadcast.
+
+The surrogate reproduces the *mechanisms* that make a camera pipeline's error
+heteroscedastic (SPEC section 9) instead of painting a formula on |phi|:
+
+* **The image edge cuts the leader.** The leader subtends the angular interval
+  ``[phi - a, phi + a]`` with ``a = atan(w / L)`` (w its half width). Only the part inside
+  ``[-psi_max, psi_max]`` is seen. The bounding-box centre is the centre of the *visible*
+  part, so once the leader is cut (``|phi| > psi_max - a``) the bearing is biased toward
+  the image centre: the estimate claims more margin than there is. A cut box also gives
+  the classifier less to go on: a wider spread and more misclassifications. Below a
+  minimum visible fraction nothing is detected and the estimate is flagged invalid
+  (the last valid estimate is held).
+* **Bearing classes.** The classifier outputs one of ``num_bearing_bins`` uniform bins over
+  the FOV; the estimate is the bin centre (quantisation error up to half a bin).
+* **Range from depth.** Range noise grows with L^2 (RGB-D depth noise); a cut box mixes in
+  background pixels and biases the range upward.
+* **Correlation in time.** Noise processes are AR(1) with coefficient ``correlation`` per
+  control step (tracker state, motion blur), so trajectory-level scores differ from
+  per-step ones.
+* **Heading.** alpha_hat = wrap(theta_pred_broadcast - theta_imu - phi_hat) (SPEC section 2
+  sign), with IMU noise on both headings.
+
+All functions are pure and batched; random draws come in as arguments.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from lf_env.config import SafeSetConfig, SensorConfig
+from lf_env.geometry import wrap_angle
+
+__all__ = ["NoiseState", "PerceptionOutput", "bearing_bin_centers", "perceive", "visibility"]
+
+
+@dataclass
+class NoiseState:
+    """AR(1) states of the error processes (unit variance), batched ``[...]``.
+
+    Attributes:
+        bearing: Bearing-noise state.
+        range: Range-noise state.
+        heading_own: Own IMU heading-noise state.
+        heading_pred: Broadcast predecessor heading-noise state.
+    """
+
+    bearing: np.ndarray
+    range: np.ndarray
+    heading_own: np.ndarray
+    heading_pred: np.ndarray
+
+    @classmethod
+    def fresh(cls, draws: np.ndarray) -> NoiseState:
+        """Stationary initial states from standard normal ``draws [..., 4]``."""
+        return cls(draws[..., 0], draws[..., 1], draws[..., 2], draws[..., 3])
+
+    def advance(self, rho: float, draws: np.ndarray) -> NoiseState:
+        """One AR(1) step with innovations ``draws [..., 4]`` (keeps unit variance)."""
+        s = np.sqrt(1.0 - rho * rho)
+        return NoiseState(
+            rho * self.bearing + s * draws[..., 0],
+            rho * self.range + s * draws[..., 1],
+            rho * self.heading_own + s * draws[..., 2],
+            rho * self.heading_pred + s * draws[..., 3],
+        )
+
+
+@dataclass
+class PerceptionOutput:
+    """What the surrogate perception returns, batched ``[...]``.
+
+    Attributes:
+        x_hat: ``[..., 3]`` estimate [L_hat, alpha_hat, phi_hat].
+        detected: ``[...]`` whether the leader was detected this step.
+        heading_imu: ``[...]`` own heading from the IMU, rad.
+        heading_pred: ``[...]`` predecessor heading as broadcast, rad.
+        cut_fraction: ``[...]`` fraction of the leader's angular width outside the image.
+    """
+
+    x_hat: np.ndarray
+    detected: np.ndarray
+    heading_imu: np.ndarray
+    heading_pred: np.ndarray
+    cut_fraction: np.ndarray
+
+
+def bearing_bin_centers(psi_max_rad: float, num_bins: int) -> np.ndarray:
+    """Centres ``[num_bins]`` of the uniform bearing classes over [-psi_max, psi_max]."""
+    width = 2.0 * psi_max_rad / num_bins
+    return -psi_max_rad + width * (np.arange(num_bins) + 0.5)
+
+
+def visibility(
+    x: np.ndarray, psi_max_rad: float, half_width_m: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Visible part of the leader in the image.
+
+    Args:
+        x: ``[..., 3]`` true relative state.
+        psi_max_rad: Half FOV.
+        half_width_m: Leader half width.
+
+    Returns:
+        ``(center [...], visible_fraction [...])``: bearing of the centre of the visible
+        angular interval (rad; the true phi when fully visible) and the visible fraction of
+        the leader's angular width in [0, 1].
+    """
+    phi = x[..., 2]
+    half = np.arctan2(half_width_m, np.maximum(x[..., 0], 1e-6))
+    lo = np.maximum(phi - half, -psi_max_rad)
+    hi = np.minimum(phi + half, psi_max_rad)
+    width = np.maximum(hi - lo, 0.0)
+    frac = np.clip(width / (2.0 * half), 0.0, 1.0)
+    center = np.where(width > 0, 0.5 * (lo + hi), np.clip(phi, -psi_max_rad, psi_max_rad))
+    return center, frac
+
+
+def perceive(
+    x: np.ndarray,
+    heading_own: np.ndarray,
+    heading_pred: np.ndarray,
+    noise: NoiseState,
+    misclass_uniform: np.ndarray,
+    sensor: SensorConfig,
+    safe_set: SafeSetConfig,
+) -> PerceptionOutput:
+    """One perception step of the surrogate camera pipeline.
+
+    Args:
+        x: ``[..., 3]`` true relative state [L, alpha, phi].
+        heading_own: ``[...]`` follower's true heading, rad.
+        heading_pred: ``[...]`` predecessor's true heading, rad.
+        noise: AR(1) noise states for this step (unit variance).
+        misclass_uniform: ``[..., 2]`` uniforms in (0, 1): whether and which way a bin slips.
+        sensor: Error model parameters.
+        safe_set: Gives psi_max (the image half width).
+
+    Returns:
+        The estimate; where ``detected`` is False, ``x_hat`` is still computed from the
+        clipped geometry, and the caller decides what to hold.
+    """
+    psi = safe_set.psi_max_rad
+    dist = x[..., 0]
+    center, frac = visibility(x, psi, sensor.leader_half_width_m)
+    cut = 1.0 - frac
+    detected = frac >= max(sensor.detect_min_visible, 1e-9)
+
+    # Bearing: visible-box centre + noise, quantised into classes, occasional bin slips.
+    sigma_b = sensor.bearing_noise_rad + sensor.bearing_noise_cut_rad * cut
+    raw = center + sigma_b * noise.bearing
+    k = sensor.num_bearing_bins
+    width = 2.0 * psi / k
+    idx = np.clip(np.floor((raw + psi) / width), 0, k - 1)
+    p_slip = sensor.misclass_prob + (sensor.misclass_prob_cut - sensor.misclass_prob) * cut
+    slip = misclass_uniform[..., 0] < p_slip
+    direction = np.where(misclass_uniform[..., 1] < 0.5, -1.0, 1.0)
+    idx = np.clip(idx + np.where(slip, direction, 0.0), 0, k - 1)
+    phi_hat = -psi + width * (idx + 0.5)
+
+    # Range: mean depth in the box; noise ~ L^2; background mixes in when the box is cut.
+    sigma_l = sensor.range_noise_m + sensor.range_noise_quad * dist * dist
+    l_hat = dist * (1.0 + sensor.range_bias_cut * cut) + sigma_l * noise.range
+    l_hat = np.maximum(l_hat, 0.05)
+
+    th_own = wrap_angle(heading_own + sensor.heading_noise_rad * noise.heading_own)
+    th_pred = wrap_angle(heading_pred + sensor.heading_noise_rad * noise.heading_pred)
+    alpha_hat = wrap_angle(th_pred - th_own - phi_hat)
+    x_hat = np.stack([l_hat, alpha_hat, phi_hat], axis=-1)
+    return PerceptionOutput(x_hat, detected, th_own, th_pred, cut)

@@ -15,7 +15,7 @@ $(STAMP): pyproject.toml constraints.txt
 install: $(STAMP)
 
 demo: $(STAMP)
-	$(PY) -m lf_env.bench.cli demo --out results/demo
+	$(PY) -m lf_env.bench.cli reproduce --out results
 
 test: $(STAMP)
 	$(PY) -m pytest -q

@@ -172,6 +172,14 @@ class LeaderFollowerEnv(gym.Env):
     def _obs(self) -> np.ndarray:
         return self._snap.obs[0, 0].astype(np.float32)
 
+    @property
+    def control_affine_model(self):
+        """The follower's model for safety filters (f, g, barriers, box): a
+        :class:`lf_env.model.LeaderFollowerModel` of this env's configuration."""
+        from lf_env.model import LeaderFollowerModel
+
+        return LeaderFollowerModel.from_config(self.config)
+
     def render(self):
         if self.render_mode != "rgb_array" or self._snap is None:
             return None
@@ -265,6 +273,14 @@ class LeaderFollowerVectorEnv(gym.vector.VectorEnv):
 
     def _obs(self) -> np.ndarray:
         return self._snap.obs[:, 0].astype(np.float32)
+
+    @property
+    def control_affine_model(self):
+        """The follower's model for safety filters (f, g, barriers, box): a
+        :class:`lf_env.model.LeaderFollowerModel` of this env's configuration."""
+        from lf_env.model import LeaderFollowerModel
+
+        return LeaderFollowerModel.from_config(self.config)
 
     def _infos(self) -> dict[str, np.ndarray]:
         s = self._snap

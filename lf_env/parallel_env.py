@@ -203,6 +203,13 @@ class LeaderFollowerParallelEnv(ParallelEnv):
         }
         return infos
 
+    @property
+    def control_affine_model(self):
+        """The followers' model for safety filters: a :class:`lf_env.model.LeaderFollowerModel`."""
+        from lf_env.model import LeaderFollowerModel
+
+        return LeaderFollowerModel.from_config(self.config)
+
     def state(self) -> np.ndarray:
         """World poses of all robots, flattened ``[3 (N+1)]`` float32."""
         if self._snap is None:

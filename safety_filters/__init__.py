@@ -1,1 +1,73 @@
-"""placeholder"""
+"""safety_filters: risk-aware Mondrian conformal calibration and the conformal CBF-QP shield.
+
+Generic: it knows control-affine models and barriers through a small protocol
+(:class:`~safety_filters.shield.ControlAffineModel`), not any particular environment.
+"""
+
+from __future__ import annotations
+
+from safety_filters.conformal import (
+    CalibrationFileError,
+    ConformalWarning,
+    GlobalCP,
+    MarginSource,
+    RiskAwareMondrianCP,
+    ZeroMargin,
+    check_compatible,
+    conformal_quantile,
+    conformal_rank,
+    load_calibration,
+    min_calibration_size,
+    risk_group,
+    smooth_margin,
+    trajectory_scores,
+)
+from safety_filters.qp import QPResult, available_backends, solve_qp
+from safety_filters.shield import (
+    FALLBACKS,
+    CBFConstraints,
+    ConformalCBFShield,
+    ControlAffineModel,
+    ShieldReport,
+    cbf_constraints,
+)
+from safety_filters.wrappers import (
+    METHODS,
+    FilterKeys,
+    ParallelSafetyFilterWrapper,
+    SafetyFilterWrapper,
+    VectorSafetyFilterWrapper,
+    make_shield,
+)
+
+__all__ = [
+    "FALLBACKS",
+    "METHODS",
+    "CBFConstraints",
+    "CalibrationFileError",
+    "ConformalCBFShield",
+    "ConformalWarning",
+    "ControlAffineModel",
+    "FilterKeys",
+    "GlobalCP",
+    "MarginSource",
+    "ParallelSafetyFilterWrapper",
+    "QPResult",
+    "RiskAwareMondrianCP",
+    "SafetyFilterWrapper",
+    "ShieldReport",
+    "VectorSafetyFilterWrapper",
+    "ZeroMargin",
+    "available_backends",
+    "cbf_constraints",
+    "check_compatible",
+    "conformal_quantile",
+    "conformal_rank",
+    "load_calibration",
+    "make_shield",
+    "min_calibration_size",
+    "risk_group",
+    "smooth_margin",
+    "solve_qp",
+    "trajectory_scores",
+]

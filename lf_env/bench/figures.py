@@ -1,0 +1,212 @@
+"""The reproduction's figures, as PNG (paper Figs. sim1, sim1_ts, Mondrian, quantile-comp,
+heteroscedastic)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from lf_env.geometry import wrap_angle
+from lf_env.safe_set import barriers
+
+__all__ = ["write_figures"]
+
+_COLOURS = {
+    "no_filter": "0.5", "nominal": "tab:red", "global_low": "tab:orange",
+    "global_high": "tab:purple", "mondrian": "tab:brown", "risk_aware": "tab:green",
+    "oracle": "tab:blue",
+}  # fmt: skip
+_REGIME_COLOURS = ("#d9f2d9", "#ffe5c2", "#ffd0d0")
+_GROUP_NAMES = ("high risk", "medium risk", "low risk")
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _save(fig, path: Path) -> Path:
+    tmp = path.with_suffix(".tmp.png")
+    fig.savefig(tmp, dpi=110, bbox_inches="tight")
+    tmp.replace(path)
+    _plt().close(fig)
+    return path
+
+
+def fig_success(summary: dict, out: Path) -> Path:
+    """Fig. sim1: success rate (95 % CI), tracking errors (successful runs), mean margin."""
+    plt = _plt()
+    methods = list(summary)
+    fig, axes = plt.subplots(1, 4, figsize=(15, 3.6))
+    x = np.arange(len(methods))
+    colours = [_COLOURS.get(m, "k") for m in methods]
+    rate = [summary[m]["success_rate"] for m in methods]
+    ci = np.array([summary[m]["success_ci95"] for m in methods])
+    axes[0].bar(x, rate, color=colours)
+    err = np.maximum(0.0, [np.subtract(rate, ci[:, 0]), ci[:, 1] - np.asarray(rate)])
+    axes[0].errorbar(x, rate, yerr=err, fmt="none", ecolor="k")
+    axes[0].set_ylim(0, 1.05)
+    axes[0].set_title("success rate (95% CI)")
+    for ax, key, title in (
+        (axes[1], "e_L", "distance error e_L [m]*"),
+        (axes[2], "e_alpha", "bearing error e_alpha [rad]*"),
+    ):
+        mean = [summary[m][f"{key}_mean"] or np.nan for m in methods]
+        std = [summary[m][f"{key}_std"] or 0.0 for m in methods]
+        ax.bar(x, mean, yerr=std, color=colours, capsize=3)
+        ax.set_title(title)
+    margin = [summary[m]["mean_margin"] or 0.0 for m in methods]
+    axes[3].bar(x, margin, color=colours)
+    axes[3].set_title("mean conformal margin q~")
+    for ax in axes:
+        ax.set_xticks(x, methods, rotation=35, ha="right", fontsize=8)
+    fig.text(
+        0.5, -0.12, "* over successful trials only (survivorship bias)", ha="center", fontsize=8
+    )
+    return _save(fig, out / "fig_sim1_success.png")
+
+
+def _shade_regimes(ax, regime_t: np.ndarray, dt_s: float) -> None:
+    t = np.arange(len(regime_t)) * dt_s
+    start = 0
+    for k in range(1, len(regime_t) + 1):
+        if k == len(regime_t) or regime_t[k] != regime_t[start]:
+            ax.axvspan(
+                t[start], t[min(k, len(t) - 1)], color=_REGIME_COLOURS[int(regime_t[start])], lw=0
+            )
+            start = k
+
+
+def fig_timeseries(rollout, row_methods, table, out: Path) -> Path:
+    """Fig. sim1_ts: mean e_L, e_alpha and q~ over successful trials, regimes shaded."""
+    plt = _plt()
+    r = rollout
+    methods = list(dict.fromkeys(row_methods))
+    row_methods = np.asarray(row_methods)
+    t = np.arange(r.x_true.shape[0]) * r.dt_s
+    fig, axes = plt.subplots(3, 1, figsize=(11, 7.5), sharex=True)
+    regime_t = np.round(np.median(r.regime, axis=1)).astype(int)
+    for ax in axes:
+        _shade_regimes(ax, regime_t, r.dt_s)
+    e = r.x_true[..., :2] - r.setpoint[:, :, None, :]
+    for m in methods:
+        rows = np.flatnonzero((row_methods == m) & table.success)
+        if rows.size == 0:
+            continue
+        c = _COLOURS.get(m, "k")
+        axes[0].plot(t, np.abs(e[:, rows][..., 0]).mean((1, 2)), color=c, label=m, lw=1.2)
+        axes[1].plot(t, np.abs(wrap_angle(e[:, rows][..., 1])).mean((1, 2)), color=c, lw=1.2)
+        q = r.margin[:, rows].reshape(len(t), -1)
+        seen = np.isfinite(q)
+        if seen.any():
+            total = np.where(seen, q, 0.0).sum(-1)
+            count = seen.sum(-1)
+            mean_q = np.where(count > 0, total / np.maximum(count, 1), np.nan)
+            axes[2].plot(t, mean_q, color=c, lw=1.2)
+    axes[0].set_ylabel("|e_L| [m]")
+    axes[1].set_ylabel("|e_alpha| [rad]")
+    axes[2].set_ylabel("margin q~")
+    axes[2].set_xlabel("time [s]  (shading: intended regime low / medium / high)")
+    axes[0].legend(fontsize=8, ncol=4, loc="upper left")
+    axes[0].set_title("mean over successful trials (survivorship bias)")
+    return _save(fig, out / "fig_sim1_ts.png")
+
+
+def fig_mondrian(margin_source, safe_set, out: Path) -> Path:
+    """Fig. Mondrian: the risk-aware margin over the camera FOV (top view, camera frame)."""
+    plt = _plt()
+    dist = np.linspace(safe_set.d_min_m, safe_set.d_max_m, 160)
+    phi = np.linspace(-safe_set.psi_max_rad, safe_set.psi_max_rad, 160)
+    dd, pp = np.meshgrid(dist, phi)
+    x = np.stack([dd, np.zeros_like(dd), pp], -1)
+    h = barriers(x.reshape(-1, 3), safe_set).min(-1)
+    q, _ = margin_source.margin(h)
+    q = q.reshape(dd.shape)
+    fig, ax = plt.subplots(figsize=(6, 5))
+    mesh = ax.pcolormesh(dd * np.cos(pp), dd * np.sin(pp), q, cmap="RdYlGn_r", shading="auto")
+    fig.colorbar(mesh, ax=ax, label="q~(h(x))")
+    ax.plot([0], [0], "k^", ms=10)
+    ax.set_aspect("equal")
+    ax.set_xlabel("ahead of the camera [m]")
+    ax.set_ylabel("left [m]")
+    ax.set_title("risk-aware conformal margin over the FOV")
+    return _save(fig, out / "fig_mondrian_fov.png")
+
+
+def fig_quantile_comparison(margins: dict, thresholds, out: Path) -> Path:
+    """Fig. quantile-comp: q~ against h for each margin method (follower 1)."""
+    plt = _plt()
+    h = np.linspace(-0.05, 0.9, 800)
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for m, srcs in margins.items():
+        q, _ = srcs[0].margin(h)
+        ax.plot(h, q, color=_COLOURS.get(m, "k"), label=m, lw=2 if m == "risk_aware" else 1.2)
+    for tau in thresholds:
+        ax.axvline(tau, color="k", ls=":", lw=0.8)
+    ax.set_xlabel("h(x_hat) = min barrier")
+    ax.set_ylabel("margin q~")
+    ax.legend(fontsize=8)
+    ax.set_title("smooth risk-aware margin vs global bounds (dotted: tau)")
+    return _save(fig, out / "fig_quantile_comp.png")
+
+
+def fig_heteroscedastic(pairs, safe_set, thresholds, out: Path) -> Path:
+    """Fig. heteroscedastic: per-step and trajectory-level score distributions per group."""
+    plt = _plt()
+    trues, ests = pairs
+    tau = np.asarray(thresholds)
+    per_step = [[] for _ in range(len(tau) + 1)]
+    traj = [[] for _ in range(len(tau) + 1)]
+    for x, xh in zip(trues, ests, strict=True):
+        if len(x) == 0:
+            continue
+        g = np.searchsorted(tau, barriers(xh, safe_set).min(-1), side="right")
+        err = np.linalg.norm(x - xh, axis=-1)
+        for r in np.unique(g):
+            per_step[r].append(err[g == r])
+            traj[r].append(err[g == r].max())
+    fig, axes = plt.subplots(1, 2, figsize=(11, 3.8))
+    for r in range(len(tau) + 1):
+        label = _GROUP_NAMES[r] if len(tau) == 2 else f"group {r}"
+        if per_step[r]:
+            axes[0].hist(
+                np.concatenate(per_step[r]),
+                bins=60,
+                density=True,
+                histtype="step",
+                lw=1.5,
+                label=label,
+            )
+        if traj[r]:
+            axes[1].hist(
+                traj[r],
+                bins=40,
+                density=True,
+                histtype="step",
+                lw=1.5,
+                label=f"{label} (n={len(traj[r])})",
+            )
+    axes[0].set_title("per-step score |x - x_hat| by group of h(x_hat)")
+    axes[1].set_title("trajectory-level score (max in group)")
+    for ax in axes:
+        ax.set_xlabel("score")
+        ax.legend(fontsize=8)
+    return _save(fig, out / "fig_heteroscedastic.png")
+
+
+def write_figures(run, out: Path) -> list[Path]:
+    """All figures of a finished run into ``out``; returns the paths."""
+    out = Path(out)
+    paths = [
+        fig_success(run.summary, out),
+        fig_timeseries(run.trials, run.row_methods, run.table, out),
+        fig_quantile_comparison(run.calibrations.by_method, run.config.thresholds, out),
+        fig_heteroscedastic(run.calibrations.pairs[0], run.safe_set, run.config.thresholds, out),
+        fig_mondrian(run.calibrations.by_method["risk_aware"][0], run.safe_set, out),
+    ]
+    return paths

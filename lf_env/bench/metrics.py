@@ -1,0 +1,224 @@
+"""Per-trial and per-method metrics of a reproduction run (SPEC sections 7 and 8)."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from lf_env.geometry import wrap_angle
+from lf_env.safe_set import barriers
+from safety_filters import GlobalCP, MarginSource, RiskAwareMondrianCP, ZeroMargin
+from safety_filters.shield import FALLBACKS
+
+__all__ = ["PAPER_SUCCESS", "TrialTable", "summarise", "trial_table", "wilson_interval"]
+
+#: Success rates the paper reports (Section V, 100 trials each).
+PAPER_SUCCESS = {"risk_aware": 0.95, "nominal": 0.04, "global_low": 0.23, "global_high": 0.73}
+
+_CAUSES = ("none", "violation", "infeasible", "no_certificate", "estimate_lost", "bad_input")
+_FALLBACK_CAUSE = {
+    FALLBACKS.index("relaxed"): "infeasible",
+    FALLBACKS.index("stop_no_certificate"): "no_certificate",
+    FALLBACKS.index("stop_estimate_lost"): "estimate_lost",
+    FALLBACKS.index("stop_bad_input"): "bad_input",
+}
+
+
+def wilson_interval(successes: int, n: int, z: float = 1.959963984540054) -> tuple[float, float]:
+    """Wilson score 95 % interval of a binomial proportion (well behaved at 0 and 1)."""
+    if n == 0:
+        return (float("nan"), float("nan"))
+    p = successes / n
+    denom = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / denom
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
+    # At k = 0 (k = n) the lower (upper) end is exactly 0 (1); rounding must not move it.
+    lo = 0.0 if successes == 0 else min(p, centre - half)
+    hi = 1.0 if successes == n else max(p, centre + half)
+    return (lo, hi)
+
+
+@dataclass
+class TrialTable:
+    """One row per trial (and follower-aggregated).
+
+    Attributes:
+        method: ``[K]`` method of each trial.
+        seed: ``[K]`` world seed.
+        success: ``[K]`` no true violation and a feasible QP at every step.
+        cause: ``[K]`` first failure cause (``"none"`` on success).
+        fail_time_s: ``[K]`` time of the failure (NaN on success).
+        e_l: ``[K]`` mean |L - L_d| over the horizon (all followers).
+        e_alpha: ``[K]`` mean |wrap(alpha - alpha_d)|.
+        mean_margin: ``[K]`` mean q~ over the steps filtered (NaN without a filter).
+        min_h: ``[K]`` smallest true h over the trial (up to its failure).
+    """
+
+    method: np.ndarray
+    seed: np.ndarray
+    success: np.ndarray
+    cause: np.ndarray
+    fail_time_s: np.ndarray
+    e_l: np.ndarray
+    e_alpha: np.ndarray
+    mean_margin: np.ndarray
+    min_h: np.ndarray
+
+    def rows(self) -> list[dict]:
+        """The table as a list of dicts (for CSV)."""
+        names = list(self.__dataclass_fields__)
+        return [{k: _py(getattr(self, k)[i]) for k in names} for i in range(len(self.method))]
+
+
+def _py(value):
+    if isinstance(value, np.generic):
+        return value.item()
+    return value
+
+
+def trial_table(rollout, row_methods, seeds) -> TrialTable:
+    """Per-trial metrics from a test rollout."""
+    r = rollout
+    steps = r.x_true.shape[0]
+    t_idx = np.arange(steps)[:, None]
+    upto = t_idx <= np.minimum(r.fail_step, steps - 1)[None, :]  # [T+1, B]
+    e = r.x_true[..., :2] - r.setpoint[:, :, None, :]
+    e_l = np.abs(e[..., 0]).mean(-1)
+    e_a = np.abs(wrap_angle(e[..., 1])).mean(-1)
+    h = barriers(r.x_true, r.safe_set).min(-1).min(-1)  # [T+1, B]
+    with np.errstate(invalid="ignore"):
+        masked = np.where(upto, 1.0, np.nan)
+        mean_e_l = np.nanmean(e_l * masked, axis=0)
+        mean_e_a = np.nanmean(e_a * masked, axis=0)
+        marg = np.where(np.isfinite(r.margin), r.margin, np.nan).mean(-1) * masked
+        mean_margin = np.array(
+            [np.nanmean(col) if np.isfinite(col).any() else np.nan for col in marg.T]
+        )
+        min_h = np.nanmin(np.where(upto, h, np.nan), axis=0)
+    success = ~(r.violated | r.infeasible)
+    causes = []
+    for b in range(len(seeds)):
+        if success[b]:
+            causes.append("none")
+            continue
+        k = int(r.fail_step[b])
+        codes = r.fallback[min(k, steps - 1), b]
+        cause = "violation" if r.violated[b] else "infeasible"
+        for code in codes:
+            if int(code) in _FALLBACK_CAUSE and not r.violated[b]:
+                cause = _FALLBACK_CAUSE[int(code)]
+        causes.append(cause)
+    fail_t = np.where(success, np.nan, r.fail_step * r.dt_s)
+    return TrialTable(
+        np.asarray(row_methods), np.asarray(seeds), success, np.asarray(causes), fail_t,
+        mean_e_l, mean_e_a, mean_margin, min_h,
+    )  # fmt: skip
+
+
+def _visited_groups(h_hat: np.ndarray, thresholds) -> set[int]:
+    return set(np.searchsorted(np.asarray(thresholds), h_hat, side="right").tolist())
+
+
+def summarise(
+    table: TrialTable,
+    rollout,
+    row_methods,
+    margins: dict[str, list[MarginSource]],
+    thresholds: tuple[float, ...],
+    miscoverage: dict[str, tuple[float, ...]],
+) -> dict[str, dict]:
+    """Per-method summary (the ``methods`` part of summary.json).
+
+    Tracking errors are over the SUCCESSFUL trials only (survivorship bias, as the paper).
+    Coverage: per risk group of h(x_hat), the share of the method's test trajectories (cut at
+    their first true violation, like the calibration data) visiting the group whose
+    trajectory-level score stays within the method's bound for that group.
+    """
+    out: dict[str, dict] = {}
+    methods = list(dict.fromkeys(row_methods))
+    row_methods = np.asarray(row_methods)
+    n_groups = len(thresholds) + 1
+    for method in methods:
+        rows = np.flatnonzero(row_methods == method)
+        sel = table.method == method
+        n = int(sel.sum())
+        succ = table.success[sel]
+        k = int(succ.sum())
+        causes = {c: int((table.cause[sel] == c).sum()) for c in _CAUSES if c != "none"}
+        ok = sel & table.success
+        entry = {
+            "trials": n,
+            "success_rate": k / n,
+            "success_ci95": list(wilson_interval(k, n)),
+            "violation_rate": causes["violation"] / n,
+            "infeasible_rate": causes["infeasible"] / n,
+            "failure_causes": causes,
+            "e_L_mean": _nan_none(np.mean(table.e_l[ok])) if ok.any() else None,
+            "e_L_std": _nan_none(np.std(table.e_l[ok])) if ok.any() else None,
+            "e_alpha_mean": _nan_none(np.mean(table.e_alpha[ok])) if ok.any() else None,
+            "e_alpha_std": _nan_none(np.std(table.e_alpha[ok])) if ok.any() else None,
+            "mean_margin": _nan_none(np.nanmean(table.mean_margin[sel]))
+            if np.isfinite(table.mean_margin[sel]).any()
+            else None,
+            "coverage_by_group": None,
+            "union_bound": None,
+        }
+        srcs = margins.get(method)
+        if srcs is not None:
+            entry["coverage_by_group"] = _coverage(rollout, rows, srcs, thresholds, n_groups)
+        if method in miscoverage:
+            deltas = miscoverage[method]
+            bounds = []
+            for b in rows:
+                for i in range(rollout.x_hat.shape[2]):
+                    x, xh = rollout.cut_pairs(b, i)
+                    h_hat = barriers(xh, rollout.safe_set).min(-1)
+                    bounds.append(1.0 - sum(deltas[g] for g in _visited_groups(h_hat, thresholds)))
+            entry["union_bound"] = float(np.mean(bounds))
+        out[method] = entry
+    return out
+
+
+def _nan_none(value: float) -> float | None:
+    return None if not np.isfinite(value) else float(value)
+
+
+def _group_bounds(src: MarginSource, n_groups: int) -> np.ndarray:
+    if isinstance(src, RiskAwareMondrianCP):
+        return np.asarray(src.quantiles_, dtype=float)
+    if isinstance(src, GlobalCP):
+        return np.full(n_groups, float(src.quantile_))
+    if isinstance(src, ZeroMargin):
+        return np.zeros(n_groups)
+    raise TypeError(f"no group bounds for {type(src).__name__}")
+
+
+def _coverage(rollout, rows, srcs, thresholds, n_groups) -> list[dict]:
+    """Per follower and group: visits, covered, rate (see :func:`summarise`)."""
+    tau = np.asarray(thresholds)
+    result = []
+    for i, src in enumerate(srcs):
+        q = _group_bounds(src, n_groups)
+        visits = np.zeros(n_groups, int)
+        covered = np.zeros(n_groups, int)
+        for b in rows:
+            x, xh = rollout.cut_pairs(b, i)
+            if len(x) == 0:
+                continue
+            g = np.searchsorted(tau, barriers(xh, rollout.safe_set).min(-1), side="right")
+            err = np.linalg.norm(x - xh, axis=-1)
+            for r in np.unique(g):
+                visits[r] += 1
+                covered[r] += int(err[g == r].max() <= q[r])
+        rate = [covered[r] / visits[r] if visits[r] else None for r in range(n_groups)]
+        result.append(
+            {
+                "follower": i + 1,
+                "visits": visits.tolist(),
+                "covered": covered.tolist(),
+                "rate": rate,
+            }
+        )
+    return result

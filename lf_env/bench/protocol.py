@@ -1,0 +1,439 @@
+"""The paper's protocol (SPEC section 8) on the batched core and the batched shield.
+
+1. **Calibration**: ``calibration_runs`` independent runs of the closed loop under an
+   explicit *data-collection* method (default ``"nominal"``: the formation controller
+   filtered by the CBF on the raw estimate). Each follower's trajectory pair (x, x_hat) is
+   cut where its true state first leaves the safe set: after that the leader is lost and
+   the estimate no longer describes the same closed loop. Each follower gets its own
+   calibration: risk-aware Mondrian CP, plain Mondrian CP (one delta), and the global
+   baselines (one bound calibrated on the low-risk, or the high-risk, group only).
+2. **Test**: ``trials`` fresh seeds per method, all methods in ONE batched world (a row per
+   trial and method), the shield solving every row at once. A trial ends (and its row
+   freezes) at its first failure: a true safety violation (``h(x) < -safety_tol``) or a
+   step where the QP was not feasible.
+3. Metrics and figures come from the recorded arrays (lf_env.bench.metrics, figures).
+
+lf_env.bench is the application layer on top of all three packages; nothing in lf_env's
+core imports it, so ``import lf_env`` stays free of cvxpy and torch.
+"""
+
+from __future__ import annotations
+
+import warnings
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+from lf_env.config import SafeSetConfig, WorldConfig, replace
+from lf_env.controllers import formation_control
+from lf_env.core import World
+from lf_env.model import LeaderFollowerModel
+from lf_env.safe_set import barriers
+from safety_filters import (
+    ConformalCBFShield,
+    ConformalWarning,
+    GlobalCP,
+    MarginSource,
+    RiskAwareMondrianCP,
+    ZeroMargin,
+)
+
+__all__ = [
+    "ALL_METHODS",
+    "COLLECTORS",
+    "PAPER_METHODS",
+    "Calibrations",
+    "ProtocolConfig",
+    "Rollout",
+    "collect",
+    "fit_calibrations",
+    "rollout",
+]
+
+#: Method name -> (what the filter sees, which calibration gives the margin).
+ALL_METHODS = (
+    "no_filter",
+    "nominal",
+    "global_low",
+    "global_high",
+    "mondrian",
+    "risk_aware",
+    "oracle",
+)
+PAPER_METHODS = ("nominal", "global_low", "global_high", "risk_aware")
+COLLECTORS = ("no_filter", "nominal", "oracle")
+
+
+@dataclass(frozen=True)
+class ProtocolConfig:
+    """Everything that defines a reproduction run (defaults = the paper's protocol).
+
+    Attributes:
+        trials: Test trials per method.
+        calibration_runs: Calibration runs.
+        followers: Followers in the chain (each shielded with its own calibration).
+        seed: Base seed; calibration runs use ``seed * 1_000_003 + 10_000_000 + j`` and test
+            trial k uses ``seed * 1_000_003 + k``, so they never share a seed.
+        methods: Methods to test (subset of :data:`ALL_METHODS`).
+        thresholds: Mondrian thresholds tau.
+        miscoverage: Risk-aware per-group delta.
+        buffer: Smooth-margin buffer epsilon.
+        mondrian_miscoverage: The single delta of plain Mondrian CP.
+        global_low_miscoverage: delta of the low-risk-only global bound.
+        global_high_miscoverage: delta of the high-risk-only global bound.
+        collector: Method that collects the calibration runs (:data:`COLLECTORS`).
+        cbf_gain: gamma of every CBF.
+        qp_backend: QP backend of the shield.
+        safety_tol: A true state with h(x) >= -safety_tol counts as safe. The
+            continuous-time CBF condition under a zero-order hold leaks by a sampling
+            error of order 1e-4 when the state rides the boundary; 1e-3 absorbs that and
+            nothing a perception error does. 0 is the strict criterion.
+        world: The world's configuration (termination is handled here, so
+            ``terminate_on_violation`` is ignored).
+    """
+
+    trials: int = 100
+    calibration_runs: int = 450
+    followers: int = 1
+    seed: int = 0
+    methods: tuple[str, ...] = ALL_METHODS
+    thresholds: tuple[float, ...] = (0.1, 0.45)
+    miscoverage: tuple[float, ...] = (0.01, 0.10, 0.45)
+    buffer: float = 0.12
+    mondrian_miscoverage: float = 0.10
+    global_low_miscoverage: float = 0.45
+    global_high_miscoverage: float = 0.01
+    collector: str = "nominal"
+    cbf_gain: float = 3.0
+    qp_backend: str = "exact"
+    safety_tol: float = 1e-3
+    world: WorldConfig = field(default_factory=WorldConfig)
+
+    def __post_init__(self) -> None:
+        for name in ("trials", "calibration_runs", "followers"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+                raise ValueError(f"{name} must be a positive integer, got {value!r}")
+        if not isinstance(self.seed, int) or self.seed < 0:
+            raise ValueError(f"seed must be a non-negative integer, got {self.seed!r}")
+        unknown = [m for m in self.methods if m not in ALL_METHODS]
+        if unknown or not self.methods:
+            raise ValueError(f"unknown methods {unknown}; expected some of {ALL_METHODS}")
+        if len(set(self.methods)) != len(self.methods):
+            raise ValueError(f"methods must not repeat, got {self.methods}")
+        taus = self.thresholds
+        if len(taus) < 1 or any(b <= a for a, b in zip(taus, taus[1:], strict=False)):
+            raise ValueError(f"thresholds must be strictly increasing, got {taus}")
+        if len(self.miscoverage) != len(taus) + 1:
+            raise ValueError(
+                f"miscoverage needs {len(taus) + 1} values (one per group), got {self.miscoverage}"
+            )
+        for name, values in (
+            ("miscoverage", self.miscoverage),
+            ("mondrian_miscoverage", (self.mondrian_miscoverage,)),
+            ("global_low_miscoverage", (self.global_low_miscoverage,)),
+            ("global_high_miscoverage", (self.global_high_miscoverage,)),
+        ):
+            if any(not 0.0 < d < 1.0 for d in values):
+                raise ValueError(f"{name} must be in (0, 1), got {values}")
+        gaps = np.diff(taus)
+        if not 0.0 < self.buffer or (gaps.size and self.buffer >= gaps.min()):
+            raise ValueError(
+                f"buffer must be > 0 and smaller than every threshold gap {gaps.tolist()}, "
+                f"got {self.buffer}"
+            )
+        if self.collector not in COLLECTORS:
+            raise ValueError(f"collector must be one of {COLLECTORS}, got {self.collector!r}")
+        if self.safety_tol < 0:
+            raise ValueError(f"safety_tol must be >= 0, got {self.safety_tol}")
+
+    def world_config(self) -> WorldConfig:
+        """The world of this run (its followers, no termination: rows freeze instead)."""
+        return replace(self.world, num_followers=self.followers, terminate_on_violation=False)
+
+    def calibration_seeds(self) -> list[int]:
+        """Seeds of the calibration runs."""
+        base = self.seed * 1_000_003 + 10_000_000
+        return [base + j for j in range(self.calibration_runs)]
+
+    def trial_seeds(self) -> list[int]:
+        """Seeds of the test trials (the same for every method: paired comparison)."""
+        base = self.seed * 1_000_003
+        return [base + k for k in range(self.trials)]
+
+    def to_dict(self) -> dict:
+        """JSON-ready description of the run."""
+        out = asdict(self)
+        out["methods"] = list(self.methods)
+        return out
+
+
+@dataclass
+class Rollout:
+    """Recorded arrays of a batched run: T+1 time steps, B rows, N followers.
+
+    Attributes:
+        x_true: ``[T+1, B, N, 3]`` true relative states.
+        x_hat: ``[T+1, B, N, 3]`` estimates.
+        setpoint: ``[T+1, B, 2]``.
+        regime: ``[T+1, B]`` intended regime.
+        margin: ``[T+1, B, N]`` q~ applied at each step (0 without a margin; NaN unused).
+        risk: ``[T+1, B, N]`` h(x_hat) seen by the filter.
+        fallback: ``[T+1, B, N]`` shield fallback code (-1 where unfiltered).
+        intervention: ``[T+1, B, N]`` |u - u_nom|.
+        alive: ``[T+1, B]`` the row had not failed before this step.
+        fail_step: ``[B]`` first failing step (T+1 if none).
+        violated: ``[B]`` the failure was (or included) a true violation.
+        infeasible: ``[B]`` the failure was (or included) an infeasible QP.
+        dt_s: Control period.
+        safe_set: The safe set the trials were judged on.
+    """
+
+    x_true: np.ndarray
+    x_hat: np.ndarray
+    setpoint: np.ndarray
+    regime: np.ndarray
+    margin: np.ndarray
+    risk: np.ndarray
+    fallback: np.ndarray
+    intervention: np.ndarray
+    alive: np.ndarray
+    fail_step: np.ndarray
+    violated: np.ndarray
+    infeasible: np.ndarray
+    dt_s: float
+    safe_set: SafeSetConfig
+
+    def cut_pairs(self, row: int, follower: int) -> tuple[np.ndarray, np.ndarray]:
+        """(x, x_hat) of one row and follower up to (excluding) its first true violation."""
+        h = barriers(self.x_true[:, row, follower], self.safe_set).min(-1)
+        bad = np.flatnonzero(h < 0)
+        end = int(bad[0]) if bad.size else h.shape[0]
+        return self.x_true[:end, row, follower], self.x_hat[:end, row, follower]
+
+
+class _RowMargins:
+    """Per-instance margin sources: instance i uses ``sources[index[i]]``."""
+
+    def __init__(self, sources: Sequence[MarginSource], index: np.ndarray) -> None:
+        self.sources = list(sources)
+        self.index = np.asarray(index)
+        self.thresholds: tuple[float, ...] = ()
+
+    def subset(self, rows: np.ndarray) -> _RowMargins:
+        return _RowMargins(self.sources, self.index[rows])
+
+    def margin(self, h: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        q = np.zeros(h.shape)
+        dq = np.zeros(h.shape)
+        for k, src in enumerate(self.sources):
+            sel = self.index == k
+            if sel.any():
+                q[sel], dq[sel] = src.margin(h[sel])
+        return q, dq
+
+    def group(self, h: np.ndarray) -> np.ndarray:
+        out = np.zeros(h.shape, dtype=int)
+        for k, src in enumerate(self.sources):
+            sel = self.index == k
+            if sel.any() and callable(getattr(src, "group", None)):
+                out[sel] = src.group(h[sel])
+        return out
+
+
+def rollout(
+    config: ProtocolConfig,
+    seeds: Sequence[int],
+    row_methods: Sequence[str],
+    margins: dict[str, list[MarginSource]] | None = None,
+    progress: Callable[[int], None] | None = None,
+) -> Rollout:
+    """Run one batch: row b uses method ``row_methods[b]`` and seed ``seeds[b]``.
+
+    Args:
+        config: The protocol.
+        seeds: ``[B]`` world seeds.
+        row_methods: ``[B]`` method names (:data:`ALL_METHODS`).
+        margins: Method -> one margin source per follower, for the margin methods.
+        progress: Called with the number of steps done since the last call.
+
+    Returns:
+        The recorded arrays.
+    """
+    wcfg = config.world_config()
+    model = LeaderFollowerModel.from_config(wcfg)
+    margins = margins or {}
+    bsz, n = len(seeds), wcfg.num_followers
+    world = World(wcfg, num_worlds=bsz)
+    snap = world.reset(seeds=list(seeds))
+    steps = world.horizon_steps
+
+    # Instance i = (row, follower) flattened row-major; its margin source and input.
+    row_methods = list(row_methods)
+    sources: list[MarginSource] = [ZeroMargin()]
+    index = np.zeros((bsz, n), dtype=int)
+    for b, method in enumerate(row_methods):
+        if method in ("no_filter", "nominal", "oracle"):
+            continue
+        if method not in margins:
+            raise ValueError(f"method {method!r} needs calibrations, none given")
+        for i in range(n):
+            src = margins[method][i]
+            if src not in sources:
+                sources.append(src)
+            index[b, i] = sources.index(src)
+    use_truth = np.array([m == "oracle" for m in row_methods])
+    filtered = np.array([m != "no_filter" for m in row_methods])
+    row_margins = _RowMargins(sources, index.reshape(-1))
+    shield = ConformalCBFShield(
+        model, row_margins, cbf_gain=config.cbf_gain, backend=config.qp_backend
+    )
+
+    shape = (steps + 1, bsz, n)
+    x_true = np.empty(shape + (3,))
+    x_hat = np.empty(shape + (3,))
+    setpoint = np.empty((steps + 1, bsz, 2))
+    regime = np.empty((steps + 1, bsz), dtype=np.int8)
+    margin = np.full(shape, np.nan)
+    risk = np.full(shape, np.nan)
+    fallback = np.full(shape, -1, dtype=np.int8)
+    intervention = np.zeros(shape)
+    alive = np.ones((steps + 1, bsz), dtype=bool)
+    violated = np.zeros(bsz, dtype=bool)
+    infeasible = np.zeros(bsz, dtype=bool)
+    fail_step = np.full(bsz, steps + 1)
+
+    def record(t: int, s) -> None:
+        x_true[t], x_hat[t] = s.x_true, s.x_hat
+        setpoint[t], regime[t] = s.setpoint, s.regime
+
+    record(0, snap)
+    live = np.ones(bsz, dtype=bool)
+    chunk = 0
+    for t in range(steps):
+        # A step that starts unsafe is a violation (checked on the state the filter faces).
+        h_true = model.barriers(snap.x_true).min(-1)  # [B, N]
+        viol_now = live & np.any(h_true < -config.safety_tol, axis=-1)
+        u_nom = formation_control(
+            snap.x_hat, snap.u_pred, snap.setpoint[:, None, :], wcfg.camera.offset_m, wcfg.gains
+        )
+        u = np.zeros_like(u_nom)  # frozen rows stand still
+        infeas_now = np.zeros(bsz, dtype=bool)
+        act = live & ~viol_now
+        rows_f = np.flatnonzero(act & filtered)
+        if rows_f.size:
+            inst = (rows_f[:, None] * n + np.arange(n)[None, :]).reshape(-1)
+            xin = np.where(use_truth[:, None, None], snap.x_true, snap.x_hat)
+            shield.margin = row_margins.subset(inst)
+            uf, rep = shield.filter(
+                xin.reshape(-1, 3)[inst],
+                u_nom.reshape(-1, 2)[inst],
+                snap.u_pred.reshape(-1, 2)[inst],
+                estimate_valid=np.where(
+                    np.repeat(use_truth[rows_f], n), True, snap.detected[rows_f].reshape(-1)
+                ),
+                steps_since_valid=np.where(
+                    np.repeat(use_truth[rows_f], n),
+                    0,
+                    snap.steps_since_detection[rows_f].reshape(-1),
+                ),
+            )
+            u[rows_f] = uf.reshape(-1, n, 2)
+            margin[t, rows_f] = rep.margin.reshape(-1, n)
+            risk[t, rows_f] = rep.risk.reshape(-1, n)
+            fallback[t, rows_f] = rep.fallback.reshape(-1, n)
+            intervention[t, rows_f] = rep.intervention.reshape(-1, n)
+            infeas_now[rows_f] = ~np.all(rep.feasible.reshape(-1, n), axis=-1)
+        rows_u = np.flatnonzero(act & ~filtered)
+        u[rows_u] = u_nom[rows_u]
+        failed = viol_now | infeas_now
+        violated |= viol_now
+        infeasible |= infeas_now & live
+        fail_step = np.where(failed & live, t, fail_step)
+        live = live & ~failed
+        snap = world.step(u)
+        record(t + 1, snap)
+        alive[t + 1] = live
+        chunk += 1
+        if progress is not None and chunk == 50:
+            progress(chunk)
+            chunk = 0
+    h_last = model.barriers(snap.x_true).min(-1)
+    viol_last = live & np.any(h_last < -config.safety_tol, axis=-1)
+    violated |= viol_last
+    fail_step = np.where(viol_last, steps, fail_step)
+    if progress is not None and chunk:
+        progress(chunk)
+    return Rollout(
+        x_true, x_hat, setpoint, regime, margin, risk, fallback, intervention, alive,
+        fail_step, violated, infeasible, wcfg.dt_s, wcfg.safe_set,
+    )  # fmt: skip
+
+
+@dataclass
+class Calibrations:
+    """Per-follower calibrations of every margin method, and the data they came from.
+
+    Attributes:
+        by_method: Method name -> one margin source per follower.
+        data: The calibration rollout.
+        pairs: Per follower, the cut (x, x_hat) trajectory pairs.
+    """
+
+    by_method: dict[str, list[MarginSource]]
+    data: Rollout
+    pairs: list[tuple[list[np.ndarray], list[np.ndarray]]]
+
+
+def collect(config: ProtocolConfig, progress: Callable[[int], None] | None = None) -> Rollout:
+    """Run the calibration runs under ``config.collector``."""
+    seeds = config.calibration_seeds()
+    return rollout(config, seeds, [config.collector] * len(seeds), progress=progress)
+
+
+def fit_calibrations(config: ProtocolConfig, data: Rollout) -> Calibrations:
+    """Fit every margin method per follower on the cut calibration trajectories."""
+    model = LeaderFollowerModel.from_config(config.world_config())
+
+    def risk_fn(x_hat: np.ndarray) -> np.ndarray:
+        return model.barriers(x_hat).min(-1)
+
+    source = {"collector": config.collector, "runs": config.calibration_runs, "seed": config.seed}
+    by_method: dict[str, list[MarginSource]] = {
+        "risk_aware": [], "mondrian": [], "global_low": [], "global_high": [],
+    }  # fmt: skip
+    pairs = []
+    high, low = 0, len(config.thresholds)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", ConformalWarning)
+        for i in range(config.followers):
+            trues, ests = zip(
+                *(data.cut_pairs(j, i) for j in range(data.x_true.shape[1])), strict=True
+            )
+            trues, ests = list(trues), list(ests)
+            pairs.append((trues, ests))
+            src = {**source, "follower": i + 1}
+            by_method["risk_aware"].append(
+                RiskAwareMondrianCP(config.thresholds, config.miscoverage, config.buffer).fit(
+                    trues, ests, risk_fn, source=src
+                )
+            )
+            by_method["mondrian"].append(
+                RiskAwareMondrianCP(
+                    config.thresholds, config.mondrian_miscoverage, config.buffer
+                ).fit(trues, ests, risk_fn, source=src)
+            )
+            by_method["global_low"].append(
+                GlobalCP(config.global_low_miscoverage).fit(
+                    trues, ests, risk_fn, group=low, thresholds=config.thresholds, source=src
+                )
+            )
+            by_method["global_high"].append(
+                GlobalCP(config.global_high_miscoverage).fit(
+                    trues, ests, risk_fn, group=high, thresholds=config.thresholds, source=src
+                )
+            )
+    for w in caught:  # re-emit once each, attributed to the protocol
+        warnings.warn(str(w.message), ConformalWarning, stacklevel=2)
+    return Calibrations(by_method, data, pairs)

@@ -1,0 +1,269 @@
+"""Run the protocol end to end and write its outputs atomically."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import shutil
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from lf_env.bench.metrics import PAPER_SUCCESS, TrialTable, summarise, trial_table
+from lf_env.bench.protocol import (
+    Calibrations,
+    ProtocolConfig,
+    Rollout,
+    collect,
+    fit_calibrations,
+    rollout,
+)
+from lf_env.config import SafeSetConfig
+
+__all__ = ["Run", "format_table", "run_reproduction", "write_outputs"]
+
+FORMAT_VERSION = 1
+
+
+@dataclass
+class Run:
+    """A finished reproduction run."""
+
+    config: ProtocolConfig
+    calibrations: Calibrations
+    trials: Rollout
+    row_methods: list[str]
+    seeds: list[int]
+    table: TrialTable
+    summary: dict
+    timings_s: dict = field(default_factory=dict)
+
+    @property
+    def safe_set(self) -> SafeSetConfig:
+        return self.trials.safe_set
+
+
+def run_reproduction(config: ProtocolConfig, progress: bool = True) -> Run:
+    """Calibrate, test every method on the same fresh seeds, compute the metrics.
+
+    Args:
+        config: The protocol.
+        progress: Show a tqdm progress bar (on stderr) over all simulated steps.
+    """
+    from tqdm.auto import tqdm
+
+    from lf_env.core import World
+
+    steps = World(config.world_config()).horizon_steps
+    bar = tqdm(total=2 * steps, desc="lf-bench", unit="step", disable=not progress, leave=False)
+    timings = {}
+    try:
+        t0 = time.perf_counter()
+        bar.set_postfix_str(f"calibration: {config.calibration_runs} runs")
+        data = collect(config, progress=bar.update)
+        cal = fit_calibrations(config, data)
+        t1 = time.perf_counter()
+        timings["calibration"] = t1 - t0
+        seeds = config.trial_seeds()
+        row_methods = [m for m in config.methods for _ in seeds]
+        all_seeds = seeds * len(config.methods)
+        bar.set_postfix_str(f"test: {len(config.methods)} methods x {config.trials} trials")
+        trials = rollout(config, all_seeds, row_methods, cal.by_method, progress=bar.update)
+        t2 = time.perf_counter()
+        timings["trials"] = t2 - t1
+    finally:
+        bar.close()
+    table = trial_table(trials, row_methods, all_seeds)
+    margins = {m: cal.by_method[m] for m in config.methods if m in cal.by_method}
+    deltas = {
+        "risk_aware": config.miscoverage,
+        "mondrian": (config.mondrian_miscoverage,) * len(config.miscoverage),
+    }
+    summary = summarise(table, trials, row_methods, margins, config.thresholds, deltas)
+    timings["metrics"] = time.perf_counter() - t2
+    return Run(config, cal, trials, row_methods, all_seeds, table, summary, timings)
+
+
+def _calibration_json(run: Run) -> list[dict]:
+    out = []
+    for i in range(run.config.followers):
+        ra = run.calibrations.by_method["risk_aware"][i]
+        out.append(
+            {
+                "follower": i + 1,
+                "risk_aware_quantiles": [_num(q) for q in ra.quantiles_],
+                "counts": ra.counts_.tolist(),
+                "min_n_for_finite": ra.min_n_for_finite_.tolist(),
+                "mondrian_quantiles": [
+                    _num(q) for q in run.calibrations.by_method["mondrian"][i].quantiles_
+                ],
+                "global_low_quantile": _num(run.calibrations.by_method["global_low"][i].quantile_),
+                "global_high_quantile": _num(
+                    run.calibrations.by_method["global_high"][i].quantile_
+                ),
+            }
+        )
+    return out
+
+
+def _num(value: float) -> float | str:
+    return float(value) if np.isfinite(value) else "inf"
+
+
+def format_table(summary: dict) -> str:
+    """The summary as a Markdown table with the paper's success rates beside ours."""
+    head = (
+        "| method | success | 95% CI | paper | violation | infeasible | e_L* | e_alpha* "
+        "| mean q~ |\n|---|---|---|---|---|---|---|---|---|"
+    )
+    lines = [head]
+    for m, s in summary.items():
+        paper = PAPER_SUCCESS.get(m)
+
+        def fmt(v, spec=".3f"):
+            return "n/a" if v is None else format(v, spec)
+
+        lines.append(
+            f"| {m} | {s['success_rate']:.2f} | [{s['success_ci95'][0]:.2f}, "
+            f"{s['success_ci95'][1]:.2f}] | {'' if paper is None else f'{paper:.2f}'} | "
+            f"{s['violation_rate']:.2f} | {s['infeasible_rate']:.2f} | "
+            f"{fmt(s['e_L_mean'])} ± {fmt(s['e_L_std'])} | "
+            f"{fmt(s['e_alpha_mean'])} ± {fmt(s['e_alpha_std'])} | {fmt(s['mean_margin'])} |"
+        )
+    return "\n".join(lines)
+
+
+def _markdown(run: Run) -> str:
+    cfg = run.config
+    parts = [
+        "# lf-bench reproduction",
+        "",
+        f"{cfg.calibration_runs} calibration runs (collector: `{cfg.collector}`), "
+        f"{cfg.trials} test trials per method on the same seeds, {cfg.followers} follower(s), "
+        f"seed {cfg.seed}. tau = {cfg.thresholds}, delta = {cfg.miscoverage}, "
+        f"epsilon = {cfg.buffer}. Success = the true state stays in the safe set "
+        f"(h >= -{cfg.safety_tol:g}) for the whole horizon AND the QP is feasible at every step.",
+        "",
+        format_table(run.summary),
+        "",
+        "\\* Tracking errors are means over the SUCCESSFUL trials only (survivorship bias): a "
+        "method that fails often is judged on its easy runs. The paper's column gives its "
+        "success rates (Gazebo, camera pipeline, 100 trials).",
+        "",
+        "## Guarantee vs observation",
+        "",
+    ]
+    for m in ("risk_aware", "mondrian"):
+        if m in run.summary and run.summary[m]["union_bound"] is not None:
+            s = run.summary[m]
+            parts.append(
+                f"- `{m}`: union bound 1 - sum of delta over visited groups = "
+                f"{s['union_bound']:.2f} (mean over trials); empirical safety rate "
+                f"{1 - s['violation_rate']:.2f}, success rate {s['success_rate']:.2f}."
+            )
+    parts += ["", "## Empirical per-group coverage on the test trials", ""]
+    for m, s in run.summary.items():
+        for cov in s["coverage_by_group"] or []:
+            rates = ", ".join(
+                "n/a" if r is None else f"{r:.2f} ({c}/{v})"
+                for r, c, v in zip(cov["rate"], cov["covered"], cov["visits"], strict=True)
+            )
+            parts.append(f"- `{m}` follower {cov['follower']}: groups (high, medium, low) {rates}")
+    parts += [
+        "",
+        "Risk-aware targets: coverage >= 1 - delta = "
+        + ", ".join(f"{1 - d:.2f}" for d in cfg.miscoverage)
+        + " within sampling error.",
+        "",
+        "## Calibration",
+        "",
+    ]
+    for c in _calibration_json(run):
+        parts.append(
+            f"- follower {c['follower']}: risk-aware q = {c['risk_aware_quantiles']} "
+            f"(n = {c['counts']}), global low {c['global_low_quantile']}, "
+            f"global high {c['global_high_quantile']}"
+        )
+    parts += [
+        "",
+        f"Timings (s): {json.dumps({k: round(v, 2) for k, v in run.timings_s.items()})}",
+        "",
+    ]
+    return "\n".join(parts)
+
+
+def write_outputs(run: Run, out: str | os.PathLike, figures: bool = True) -> list[Path]:
+    """Write summary.json, trials.csv, summary.md, calibration files and figures.
+
+    Everything is written into a temporary folder beside ``out`` first and moved in when
+    complete, summary.json last: an interrupted run leaves no half-written summary posing
+    as complete (during the final swap the folder has no summary.json at all).
+    """
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=".partial-", dir=out))
+    try:
+        t0 = time.perf_counter()
+        written = []
+        if figures:
+            from lf_env.bench.figures import write_figures
+
+            written += write_figures(run, tmp)
+        run.timings_s["figures"] = time.perf_counter() - t0
+        with open(tmp / "trials.csv", "w", newline="") as fh:
+            rows = run.table.rows()
+            writer = csv.DictWriter(fh, fieldnames=list(rows[0]))
+            writer.writeheader()
+            writer.writerows(rows)
+        written.append(tmp / "trials.csv")
+        for i in range(run.config.followers):
+            for m, srcs in run.calibrations.by_method.items():
+                path = tmp / f"calibration_{m}_follower{i + 1}.json"
+                srcs[i].save(path)
+                written.append(path)
+        (tmp / "summary.md").write_text(_markdown(run))
+        written.append(tmp / "summary.md")
+        summary = {
+            "format": "lf-bench-summary",
+            "version": FORMAT_VERSION,
+            "complete": True,
+            "methods": run.summary,
+            "paper_success": PAPER_SUCCESS,
+            "calibration": _calibration_json(run),
+            "config": run.config.to_dict(),
+            "seeds": {
+                "calibration": run.config.calibration_seeds(),
+                "trials": run.config.trial_seeds(),
+            },
+            "timings_s": run.timings_s,
+        }
+        (tmp / "summary.json").write_text(json.dumps(summary, indent=2, default=_json_default))
+        # The old summary goes first: while files are being swapped in, no summary.json
+        # claims the folder is complete.
+        (out / "summary.json").unlink(missing_ok=True)
+        final = []
+        for path in written:
+            target = out / path.name
+            os.replace(path, target)
+            final.append(target)
+        os.replace(tmp / "summary.json", out / "summary.json")
+        final.append(out / "summary.json")
+        return final
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _json_default(obj):
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if hasattr(obj, "__dataclass_fields__"):
+        from dataclasses import asdict
+
+        return asdict(obj)
+    raise TypeError(f"not JSON serialisable: {type(obj).__name__}")

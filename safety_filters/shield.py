@@ -1,0 +1,408 @@
+"""The conformal CBF-QP shield: pure and batched (SPEC section 6, eq:ccbf-qp).
+
+From an estimate x_hat, a nominal action u_nom, the predecessor's broadcast control and a
+margin source, the shield builds the tightened barriers
+
+    h~_l(x_hat) = h_l(x_hat) - L_l q~(h(x_hat)),      h = min_l h_l,
+
+their Lie derivatives along the control-affine model x_dot = f(x, u_lead) + g(x) u, and solves
+
+    min_u 1/2 |u - u_nom|^2  s.t.  L_f h~_l + L_g h~_l u + gamma_l h~_l >= 0,  u in U.
+
+Because q~ depends on x_hat through h, the gradient of h~_l carries the term
+``-L_l q~'(h) grad h_{l*}`` (l* the minimising barrier) inside the transition buffers; it is
+included (the reason for a smooth margin).
+
+The shield never raises on the data of a step: a bad input, an infeasible QP or a missing
+certificate is reported and answered with a documented fallback (never a silent pass of
+u_nom):
+
+==========================  ==========================================================
+``fallback``                what is applied
+==========================  ==========================================================
+``"none"``                  the QP solution (feasible)
+``"relaxed"``               QP infeasible: the minimally relaxed QP. All tightened
+                            constraints are relaxed by the same smallest amount s
+                            (in units of the normalised constraint, reported as
+                            ``relaxation``) that makes them feasible in U, then the
+                            closest action to u_nom is taken. It does the least harm
+                            to the constraints; it is NOT certified (``feasible`` False).
+``"stop_no_certificate"``   the margin is infinite (a group had too few calibration
+                            data): no finite certificate exists; the robot stops
+                            (``u = clip(0, U)``).
+``"stop_bad_input"``        NaN/inf in x_hat, u_nom or u_lead: stop.
+``"stop_estimate_lost"``    the estimate has been invalid (leader not detected) for more
+                            than ``max_hold_steps``: stop. Until then the held estimate
+                            is filtered as usual (``estimate_held`` True).
+==========================  ==========================================================
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
+
+from safety_filters.conformal import MarginSource, ZeroMargin, check_compatible
+from safety_filters.qp import solve_qp
+
+__all__ = [
+    "FALLBACKS",
+    "CBFConstraints",
+    "ConformalCBFShield",
+    "ControlAffineModel",
+    "ShieldReport",
+    "cbf_constraints",
+]
+
+FALLBACKS = ("none", "relaxed", "stop_no_certificate", "stop_bad_input", "stop_estimate_lost")
+_NONE, _RELAXED, _NO_CERT, _BAD_INPUT, _LOST = range(len(FALLBACKS))
+
+
+@runtime_checkable
+class ControlAffineModel(Protocol):
+    """What the shield needs to know of a system: x_dot = f(x, u_lead) + g(x) u, barriers.
+
+    Attributes:
+        lipschitz: ``[n_b]`` Lipschitz constants L_l of the barriers (Euclidean norm of x).
+        u_min: ``[m]`` lower corner of the control box U.
+        u_max: ``[m]`` upper corner of U.
+    """
+
+    lipschitz: np.ndarray
+    u_min: np.ndarray
+    u_max: np.ndarray
+
+    def f(self, x: np.ndarray, u_lead: np.ndarray) -> np.ndarray:
+        """``[B, n]`` drift for ``x [B, n]``, ``u_lead [B, m_lead]``."""
+        ...
+
+    def g(self, x: np.ndarray) -> np.ndarray:
+        """``[B, n, m]`` input matrix."""
+        ...
+
+    def barriers(self, x: np.ndarray) -> np.ndarray:
+        """``[B, n_b]`` barrier values (>= 0 is safe)."""
+        ...
+
+    def barrier_jacobian(self, x: np.ndarray) -> np.ndarray:
+        """``[B, n_b, n]`` barrier gradients."""
+        ...
+
+
+@dataclass
+class CBFConstraints:
+    """QP data of the conformal CBF condition, ``A u >= b``, batched.
+
+    Attributes:
+        A: ``[B, n_b, m]`` rows L_g h~_l.
+        b: ``[B, n_b]`` right-hand sides -(L_f h~_l + gamma h~_l).
+        h: ``[B, n_b]`` barrier values at x_hat.
+        h_tilde: ``[B, n_b]`` tightened barriers h_l - L_l q~.
+        grad_h_tilde: ``[B, n_b, n]`` gradients of h~_l, including the q~' term.
+        q_tilde: ``[B]`` the margin q~(h(x_hat)).
+        dq_dh: ``[B]`` its derivative in h.
+        risk: ``[B]`` h(x_hat) = min_l h_l(x_hat).
+        argmin: ``[B]`` l*, the minimising barrier.
+    """
+
+    A: np.ndarray
+    b: np.ndarray
+    h: np.ndarray
+    h_tilde: np.ndarray
+    grad_h_tilde: np.ndarray
+    q_tilde: np.ndarray
+    dq_dh: np.ndarray
+    risk: np.ndarray
+    argmin: np.ndarray
+
+
+def cbf_constraints(
+    model: ControlAffineModel,
+    x_hat: np.ndarray,
+    u_lead: np.ndarray,
+    margin: MarginSource,
+    cbf_gain: float | np.ndarray,
+) -> CBFConstraints:
+    """Assemble the conformal CBF constraints (no solving; pure).
+
+    Args:
+        model: The control-affine model and its barriers.
+        x_hat: ``[B, n]`` state estimates (finite).
+        u_lead: ``[B, m_lead]`` predecessor controls (finite).
+        margin: Margin source q~(h) (``margin(h) -> (q~, dq~/dh)``).
+        cbf_gain: gamma, a scalar or ``[n_b]``.
+
+    Returns:
+        The constraint data; where q~ is infinite, ``h_tilde`` is -inf and ``b`` is +inf.
+    """
+    h = model.barriers(x_hat)
+    jac = np.asarray(model.barrier_jacobian(x_hat), dtype=float)
+    argmin = np.argmin(h, axis=-1)
+    risk = np.take_along_axis(h, argmin[:, None], axis=-1)[:, 0]
+    q, dq = margin.margin(risk)
+    q = np.asarray(q, dtype=float)
+    dq = np.asarray(dq, dtype=float)
+    lip = np.asarray(model.lipschitz, dtype=float)
+    finite = np.isfinite(q)
+    q_f = np.where(finite, q, 0.0)
+    dq_f = np.where(finite, dq, 0.0)
+    h_tilde = h - lip[None, :] * q_f[:, None]
+    grad_min = np.take_along_axis(jac, argmin[:, None, None], axis=1)  # [B, 1, n]
+    grad = jac - lip[None, :, None] * dq_f[:, None, None] * grad_min
+    fx = model.f(x_hat, u_lead)
+    gx = model.g(x_hat)
+    lf = np.einsum("bln,bn->bl", grad, fx)
+    lg = np.einsum("bln,bnm->blm", grad, gx)
+    gamma = np.broadcast_to(np.asarray(cbf_gain, dtype=float), h.shape[-1:])
+    b = -(lf + gamma[None, :] * h_tilde)
+    h_tilde = np.where(finite[:, None], h_tilde, -np.inf)
+    b = np.where(finite[:, None], b, np.inf)
+    return CBFConstraints(lg, b, h, h_tilde, grad, q, dq, risk, argmin)
+
+
+@dataclass
+class ShieldReport:
+    """What the shield did, batched ``[B]`` (see the module docstring for ``fallback``).
+
+    Attributes:
+        feasible: The conformal CBF-QP had a solution and it was applied.
+        fallback: ``[B]`` int index into :data:`FALLBACKS`.
+        margin: q~(h(x_hat)) (``inf`` where no certificate exists).
+        risk: h(x_hat).
+        risk_group: The margin source's group of h(x_hat) (0 where it has none).
+        h_tilde: ``[B, n_b]`` tightened barriers at x_hat.
+        active: ``[B, n_b]`` constraints active at the applied action.
+        intervention: ``|u - u_nom|``.
+        relaxation: Uniform relaxation s of the ``"relaxed"`` fallback (0 otherwise).
+        estimate_held: The estimate was invalid this step and the held one was used.
+        u_nom: ``[B, m]`` the nominal actions received.
+        solve_time_s: Wall time of the whole batched call, seconds.
+    """
+
+    feasible: np.ndarray
+    fallback: np.ndarray
+    margin: np.ndarray
+    risk: np.ndarray
+    risk_group: np.ndarray
+    h_tilde: np.ndarray
+    active: np.ndarray
+    intervention: np.ndarray
+    relaxation: np.ndarray
+    estimate_held: np.ndarray
+    u_nom: np.ndarray
+    solve_time_s: float = 0.0
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def fallback_names(self) -> list[str]:
+        """The fallback of each instance by name."""
+        return [FALLBACKS[int(k)] for k in self.fallback]
+
+    def as_dict(self, index: int | None = None) -> dict[str, Any]:
+        """The report as a dict (of arrays, or of one instance's values with ``index``)."""
+        out: dict[str, Any] = {}
+        for name in (
+            "feasible", "margin", "risk", "risk_group", "h_tilde", "active",
+            "intervention", "relaxation", "estimate_held", "u_nom",
+        ):  # fmt: skip
+            value = getattr(self, name)
+            out[name] = value if index is None else _item(value[index])
+        if index is None:
+            out["fallback"] = np.array(self.fallback_names())
+        else:
+            out["fallback"] = FALLBACKS[int(self.fallback[index])]
+        out["solve_time_s"] = self.solve_time_s
+        return out
+
+
+def _item(value: Any) -> Any:
+    """A Python scalar for a 0-d value, a copy for an array."""
+    arr = np.asarray(value)
+    return arr.item() if arr.ndim == 0 else arr.copy()
+
+
+class ConformalCBFShield:
+    """Batched conformal CBF-QP safety filter.
+
+    Args:
+        model: A :class:`ControlAffineModel` (lf_env's ``LeaderFollowerModel`` is one).
+        margin: A margin source: :class:`~safety_filters.conformal.RiskAwareMondrianCP`,
+            :class:`~safety_filters.conformal.GlobalCP`, or ``None``/``ZeroMargin`` for the
+            CBF on the raw estimate.
+        cbf_gain: gamma > 0, scalar or one per barrier (paper: 3.0).
+        backend: QP backend, ``"exact"`` (default), ``"osqp"`` or ``"cvxpy"``.
+        max_hold_steps: Steps an invalid (held) estimate is still filtered before the
+            ``"stop_estimate_lost"`` fallback.
+        expected_thresholds: If given, the margin source's thresholds must match them.
+
+    Raises:
+        ValueError: on an invalid gain, backend, hold time or mismatched calibration.
+    """
+
+    def __init__(
+        self,
+        model: ControlAffineModel,
+        margin: MarginSource | None = None,
+        cbf_gain: float | np.ndarray = 3.0,
+        backend: str = "exact",
+        max_hold_steps: int = 10,
+        expected_thresholds: tuple[float, ...] | None = None,
+    ) -> None:
+        for attr in ("f", "g", "barriers", "barrier_jacobian", "lipschitz", "u_min", "u_max"):
+            if not hasattr(model, attr):
+                raise ValueError(
+                    f"model must provide f, g, barriers, barrier_jacobian, lipschitz, u_min, "
+                    f"u_max (ControlAffineModel); {type(model).__name__} has no {attr!r}"
+                )
+        self.model = model
+        self.margin = margin if margin is not None else ZeroMargin()
+        if not callable(getattr(self.margin, "margin", None)):
+            raise ValueError(f"margin must be a MarginSource with margin(h), got {margin!r}")
+        gain = np.asarray(cbf_gain, dtype=float)
+        if not np.all(np.isfinite(gain)) or np.any(gain <= 0):
+            raise ValueError(f"cbf_gain must be finite and > 0, got {cbf_gain!r}")
+        self.cbf_gain = gain
+        from safety_filters.qp import available_backends
+
+        if backend not in available_backends():
+            raise ValueError(f"unknown backend {backend!r}; expected one of {available_backends()}")
+        self.backend = backend
+        if not isinstance(max_hold_steps, (int, np.integer)) or max_hold_steps < 0:
+            raise ValueError(f"max_hold_steps must be an int >= 0, got {max_hold_steps!r}")
+        self.max_hold_steps = int(max_hold_steps)
+        if expected_thresholds is not None:
+            check_compatible(self.margin, expected_thresholds)
+        self.u_min = np.asarray(model.u_min, dtype=float)
+        self.u_max = np.asarray(model.u_max, dtype=float)
+        self._stop = np.clip(np.zeros_like(self.u_min), self.u_min, self.u_max)
+
+    def filter(
+        self,
+        x_hat: np.ndarray,
+        u_nom: np.ndarray,
+        u_lead: np.ndarray,
+        *,
+        estimate_valid: np.ndarray | None = None,
+        steps_since_valid: np.ndarray | None = None,
+    ) -> tuple[np.ndarray, ShieldReport]:
+        """Filter a batch of nominal actions.
+
+        Args:
+            x_hat: ``[B, n]`` state estimates.
+            u_nom: ``[B, m]`` nominal actions.
+            u_lead: ``[B, m_lead]`` predecessor controls as broadcast.
+            estimate_valid: ``[B]`` bool, False where the estimate is a held one.
+            steps_since_valid: ``[B]`` steps since the estimate was last valid.
+
+        Returns:
+            ``(u [B, m], report)``. Never raises for the values in the arrays; raises
+            ValueError only for arrays of the wrong shape (a programming error).
+        """
+        t0 = time.perf_counter()
+        x_hat = np.atleast_2d(np.asarray(x_hat, dtype=float))
+        u_nom = np.atleast_2d(np.asarray(u_nom, dtype=float))
+        u_lead = np.atleast_2d(np.asarray(u_lead, dtype=float))
+        bsz = x_hat.shape[0]
+        m = self.u_min.shape[0]
+        if u_nom.shape != (bsz, m):
+            raise ValueError(f"u_nom must have shape ({bsz}, {m}), got {u_nom.shape}")
+        if u_lead.shape[0] != bsz:
+            raise ValueError(f"u_lead must have {bsz} rows, got shape {u_lead.shape}")
+        valid = np.ones(bsz, bool) if estimate_valid is None else np.asarray(estimate_valid, bool)
+        since = np.zeros(bsz, int) if steps_since_valid is None else np.asarray(steps_since_valid)
+        if valid.shape != (bsz,) or since.shape != (bsz,):
+            raise ValueError(
+                f"estimate_valid and steps_since_valid must have shape ({bsz},), got "
+                f"{valid.shape} and {since.shape}"
+            )
+
+        bad = ~(
+            np.all(np.isfinite(x_hat), -1)
+            & np.all(np.isfinite(u_nom), -1)
+            & np.all(np.isfinite(u_lead), -1)
+        )
+        lost = ~valid & (since > self.max_hold_steps)
+        # Sanitised copies so that assembly never sees NaN; their rows are overridden below.
+        xs = np.where(bad[:, None], _safe_state(x_hat), x_hat)
+        un = np.where(bad[:, None], self._stop, u_nom)
+        ul = np.where(bad[:, None], 0.0, u_lead)
+        with np.errstate(all="ignore"):
+            con = cbf_constraints(self.model, xs, ul, self.margin, self.cbf_gain)
+        no_cert = ~np.isfinite(con.q_tilde) & ~bad
+        # A finite margin with non-finite QP data (e.g. L_hat = 0 in a 1/L term) is bad input.
+        bad |= ~no_cert & ~(np.all(np.isfinite(con.A), (1, 2)) & np.all(np.isfinite(con.b), 1))
+        solvable = ~(bad | no_cert | lost)
+
+        u = np.broadcast_to(self._stop, (bsz, m)).copy()
+        feasible = np.zeros(bsz, bool)
+        active = np.zeros(con.b.shape, bool)
+        relaxation = np.zeros(bsz)
+        fallback = np.full(bsz, _NONE)
+        if solvable.any():
+            idx = np.flatnonzero(solvable)
+            A, b = con.A[idx], con.b[idx]
+            res = solve_qp(un[idx], A, b, self.u_min, self.u_max, backend=self.backend)
+            u[idx] = res.u
+            feasible[idx] = res.feasible
+            active[idx] = res.active
+            infeasible = idx[~res.feasible]
+            if infeasible.size:
+                u_r, s, act_r = self._relaxed(un[infeasible], con.A[infeasible], con.b[infeasible])
+                u[infeasible] = u_r
+                relaxation[infeasible] = s
+                active[infeasible] = act_r
+                fallback[infeasible] = _RELAXED
+        fallback[lost] = _LOST
+        fallback[no_cert] = _NO_CERT
+        fallback[bad] = _BAD_INPUT
+        group_fn = getattr(self.margin, "group", None)
+        risk = np.where(bad, np.nan, con.risk)
+        groups = np.zeros(bsz, dtype=int)
+        if callable(group_fn):
+            groups[~bad] = group_fn(con.risk[~bad])
+        report = ShieldReport(
+            feasible=feasible,
+            fallback=fallback,
+            margin=np.where(bad, np.nan, con.q_tilde),
+            risk=risk,
+            risk_group=groups,
+            h_tilde=np.where(bad[:, None], np.nan, con.h_tilde),
+            active=active,
+            intervention=np.where(bad, np.nan, np.linalg.norm(u - un, axis=-1)),
+            relaxation=relaxation,
+            estimate_held=~valid,
+            u_nom=u_nom,
+            solve_time_s=time.perf_counter() - t0,
+        )
+        return u, report
+
+    def _relaxed(
+        self, u_nom: np.ndarray, A: np.ndarray, b: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The minimally relaxed QP: smallest uniform s with {A u >= b - s w} in U non-empty.
+
+        w_l = max(|a_l|, 1e-6) normalises the rows; s is found by bisection on the exact
+        feasibility test, starting from an s that is feasible by construction (every row
+        satisfied by every point of the box).
+        """
+        w = np.maximum(np.linalg.norm(A, axis=-1), 1e-6)
+        # min over the box of a_l . u, per row: the most any box point can violate row l.
+        lo_part = np.minimum(A * self.u_min, A * self.u_max).sum(-1)
+        hi = np.maximum(((b - lo_part) / w).max(-1), 0.0) * (1 + 1e-9) + 1e-12
+        lo = np.zeros_like(hi)
+        for _ in range(50):
+            mid = 0.5 * (lo + hi)
+            res = solve_qp(u_nom, A, b - mid[:, None] * w, self.u_min, self.u_max, "exact")
+            hi = np.where(res.feasible, mid, hi)
+            lo = np.where(res.feasible, lo, mid)
+            if np.all(hi - lo <= 1e-9 * (1 + hi)):
+                break
+        res = solve_qp(u_nom, A, b - hi[:, None] * w, self.u_min, self.u_max, "exact")
+        return res.u, hi, res.active
+
+
+def _safe_state(x: np.ndarray) -> np.ndarray:
+    """A finite stand-in for rows with NaN (only so that assembly can run; never used)."""
+    return np.ones_like(x)

@@ -1,0 +1,162 @@
+"""lf-bench end to end on a small protocol: schema, files, determinism, CLI errors."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import warnings
+
+import numpy as np
+import pytest
+
+from lf_env.bench import cli
+from lf_env.bench.metrics import wilson_interval
+from lf_env.bench.protocol import ProtocolConfig
+from lf_env.bench.report import run_reproduction, write_outputs
+
+SMALL = dict(trials=6, calibration_runs=30, seed=1)
+KEYS = {
+    "success_rate", "success_ci95", "violation_rate", "infeasible_rate", "e_L_mean", "e_L_std",
+    "e_alpha_mean", "e_alpha_std", "mean_margin", "coverage_by_group", "union_bound",
+}  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def small_run():
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return run_reproduction(ProtocolConfig(**SMALL), progress=False)
+
+
+def test_small_protocol_end_to_end(small_run, tmp_path):
+    paths = write_outputs(small_run, tmp_path)
+    names = {p.name for p in paths}
+    for fig in ("fig_sim1_success.png", "fig_sim1_ts.png", "fig_quantile_comp.png",
+                "fig_heteroscedastic.png", "fig_mondrian_fov.png"):  # fmt: skip
+        assert fig in names and (tmp_path / fig).stat().st_size > 5000
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["complete"] is True
+    assert set(summary["methods"]) == set(ProtocolConfig().methods)
+    for entry in summary["methods"].values():
+        assert KEYS <= set(entry)
+        assert 0.0 <= entry["success_rate"] <= 1.0
+        lo, hi = entry["success_ci95"]
+        assert lo <= entry["success_rate"] <= hi
+    ra = summary["methods"]["risk_aware"]
+    assert ra["union_bound"] == pytest.approx(0.44, abs=0.2)
+    assert len(ra["coverage_by_group"][0]["rate"]) == 3
+    assert summary["methods"]["no_filter"]["coverage_by_group"] is None
+    csv_lines = (tmp_path / "trials.csv").read_text().strip().splitlines()
+    assert len(csv_lines) == 1 + 6 * len(ProtocolConfig().methods)
+    md = (tmp_path / "summary.md").read_text()
+    assert "survivorship" in md and "| risk_aware |" in md
+    assert not list(tmp_path.glob(".partial-*"))
+
+
+def test_success_is_consistent_with_recorded_trajectories(small_run):
+    r, table = small_run.trials, small_run.table
+    from lf_env.safe_set import barriers
+
+    h = barriers(r.x_true, r.safe_set).min(-1).min(-1)  # [T+1, B]
+    for b in range(len(table.success)):
+        end = int(min(r.fail_step[b], h.shape[0] - 1))
+        if table.success[b]:
+            assert h[: end + 1, b].min() >= -small_run.config.safety_tol
+            assert np.all(r.fallback[:end, b][r.fallback[:end, b] >= 0] == 0)
+        elif table.cause[b] == "violation":
+            assert h[end, b] < -small_run.config.safety_tol
+
+
+def test_same_seed_same_numbers(small_run):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        again = run_reproduction(ProtocolConfig(**SMALL), progress=False)
+    assert json.dumps(again.summary, sort_keys=True) == json.dumps(
+        small_run.summary, sort_keys=True
+    )
+    np.testing.assert_array_equal(again.trials.x_true, small_run.trials.x_true)
+
+
+def test_interrupted_write_leaves_no_summary(small_run, tmp_path, monkeypatch):
+    import lf_env.bench.figures as figures
+
+    def boom(run, out):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(figures, "write_figures", boom)
+    with pytest.raises(KeyboardInterrupt):
+        write_outputs(small_run, tmp_path)
+    assert not (tmp_path / "summary.json").exists()
+    assert not list(tmp_path.glob(".partial-*"))
+
+
+def test_chain_two_followers_each_calibrated():
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        run = run_reproduction(
+            ProtocolConfig(
+                trials=3, calibration_runs=20, followers=2, methods=("risk_aware", "oracle")
+            ),
+            progress=False,
+        )
+    cals = run.calibrations.by_method["risk_aware"]
+    assert len(cals) == 2 and not np.array_equal(cals[0].scores_[2], cals[1].scores_[2])
+    assert len(run.summary["risk_aware"]["coverage_by_group"]) == 2
+
+
+def test_wilson_interval_against_known_values():
+    lo, hi = wilson_interval(95, 100)
+    assert lo == pytest.approx(0.8882, abs=1e-3) and hi == pytest.approx(0.9785, abs=1e-3)
+    assert wilson_interval(0, 10)[0] == 0.0 and wilson_interval(10, 10)[1] == 1.0
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["reproduce", "--trials", "-3"], "expected a positive integer"),
+        (["reproduce", "--trials", "many"], "expected a positive integer"),
+        (["reproduce", "--thresholds", "0.45,0.1"], "strictly increasing"),
+        (["reproduce", "--miscoverage", "0.01,1.5,0.45"], r"must be in \(0, 1\)"),
+        (["reproduce", "--miscoverage", "0.01,0.1"], "needs 3 values"),
+        (["reproduce", "--methods", "risk_aware,magic"], "unknown methods"),
+        (["reproduce", "--buffer", "0.5"], "buffer must be"),
+        (["reproduce", "--seed", "-1"], "non-negative integer"),
+        (["reproduce", "--collector", "risk_aware"], "invalid choice"),
+    ],
+)
+def test_cli_errors_exit_2_with_one_line(argv, message, capsys):
+    with pytest.raises(SystemExit) as exc:
+        cli.main(argv)
+    assert exc.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert any(__import__("re").search(message, line) for line in err)
+    assert err[-1].startswith("lf-bench") or "usage" in err[0]
+
+
+def test_cli_reproduce_runs(tmp_path):
+    out = tmp_path / "r"
+    proc = subprocess.run(
+        [sys.executable, "-m", "lf_env.bench.cli", "reproduce", "--trials", "2",
+         "--calibration-runs", "10", "--methods", "nominal,risk_aware", "--no-figures",
+         "--quiet", "--out", str(out)],
+        capture_output=True, text=True, check=False,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    assert "| risk_aware |" in proc.stdout
+    assert json.loads((out / "summary.json").read_text())["complete"]
+
+
+def test_import_lf_env_pulls_in_neither_cvxpy_nor_torch_nor_safety_filters():
+    code = (
+        "import sys, lf_env, gymnasium as gym; gym.make('lf_env:LeaderFollower-v0'); "
+        "bad = [m for m in ('cvxpy', 'torch', 'safety_filters', 'pybullet') if m in sys.modules]; "
+        "print(bad); sys.exit(1 if bad else 0)"
+    )
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+
+
+def test_safety_filters_does_not_import_lf_env():
+    code = "import sys, safety_filters; sys.exit(1 if 'lf_env' in sys.modules else 0)"
+    assert subprocess.run([sys.executable, "-c", code]).returncode == 0

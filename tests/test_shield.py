@@ -1,0 +1,175 @@
+"""The conformal CBF-QP shield: assembly vs finite differences, the CBF condition, fallbacks."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from lf_env import LeaderFollowerModel
+from safety_filters import (
+    ConformalCBFShield,
+    ConformalWarning,
+    GlobalCP,
+    RiskAwareMondrianCP,
+    cbf_constraints,
+    solve_qp,
+)
+from safety_filters.qp import cbf_residual
+
+MODEL = LeaderFollowerModel()
+CP = RiskAwareMondrianCP.from_quantiles((0.1, 0.45), (0.01, 0.10, 0.45), [0.30, 0.12, 0.05], 0.12)
+
+
+def _states(rng, n, phi=(-0.7, 0.7), dist=(0.6, 2.8)):
+    return np.column_stack([rng.uniform(*dist, n), rng.uniform(-0.8, 0.8, n), rng.uniform(*phi, n)])
+
+
+def _h_tilde(x):
+    h = MODEL.barriers(x)
+    q, _ = CP.margin(h.min(-1))
+    return h - q[:, None]
+
+
+def test_gradient_includes_margin_term_vs_finite_differences(rng):
+    # States whose risk h lies inside the buffers [tau, tau + eps], where q~' != 0.
+    x = _states(rng, 3000)
+    risk = MODEL.barriers(x).min(-1)
+    inside = ((risk > 0.1 + 1e-3) & (risk < 0.22 - 1e-3)) | (
+        (risk > 0.45 + 1e-3) & (risk < 0.57 - 1e-3)
+    )
+    x = x[inside][:300]
+    assert len(x) > 50
+    con = cbf_constraints(MODEL, x, np.zeros((len(x), 2)), CP, 3.0)
+    assert np.all(con.dq_dh != 0)
+    eps = 1e-7
+    for k in range(3):
+        e = np.zeros(3)
+        e[k] = eps
+        fd = (_h_tilde(x + e) - _h_tilde(x - e)) / (2 * eps)
+        np.testing.assert_allclose(con.grad_h_tilde[..., k], fd, atol=1e-6)
+    # Without the q~' term the gradient would be wrong: the test can tell the difference.
+    plain = MODEL.barrier_jacobian(x)
+    assert np.abs(plain - con.grad_h_tilde).max() > 0.1
+
+
+def test_lie_derivatives_are_chain_rule_of_model(rng):
+    x = _states(rng, 200)
+    u_lead = np.column_stack([rng.uniform(0, 1, 200), rng.uniform(-1, 1, 200)])
+    u = np.column_stack([rng.uniform(-0.5, 2, 200), rng.uniform(-2, 2, 200)])
+    con = cbf_constraints(MODEL, x, u_lead, CP, 3.0)
+    xdot = MODEL.f(x, u_lead) + np.einsum("bij,bj->bi", MODEL.g(x), u)
+    dt = 1e-7
+    fd = (_h_tilde(x + dt * xdot) - _h_tilde(x - dt * xdot)) / (2 * dt)
+    lhs = np.einsum("blm,bm->bl", con.A, u)
+    lf = -con.b - 3.0 * con.h_tilde
+    np.testing.assert_allclose(lhs + lf, fd, atol=1e-5)
+
+
+@pytest.mark.parametrize("backend", ["exact", "osqp"])
+def test_cbf_condition_holds_at_returned_action(rng, backend):
+    n = 400
+    x = _states(rng, n)
+    u_lead = np.column_stack([rng.uniform(0, 1, n), rng.uniform(-1, 1, n)])
+    u_nom = np.column_stack([rng.uniform(-0.5, 2, n), rng.uniform(-2.5, 2.5, n)])
+    shield = ConformalCBFShield(MODEL, CP, backend=backend)
+    u, rep = shield.filter(x, u_nom, u_lead)
+    con = cbf_constraints(MODEL, x, u_lead, CP, 3.0)
+    ok = rep.feasible
+    assert ok.mean() > 0.5
+    assert np.all(cbf_residual(u[ok], con.A[ok], con.b[ok]) >= -1e-6)
+    assert np.all((u >= MODEL.u_min - 1e-9) & (u <= MODEL.u_max + 1e-9))
+    # Where the nominal action already satisfies the constraints it is returned unchanged.
+    nom_ok = np.all(np.einsum("blm,bm->bl", con.A, u_nom) >= con.b, -1)
+    nom_ok &= np.all((u_nom >= MODEL.u_min) & (u_nom <= MODEL.u_max), -1)
+    np.testing.assert_allclose(u[nom_ok], u_nom[nom_ok], atol=1e-6)
+
+
+def test_backends_agree_through_the_shield(rng):
+    n = 200
+    x = _states(rng, n)
+    u_lead = np.column_stack([rng.uniform(0, 1, n), rng.uniform(-1, 1, n)])
+    u_nom = np.column_stack([rng.uniform(-0.5, 2, n), rng.uniform(-2.5, 2.5, n)])
+    ue, re = ConformalCBFShield(MODEL, CP, backend="exact").filter(x, u_nom, u_lead)
+    uo, ro = ConformalCBFShield(MODEL, CP, backend="osqp").filter(x, u_nom, u_lead)
+    np.testing.assert_array_equal(re.feasible, ro.feasible)
+    np.testing.assert_allclose(ue[re.feasible], uo[re.feasible], atol=1e-6)
+
+
+def test_infeasible_gives_minimal_relaxation_not_u_nom():
+    # Margin so large that the tightened FOV barriers are deeply negative: infeasible.
+    big = GlobalCP.from_quantile(0.01, 0.9)
+    x = np.array([[1.5, 0.0, 0.5], [1.5, 0.2, -0.6]])
+    u_nom = np.array([[1.0, 2.0], [1.0, -2.0]])
+    u_lead = np.array([[0.6, 0.0], [0.6, 0.2]])
+    shield = ConformalCBFShield(MODEL, big)
+    u, rep = shield.filter(x, u_nom, u_lead)
+    assert not rep.feasible.any()
+    assert rep.fallback_names() == ["relaxed", "relaxed"]
+    assert np.all(np.linalg.norm(u - u_nom, axis=-1) > 1e-3)
+    con = cbf_constraints(MODEL, x, u_lead, big, 3.0)
+    w = np.maximum(np.linalg.norm(con.A, axis=-1), 1e-6)
+    s = rep.relaxation
+    assert np.all(s > 0)
+    at = solve_qp(u_nom, con.A, con.b - s[:, None] * w, MODEL.u_min, MODEL.u_max)
+    below = solve_qp(u_nom, con.A, con.b - 0.99 * s[:, None] * w, MODEL.u_min, MODEL.u_max)
+    assert at.feasible.all() and not below.feasible.any()
+
+
+def test_bad_inputs_are_flagged_and_stop_without_raising():
+    shield = ConformalCBFShield(MODEL, CP)
+    x = np.array([[1.5, 0.0, 0.0], [np.nan, 0.0, 0.0], [1.5, 0.0, 0.0], [0.0, 0.0, 0.0]])
+    u_nom = np.array([[1.0, 0.0], [1.0, 0.0], [np.inf, 0.0], [1.0, 0.0]])
+    u_lead = np.zeros((4, 2))
+    u, rep = shield.filter(x, u_nom, u_lead)
+    assert rep.fallback_names() == ["none", "stop_bad_input", "stop_bad_input", "stop_bad_input"]
+    np.testing.assert_array_equal(u[1:], 0.0)
+    assert rep.feasible.tolist() == [True, False, False, False]
+
+
+def test_infinite_margin_means_no_certificate_and_stop():
+    cp = RiskAwareMondrianCP.from_quantiles(
+        (0.1, 0.45), (0.01, 0.10, 0.45), [np.inf, 0.1, 0.05], 0.12
+    )
+    x = np.array([[1.5, 0.0, 0.7], [1.5, 0.0, 0.0]])  # risk group 0 (inf) and group 2
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        shield = ConformalCBFShield(MODEL, cp)
+    u, rep = shield.filter(x, np.ones((2, 2)), np.zeros((2, 2)))
+    assert rep.fallback_names() == ["stop_no_certificate", "none"]
+    np.testing.assert_array_equal(u[0], 0.0)
+
+
+def test_lost_estimate_held_then_stop():
+    shield = ConformalCBFShield(MODEL, CP, max_hold_steps=3)
+    x = np.tile([1.5, 0.0, 0.0], (3, 1))
+    u, rep = shield.filter(
+        x, np.ones((3, 2)), np.zeros((3, 2)),
+        estimate_valid=np.array([True, False, False]), steps_since_valid=np.array([0, 3, 4]),
+    )  # fmt: skip
+    assert rep.fallback_names() == ["none", "none", "stop_estimate_lost"]
+    assert rep.estimate_held.tolist() == [False, True, True]
+    np.testing.assert_array_equal(u[2], 0.0)
+
+
+def test_construction_errors():
+    with pytest.raises(ValueError, match="cbf_gain must be finite and > 0"):
+        ConformalCBFShield(MODEL, CP, cbf_gain=0.0)
+    with pytest.raises(ValueError, match="unknown backend"):
+        ConformalCBFShield(MODEL, CP, backend="gurobi")
+    with pytest.raises(ValueError, match="max_hold_steps"):
+        ConformalCBFShield(MODEL, CP, max_hold_steps=-1)
+    with pytest.raises(ValueError, match="threshold"):
+        ConformalCBFShield(MODEL, CP, expected_thresholds=(0.2, 0.5))
+    with pytest.raises(ValueError, match="has no 'f'"):
+        ConformalCBFShield(object(), CP)
+    with pytest.raises(ValueError, match=r"u_nom must have shape \(2, 2\)"):
+        ConformalCBFShield(MODEL, CP).filter(np.ones((2, 3)), np.ones((3, 2)), np.zeros((2, 2)))
+
+
+def test_buffer_wider_than_gap_and_bad_miscoverage_rejected():
+    with pytest.raises(ValueError, match="buffer"):
+        RiskAwareMondrianCP(thresholds=(0.1, 0.2), buffer=0.15)
+    with pytest.raises(ValueError, match="miscoverage"):
+        RiskAwareMondrianCP(miscoverage=(0.01, 1.0, 0.45))

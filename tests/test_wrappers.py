@@ -1,0 +1,221 @@
+"""Wrappers on a stub env (no simulator), on lf_env's envs, and with stable-baselines3."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import lf_env
+from lf_env import FormationController, LeaderFollowerModel, leader_follower_v0
+from lf_env.gym_env import LeaderFollowerEnv, LeaderFollowerVectorEnv
+from safety_filters import (
+    ConformalCBFShield,
+    GlobalCP,
+    ParallelSafetyFilterWrapper,
+    RiskAwareMondrianCP,
+    SafetyFilterWrapper,
+    VectorSafetyFilterWrapper,
+    make_shield,
+)
+
+MODEL = LeaderFollowerModel()
+CP = RiskAwareMondrianCP.from_quantiles((0.1, 0.45), (0.01, 0.10, 0.45), [0.2, 0.1, 0.05], 0.12)
+
+
+class EchoEnv(gym.Env):
+    """Stub env: a fixed estimate in info, and the executed action echoed back in info."""
+
+    def __init__(self, x_hat=(1.5, 0.0, 0.7), x_true=(1.5, 0.0, 0.0), valid=True):
+        self.action_space = gym.spaces.Box(
+            np.array(MODEL.u_min, np.float32), np.array(MODEL.u_max, np.float32)
+        )
+        self.observation_space = gym.spaces.Box(-10, 10, (3,), np.float32)
+        self._x_hat = np.array(x_hat)
+        self._x_true = np.array(x_true)
+        self._valid = valid
+        self.control_affine_model = MODEL
+
+    def _info(self, executed=None):
+        return {
+            "x_hat": self._x_hat.copy(),
+            "x_true": self._x_true.copy(),
+            "u_pred": np.array([0.5, 0.0]),
+            "estimate_valid": self._valid,
+            "steps_since_detection": 0 if self._valid else 50,
+            "executed": executed,
+        }
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        return np.zeros(3, np.float32), self._info()
+
+    def step(self, action):
+        return np.zeros(3, np.float32), 0.0, False, False, self._info(np.array(action))
+
+
+def test_wrapper_executes_the_filtered_action_and_reports():
+    env = SafetyFilterWrapper(EchoEnv(), method="risk_aware", calibration=CP)
+    env.reset(seed=0)
+    # Turning right (omega < 0) moves the leader left in the image: phi = 0.7 leaves the FOV.
+    u_nom = np.array([1.0, -2.5], np.float32)
+    _, _, _, _, info = env.step(u_nom)
+    rep = info["safety_filter"]
+    expected, _ = ConformalCBFShield(MODEL, CP).filter(
+        np.array([[1.5, 0.0, 0.7]]), u_nom[None].astype(float), np.array([[0.5, 0.0]])
+    )
+    np.testing.assert_allclose(info["executed"], expected[0], rtol=1e-6)
+    assert not np.allclose(info["executed"], u_nom)
+    assert rep["feasible"] is True and rep["fallback"] == "none" and rep["method"] == "risk_aware"
+    assert rep["intervention"] > 0.1 and rep["margin"] == pytest.approx(0.2)
+
+
+def test_no_filter_passes_and_oracle_reads_truth():
+    env = SafetyFilterWrapper(EchoEnv(), method="no_filter")
+    env.reset()
+    _, _, _, _, info = env.step(np.array([1.0, 2.5], np.float32))
+    np.testing.assert_allclose(info["executed"], [1.0, 2.5])
+    assert info["safety_filter"]["method"] == "no_filter"
+    # The estimate (phi = 0.7) would make the CBF intervene; the truth (phi = 0) does not.
+    oracle = SafetyFilterWrapper(EchoEnv(), method="oracle")
+    oracle.reset()
+    _, _, _, _, info = oracle.step(np.array([1.0, -0.5], np.float32))
+    np.testing.assert_allclose(info["executed"], [1.0, -0.5], rtol=1e-6)
+    cbf = SafetyFilterWrapper(EchoEnv(), method="cbf")
+    cbf.reset()
+    _, _, _, _, info = cbf.step(np.array([1.0, -0.5], np.float32))
+    assert not np.allclose(info["executed"], [1.0, -0.5])
+
+
+def test_lost_estimate_stops_in_wrapper_and_nan_policy_output_is_safe():
+    env = SafetyFilterWrapper(EchoEnv(valid=False), method="cbf", max_hold_steps=5)
+    env.reset()
+    _, _, _, _, info = env.step(np.array([1.0, 0.0], np.float32))
+    assert info["safety_filter"]["fallback"] == "stop_estimate_lost"
+    np.testing.assert_array_equal(info["executed"], [0.0, 0.0])
+    env = SafetyFilterWrapper(EchoEnv(), method="cbf")
+    env.reset()
+    _, _, _, _, info = env.step(np.array([np.nan, 0.0], np.float32))
+    assert info["safety_filter"]["fallback"] == "stop_bad_input"
+    np.testing.assert_array_equal(info["executed"], [0.0, 0.0])
+
+
+def test_wrapper_construction_errors():
+    with pytest.raises(ValueError, match="unknown method"):
+        SafetyFilterWrapper(EchoEnv(), method="magic")
+    with pytest.raises(ValueError, match="needs a fitted RiskAwareMondrianCP"):
+        SafetyFilterWrapper(
+            EchoEnv(), method="risk_aware", calibration=GlobalCP.from_quantile(0.1, 0.2)
+        )
+    with pytest.raises(ValueError, match="needs a fitted GlobalCP"):
+        SafetyFilterWrapper(EchoEnv(), method="global_cp", calibration=CP)
+    with pytest.raises(ValueError, match="uses no margin"):
+        make_shield("cbf", MODEL, CP)
+    bare = EchoEnv()
+    del bare.control_affine_model
+    with pytest.raises(ValueError, match="pass model="):
+        SafetyFilterWrapper(bare, method="cbf")
+    with pytest.raises(ValueError, match="Box action space"):
+        SafetyFilterWrapper(gym.make("CartPole-v1"), method="cbf", model=MODEL)
+
+
+def test_missing_info_key_is_explained():
+    class NoKeys(EchoEnv):
+        def _info(self, executed=None):
+            return {"executed": executed}
+
+    env = SafetyFilterWrapper(NoKeys(), method="cbf")
+    env.reset()
+    with pytest.raises(KeyError, match=r"reads info\['x_hat'\]"):
+        env.step(np.zeros(2, np.float32))
+
+
+def _shielded_run(env, policy, steps):
+    obs, info = env.reset(seed=3)
+    hs = []
+    for _ in range(steps):
+        obs, _, term, trunc, info = env.step(policy(obs))
+        hs.append(info["h"])
+        if term or trunc:
+            break
+    return np.array(hs), info
+
+
+def test_oracle_cbf_keeps_true_state_safe_through_high_risk_segment():
+    env = SafetyFilterWrapper(LeaderFollowerEnv(terminate_on_violation=False), method="oracle")
+    hs, info = _shielded_run(env, FormationController(), 1200)
+    # The continuous-time CBF condition under a 20 Hz zero-order hold lets the state that
+    # rides the boundary leak by a sampling error of order 1e-4 (second order in dt).
+    assert len(hs) >= 1100 and hs.min() > -1e-3
+    none = SafetyFilterWrapper(LeaderFollowerEnv(), method="no_filter")
+    hs_none, _ = _shielded_run(none, FormationController(), 1200)
+    assert hs_none.min() < 0  # the scenario really needs the filter
+
+
+def test_vector_wrapper_equals_single_wrappers():
+    venv = VectorSafetyFilterWrapper(
+        LeaderFollowerVectorEnv(num_envs=3), method="risk_aware", calibration=CP
+    )
+    pol = FormationController()
+    obs, _ = venv.reset(seed=10)
+    vec_actions = []
+    for _ in range(80):
+        obs, _, _, _, infos = venv.step(pol(obs))
+        vec_actions.append(infos["safety_filter"]["applied_action"])
+    vec_actions = np.array(vec_actions)
+    assert infos["safety_filter"]["margin"].shape == (3,)
+    for b in range(3):
+        single = SafetyFilterWrapper(LeaderFollowerEnv(), method="risk_aware", calibration=CP)
+        o, _ = single.reset(seed=10 + b)
+        for t in range(80):
+            o, _, _, _, info = single.step(pol(o))
+            np.testing.assert_allclose(
+                info["safety_filter"]["applied_action"], vec_actions[t, b], rtol=1e-6
+            )
+
+
+def test_make_vec_then_wrap():
+    venv = gym.make_vec(
+        "lf_env:LeaderFollower-v0", num_envs=4, vectorization_mode="vector_entry_point"
+    )
+    venv = VectorSafetyFilterWrapper(venv, method="cbf")
+    obs, _ = venv.reset(seed=0)
+    obs, *_, infos = venv.step(FormationController()(obs))
+    assert infos["safety_filter"]["feasible"].shape == (4,)
+
+
+def test_parallel_wrapper_shields_each_follower_with_its_own_calibration():
+    cal = {
+        "follower_1": CP,
+        "follower_2": RiskAwareMondrianCP.from_quantiles(
+            (0.1, 0.45), (0.01, 0.1, 0.45), [0.3, 0.15, 0.08], 0.12
+        ),
+    }
+    penv = ParallelSafetyFilterWrapper(
+        leader_follower_v0.parallel_env(num_followers=2), method="risk_aware", calibration=cal
+    )
+    pol = FormationController()
+    obs, infos = penv.reset(seed=1)
+    for _ in range(30):
+        acts = {"leader_0": 0, **{f: pol(obs[f]) for f in ("follower_1", "follower_2")}}
+        obs, _, _, _, infos = penv.step(acts)
+    assert infos["follower_1"]["safety_filter"]["margin"] == pytest.approx(
+        float(CP.margin(np.array([infos["follower_1"]["safety_filter"]["risk"]]))[0][0])
+    )
+    assert "safety_filter" not in infos["leader_0"]
+    with pytest.raises(ValueError, match="no calibration given for agent 'follower_2'"):
+        ParallelSafetyFilterWrapper(
+            leader_follower_v0.parallel_env(num_followers=2), method="risk_aware",
+            calibration={"follower_1": CP}, agents=["follower_1", "follower_2"],
+        )  # fmt: skip
+
+
+def test_stable_baselines3_trains_and_evaluates_through_the_wrapper():
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.evaluation import evaluate_policy
+
+    env = SafetyFilterWrapper(LeaderFollowerEnv(horizon_s=5.0), method="risk_aware", calibration=CP)
+    model = PPO("MlpPolicy", env, n_steps=64, batch_size=32, n_epochs=1, seed=0, device="cpu")
+    model.learn(total_timesteps=128)
+    mean, _ = evaluate_policy(model, env, n_eval_episodes=1)
+    assert np.isfinite(mean)

@@ -18,8 +18,17 @@ Backends (``solve_qp(..., backend=name)``):
   more half-planes and enumerate the unconstrained point, every projection and every
   pairwise vertex", with the box-only candidates folded into closed forms, so the work per
   instance is ``1 + m + m(m−1)/2`` candidates against ``m`` rows (11 × 4 for ``m = 4``)
-  instead of 37 × 8. No feasible candidate means the QP is infeasible: if the polygon is
-  non-empty its minimiser is one of the candidates.
+  instead of 37 × 8. Why the set suffices: drop the rows that are not tight at the optimum
+  ``u*``; by convexity ``u*`` stays optimal. No tight row: ``u*`` minimises over the box,
+  i.e. is the clipped nominal input. Tight rows all on one line: ``u*`` is the best point of
+  that line in the box. Two non-parallel tight rows: ``u*`` is their vertex. So if the
+  polygon is non-empty its minimiser is a candidate, and no feasible candidate means the QP
+  is infeasible. Instances whose clipped nominal input is already feasible (the common case
+  in a shield) skip the enumeration. Measured here (``benchmarks/bench_qp.py``, m = 4):
+  about 0.7 µs per instance batched over 10,000 instances (0.9 µs when every instance has
+  an active row; a third of it validation and normalisation), against 30-65 µs per
+  instance for the OSQP loop and 1.1-1.2 ms for cvxpy. A single-instance call costs about
+  110 µs, nearly all of it numpy call overhead, no better than OSQP at batch 1.
 * ``"osqp"``: OSQP used directly through :class:`OSQPBackend`, set up once per number of
   rows and updated per instance (warm-started), tolerances 1e-9 with polishing.
 * ``"cvxpy"``: a DPP-parametrised cvxpy problem built once per number of rows
@@ -101,10 +110,11 @@ class QPResult(NamedTuple):
         active: Shape ``[B, m]``, bool. Half-plane constraints active at ``u`` (see the module
             docstring for the tolerance); all False for infeasible instances.
         info: Backend diagnostics: always ``"backend"`` (name), ``"iterations"`` (``[B]`` int
-            array or None) and ``"status"`` (``[B]`` str array or None); the exact backend
-            adds ``"candidate"`` (``[B]`` int: 0 the clipped nominal input, ``1..m`` the best
-            point on line ``i − 1``, larger the pairwise vertices in ``np.triu_indices``
-            order; −1 if infeasible).
+            array or None) and ``"status"`` (``[B]`` str array or None). The exact backend
+            adds ``"candidate"`` (``[B]`` int: 0 the clipped nominal input, ``i`` in
+            ``1..m`` the best point on line ``i − 1``, larger the pairwise vertices in
+            ``np.triu_indices(m, 1)`` order; −1 if infeasible), OSQP ``"retries"`` (int)
+            and cvxpy ``"solver"`` (name).
     """
 
     u: np.ndarray
@@ -336,7 +346,7 @@ def _exact_prepared(
     batch = data.batch_size
     x0 = np.minimum(np.maximum(ux, box[0]), box[2])
     y0 = np.minimum(np.maximum(uy, box[1]), box[3])
-    best = np.zeros(data.batch_size, dtype=np.intp)
+    best = np.zeros(batch, dtype=np.intp)
     feasible = (x0 * nx + y0 * ny + shift >= 0.0).all(axis=1)
     u = np.hstack((x0, y0))
     hard = np.flatnonzero(~feasible)

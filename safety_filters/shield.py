@@ -59,6 +59,7 @@ __all__ = [
 
 FALLBACKS = ("none", "relaxed", "stop_no_certificate", "stop_bad_input", "stop_estimate_lost")
 _NONE, _RELAXED, _NO_CERT, _BAD_INPUT, _LOST = range(len(FALLBACKS))
+_FALLBACK_ARRAY = np.array(FALLBACKS)
 
 
 @runtime_checkable
@@ -154,8 +155,13 @@ def cbf_constraints(
     grad = jac - lip[None, :, None] * dq_f[:, None, None] * grad_min
     fx = model.f(x_hat, u_lead)
     gx = model.g(x_hat)
-    lf = np.einsum("bln,bn->bl", grad, fx)
-    lg = np.einsum("bln,bnm->blm", grad, gx)
+    # Small fixed inner dimension: explicit sums beat einsum/matmul on large batches.
+    n = fx.shape[-1]
+    lf = grad[..., 0] * fx[:, None, 0]
+    lg = grad[..., 0, None] * gx[:, None, 0, :]
+    for k in range(1, n):
+        lf = lf + grad[..., k] * fx[:, None, k]
+        lg = lg + grad[..., k, None] * gx[:, None, k, :]
     gamma = np.broadcast_to(np.asarray(cbf_gain, dtype=float), h.shape[-1:])
     b = -(lf + gamma[None, :] * h_tilde)
     h_tilde = np.where(finite[:, None], h_tilde, -np.inf)
@@ -198,7 +204,7 @@ class ShieldReport:
 
     def fallback_names(self) -> list[str]:
         """The fallback of each instance by name."""
-        return [FALLBACKS[int(k)] for k in self.fallback]
+        return _FALLBACK_ARRAY[self.fallback].tolist()
 
     def as_dict(self, index: int | None = None) -> dict[str, Any]:
         """The report as a dict (of arrays, or of one instance's values with ``index``)."""
@@ -210,7 +216,7 @@ class ShieldReport:
             value = getattr(self, name)
             out[name] = value if index is None else _item(value[index])
         if index is None:
-            out["fallback"] = np.array(self.fallback_names())
+            out["fallback"] = _FALLBACK_ARRAY[self.fallback]
         else:
             out["fallback"] = FALLBACKS[int(self.fallback[index])]
         out["solve_time_s"] = self.solve_time_s

@@ -300,7 +300,7 @@ def test_cbf_residual():
 
 
 def test_exact_vs_osqp_random(rng):
-    u_nom, A, b = random_batch(rng, 2000)
+    u_nom, A, b = random_batch(rng, 5000)
     exact = solve_qp(u_nom, A, b, LO, HI)
     osqp = solve_qp(u_nom, A, b, LO, HI, OSQP)
     assert 0.02 < (~exact.feasible).mean() < 0.3  # both verdicts are exercised
@@ -310,7 +310,7 @@ def test_exact_vs_osqp_random(rng):
 
 
 def test_exact_vs_cvxpy_random(rng):
-    u_nom, A, b = random_batch(rng, 250)
+    u_nom, A, b = random_batch(rng, 400)
     exact = solve_qp(u_nom, A, b, LO, HI)
     cvx = solve_qp(u_nom, A, b, LO, HI, CVXPY)
     assert cvx.info["solver"] == "CLARABEL"
@@ -473,6 +473,30 @@ def test_active_set_tolerance():
     assert strict.active[0].tolist() == [True, True, False, False]
 
 
+def test_osqp_recovers_from_stalls():
+    """A zero-width box makes ADMM stagnate at 1e-9; the polished retry still solves it."""
+    u_nom, A, b = (
+        np.array([[0.0, 1.0]]),
+        np.array([[[0.0, 0.0], [0.0625, 1.0]]]),
+        np.array([[0, 1e-6]]),
+    )
+    lo, hi = np.array([0.0, 0.0]), np.array([1.0, 0.0])
+    exact = solve_qp(u_nom, A, b, lo, hi)
+    osqp = solve_qp(u_nom, A, b, lo, hi, OSQPBackend())
+    np.testing.assert_allclose(exact.u, [[1.6e-5, 0.0]], atol=1e-12)
+    assert "retries" in osqp.info
+    assert_same_solution(exact, osqp, u_nom, A, b, lo, hi)
+
+
+def test_osqp_prints_nothing(rng, capfd):
+    """OSQP's "Polishing not needed" line (C stdout) is avoided for inactive instances."""
+    u_nom = rng.uniform(LO / 2, HI / 2, (50, 2))
+    A, b = np.repeat(pad_rows([(1, 0, -0.9)])[0], 50, axis=0), np.full((50, 4), -2.0)
+    result = solve_qp(u_nom, A, b, LO, HI, OSQP)
+    np.testing.assert_allclose(result.u, u_nom, atol=1e-8)
+    assert capfd.readouterr().out == ""
+
+
 def test_osqp_reports_iterations_and_status(rng):
     u_nom, A, b = random_batch(rng, 50)
     result = solve_qp(u_nom, A, b, LO, HI, OSQP)
@@ -502,7 +526,7 @@ def small_instance(draw):
     return u_nom, A, b, lo, hi
 
 
-@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=500, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(small_instance())
 def test_property_exact_matches_osqp(instance):
     u_nom, A, b, lo, hi = instance

@@ -66,3 +66,14 @@ class LeaderFollowerModel:
     def barrier_jacobian(self, x: np.ndarray) -> np.ndarray:
         """Barrier gradients ``[..., 4, 3]``."""
         return safe_set.barrier_gradients(x)
+
+    def lie_derivatives(self, x: np.ndarray, u_lead: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Analytic L_f h ``[B, 4]`` and L_g h ``[B, 4, 2]`` (the shield's fast path).
+
+        The barriers are +-L and +-phi, so their Lie derivatives are +-rows 0 and 2 of f and g.
+        """
+        fx = self.f(x, u_lead)
+        gx = self.g(x)
+        lf = np.stack([fx[:, 0], -fx[:, 0], fx[:, 2], -fx[:, 2]], axis=-1)
+        lg = np.stack([gx[:, 0], -gx[:, 0], gx[:, 2], -gx[:, 2]], axis=1)
+        return lf, lg

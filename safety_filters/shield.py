@@ -55,6 +55,7 @@ __all__ = [
     "ControlAffineModel",
     "ShieldReport",
     "cbf_constraints",
+    "lie_derivatives",
 ]
 
 FALLBACKS = ("none", "relaxed", "stop_no_certificate", "stop_bad_input", "stop_estimate_lost")
@@ -102,7 +103,7 @@ class CBFConstraints:
         b: ``[B, n_b]`` right-hand sides -(L_f h~_l + gamma h~_l).
         h: ``[B, n_b]`` barrier values at x_hat.
         h_tilde: ``[B, n_b]`` tightened barriers h_l - L_l q~.
-        grad_h_tilde: ``[B, n_b, n]`` gradients of h~_l, including the q~' term.
+        lf_h_tilde: ``[B, n_b]`` L_f h~_l, including the q~' term.
         q_tilde: ``[B]`` the margin q~(h(x_hat)).
         dq_dh: ``[B]`` its derivative in h.
         risk: ``[B]`` h(x_hat) = min_l h_l(x_hat).
@@ -113,11 +114,34 @@ class CBFConstraints:
     b: np.ndarray
     h: np.ndarray
     h_tilde: np.ndarray
-    grad_h_tilde: np.ndarray
+    lf_h_tilde: np.ndarray
     q_tilde: np.ndarray
     dq_dh: np.ndarray
     risk: np.ndarray
     argmin: np.ndarray
+
+
+def lie_derivatives(
+    model: ControlAffineModel, x: np.ndarray, u_lead: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """L_f h_l ``[B, n_b]`` and L_g h_l ``[B, n_b, m]`` of the model's barriers.
+
+    Uses the model's own ``lie_derivatives(x, u_lead)`` when it has one (an analytic fast
+    path), else the chain rule through ``barrier_jacobian``, ``f`` and ``g``.
+    """
+    fast = getattr(model, "lie_derivatives", None)
+    if callable(fast):
+        return fast(x, u_lead)
+    jac = np.asarray(model.barrier_jacobian(x), dtype=float)
+    fx = model.f(x, u_lead)
+    gx = model.g(x)
+    # Small fixed inner dimension: explicit sums beat einsum/matmul on large batches.
+    lf = jac[..., 0] * fx[:, None, 0]
+    lg = jac[..., 0, None] * gx[:, None, 0, :]
+    for k in range(1, fx.shape[-1]):
+        lf = lf + jac[..., k] * fx[:, None, k]
+        lg = lg + jac[..., k, None] * gx[:, None, k, :]
+    return lf, lg
 
 
 def cbf_constraints(
@@ -128,6 +152,11 @@ def cbf_constraints(
     cbf_gain: float | np.ndarray,
 ) -> CBFConstraints:
     """Assemble the conformal CBF constraints (no solving; pure).
+
+    With h~_l = h_l - L_l q~(h_{l*}), the chain rule gives
+    ``grad h~_l = grad h_l - L_l q~'(h) grad h_{l*}``, so
+    ``L_f h~_l = L_f h_l - L_l q~' L_f h_{l*}`` and likewise for L_g: the q~' term costs no
+    more than the plain Lie derivatives.
 
     Args:
         model: The control-affine model and its barriers.
@@ -140,33 +169,26 @@ def cbf_constraints(
         The constraint data; where q~ is infinite, ``h_tilde`` is -inf and ``b`` is +inf.
     """
     h = model.barriers(x_hat)
-    jac = np.asarray(model.barrier_jacobian(x_hat), dtype=float)
+    lf_h, lg_h = lie_derivatives(model, x_hat, u_lead)
     argmin = np.argmin(h, axis=-1)
-    risk = np.take_along_axis(h, argmin[:, None], axis=-1)[:, 0]
+    rows = np.arange(h.shape[0])
+    risk = h[rows, argmin]
     q, dq = margin.margin(risk)
     q = np.asarray(q, dtype=float)
     dq = np.asarray(dq, dtype=float)
     lip = np.asarray(model.lipschitz, dtype=float)
     finite = np.isfinite(q)
     q_f = np.where(finite, q, 0.0)
-    dq_f = np.where(finite, dq, 0.0)
+    coef = lip[None, :] * np.where(finite, dq, 0.0)[:, None]  # [B, n_b]
     h_tilde = h - lip[None, :] * q_f[:, None]
-    grad_min = np.take_along_axis(jac, argmin[:, None, None], axis=1)  # [B, 1, n]
-    grad = jac - lip[None, :, None] * dq_f[:, None, None] * grad_min
-    fx = model.f(x_hat, u_lead)
-    gx = model.g(x_hat)
-    # Small fixed inner dimension: explicit sums beat einsum/matmul on large batches.
-    n = fx.shape[-1]
-    lf = grad[..., 0] * fx[:, None, 0]
-    lg = grad[..., 0, None] * gx[:, None, 0, :]
-    for k in range(1, n):
-        lf = lf + grad[..., k] * fx[:, None, k]
-        lg = lg + grad[..., k, None] * gx[:, None, k, :]
+    lf = lf_h - coef * lf_h[rows, argmin][:, None]
+    lg = lg_h - coef[..., None] * lg_h[rows, argmin][:, None, :]
     gamma = np.broadcast_to(np.asarray(cbf_gain, dtype=float), h.shape[-1:])
     b = -(lf + gamma[None, :] * h_tilde)
-    h_tilde = np.where(finite[:, None], h_tilde, -np.inf)
-    b = np.where(finite[:, None], b, np.inf)
-    return CBFConstraints(lg, b, h, h_tilde, grad, q, dq, risk, argmin)
+    if not finite.all():
+        h_tilde = np.where(finite[:, None], h_tilde, -np.inf)
+        b = np.where(finite[:, None], b, np.inf)
+    return CBFConstraints(lg, b, h, h_tilde, lf, q, dq, risk, argmin)
 
 
 @dataclass

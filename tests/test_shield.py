@@ -14,6 +14,7 @@ from safety_filters import (
     cbf_constraints,
     solve_qp,
 )
+from safety_filters.shield import lie_derivatives
 from safety_filters.qp import cbf_residual
 
 MODEL = LeaderFollowerModel()
@@ -30,26 +31,52 @@ def _h_tilde(x):
     return h - q[:, None]
 
 
-def test_gradient_includes_margin_term_vs_finite_differences(rng):
-    # States whose risk h lies inside the buffers [tau, tau + eps], where q~' != 0.
+def _buffer_states(rng):
+    """States whose risk h lies inside the buffers [tau, tau + eps], where q~' != 0."""
     x = _states(rng, 3000)
     risk = MODEL.barriers(x).min(-1)
     inside = ((risk > 0.1 + 1e-3) & (risk < 0.22 - 1e-3)) | (
         (risk > 0.45 + 1e-3) & (risk < 0.57 - 1e-3)
     )
-    x = x[inside][:300]
-    assert len(x) > 50
-    con = cbf_constraints(MODEL, x, np.zeros((len(x), 2)), CP, 3.0)
+    return x[inside][:300]
+
+
+def test_margin_gradient_term_vs_finite_differences(rng):
+    """L_f h~ + L_g h~ u equals d/dt h~(x(t)) by finite differences, inside the buffers."""
+    x = _buffer_states(rng)
+    n = len(x)
+    assert n > 50
+    u_lead = np.column_stack([rng.uniform(0, 1, n), rng.uniform(-1, 1, n)])
+    u = np.column_stack([rng.uniform(-0.5, 2, n), rng.uniform(-2, 2, n)])
+    con = cbf_constraints(MODEL, x, u_lead, CP, 3.0)
     assert np.all(con.dq_dh != 0)
-    eps = 1e-7
-    for k in range(3):
-        e = np.zeros(3)
-        e[k] = eps
-        fd = (_h_tilde(x + e) - _h_tilde(x - e)) / (2 * eps)
-        np.testing.assert_allclose(con.grad_h_tilde[..., k], fd, atol=1e-6)
-    # Without the q~' term the gradient would be wrong: the test can tell the difference.
-    plain = MODEL.barrier_jacobian(x)
-    assert np.abs(plain - con.grad_h_tilde).max() > 0.1
+    xdot = MODEL.f(x, u_lead) + np.einsum("bij,bj->bi", MODEL.g(x), u)
+    dt = 1e-7
+    fd = (_h_tilde(x + dt * xdot) - _h_tilde(x - dt * xdot)) / (2 * dt)
+    lie = con.lf_h_tilde + np.einsum("blm,bm->bl", con.A, u)
+    np.testing.assert_allclose(lie, fd, atol=1e-5)
+    # Without the q~' term the derivative would be wrong: the test can tell the difference.
+    lf_h, lg_h = lie_derivatives(MODEL, x, u_lead)
+    plain = lf_h + np.einsum("blm,bm->bl", lg_h, u)
+    assert np.abs(plain - fd).max() > 0.1
+
+
+def test_model_fast_path_equals_generic_chain_rule(rng):
+    x = _states(rng, 500)
+    u_lead = np.column_stack([rng.uniform(0, 1, 500), rng.uniform(-1, 1, 500)])
+
+    class Generic:  # the same model without its analytic lie_derivatives
+        lipschitz, u_min, u_max = MODEL.lipschitz, MODEL.u_min, MODEL.u_max
+        f, g = staticmethod(MODEL.f), staticmethod(MODEL.g)
+        barriers, barrier_jacobian = (
+            staticmethod(MODEL.barriers),
+            staticmethod(MODEL.barrier_jacobian),
+        )
+
+    lf_fast, lg_fast = lie_derivatives(MODEL, x, u_lead)
+    lf_gen, lg_gen = lie_derivatives(Generic(), x, u_lead)
+    np.testing.assert_allclose(lf_fast, lf_gen, atol=1e-12)
+    np.testing.assert_allclose(lg_fast, lg_gen, atol=1e-12)
 
 
 def test_lie_derivatives_are_chain_rule_of_model(rng):
@@ -63,6 +90,7 @@ def test_lie_derivatives_are_chain_rule_of_model(rng):
     lhs = np.einsum("blm,bm->bl", con.A, u)
     lf = -con.b - 3.0 * con.h_tilde
     np.testing.assert_allclose(lhs + lf, fd, atol=1e-5)
+    np.testing.assert_allclose(lf, con.lf_h_tilde, atol=1e-12)
 
 
 @pytest.mark.parametrize("backend", ["exact", "osqp"])

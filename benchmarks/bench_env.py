@@ -85,13 +85,11 @@ def main() -> None:
     for key, value in res.items():
         print(f"{key:40s} {value:14.2f}")
     goal = res["shielded_steps_per_s_b10000"] >= 1e6
-    print(
-        f"\nshielded vector env at 10k worlds >= 1e6 follower-steps/s: {'met' if goal else 'NOT met'}"
-    )
+    verdict = "met" if goal else "NOT met"
+    print(f"\nshielded vector env at 10k worlds >= 1e6 follower-steps/s: {verdict}")
     if "lf_bench_wall_s" in res:
-        print(
-            f"lf-bench default protocol < 10 s: {'met' if res['lf_bench_wall_s'] < 10 else 'NOT met'}"
-        )
+        verdict = "met" if res["lf_bench_wall_s"] < 10 else "NOT met"
+        print(f"lf-bench default protocol < 10 s: {verdict}")
 
 
 if __name__ == "__main__":

@@ -163,6 +163,7 @@ class World:
         self._x_hat = np.zeros((b, n, 3))
         self._since = np.zeros((b, n), dtype=np.int64)
         self._seeded = False
+        self._plan = np.zeros((b, 2))
         self._last: Snapshot | None = None
 
     # ------------------------------------------------------------------ reset
@@ -286,7 +287,7 @@ class World:
                     "leader_action was given but leader_mode is 'scripted'; "
                     "use leader_mode='controlled' to drive the leader"
                 )
-            u_lead = self._leader_plan()
+            u_lead = self._plan  # the script's command for this step, computed at observe
             l_flag = np.zeros(b, dtype=bool)
         else:
             if leader_action is None:
@@ -308,9 +309,6 @@ class World:
         )
 
     # ---------------------------------------------------------------- helpers
-    def _leader_plan(self) -> np.ndarray:
-        return self.script.leader_command(self._step * self.config.dt_s, self._speed)
-
     def _observe(
         self,
         f_flag: np.ndarray,
@@ -348,12 +346,11 @@ class World:
         self._x_hat = np.where(take[..., None], out.x_hat, self._x_hat)
 
         t_s = self._step * cfg.dt_s
-        leader_cmd = (
-            self._leader_plan() if self.leader_mode == "scripted" else self._applied[:, 0].copy()
-        )
+        plan, setpoint, regime = self.script.lookup(t_s, self._speed)
+        self._plan = plan
+        leader_cmd = plan if self.leader_mode == "scripted" else self._applied[:, 0].copy()
         u_pred = self._applied[:, :-1].copy()
         u_pred[:, 0] = leader_cmd
-        setpoint = self.script.setpoint(t_s, self._speed)
         hb = barriers(x, cfg.safe_set)
         h = hb.min(axis=-1)
         safe = h >= 0.0
@@ -390,7 +387,7 @@ class World:
             action_clipped=f_flag,
             leader_action_clipped=l_flag,
             setpoint=setpoint,
-            regime=self.script.regime(t_s, self._speed),
+            regime=regime,
             step=self._step.copy(),
             time_s=t_s,
             terminated=terminated,

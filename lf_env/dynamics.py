@@ -119,18 +119,16 @@ def integrate_unicycle(pose: np.ndarray, u: np.ndarray, dt_s: float) -> np.ndarr
     v, w = u[..., 0], u[..., 1]
     dth = w * dt_s
     small = np.abs(dth) < 1e-6
+    s0, c0 = np.sin(theta), np.cos(theta)
+    # (sin(th + dth) - sin th) / dth = c0 S + s0 C and (cos th - cos(th + dth)) / dth
+    # = s0 S - c0 C, with S = sin(dth)/dth and C = (cos(dth) - 1)/dth, whose series are
+    # used for tiny dth (no cancellation, smooth through omega = 0).
     safe = np.where(small, 1.0, dth)
-    # sinc-like factors: (sin(th+dth) - sin th)/dth and (cos th - cos(th+dth))/dth
-    s1 = np.where(
-        small,
-        np.cos(theta) - 0.5 * dth * np.sin(theta),
-        (np.sin(theta + dth) - np.sin(theta)) / safe,
-    )
-    s2 = np.where(
-        small,
-        np.sin(theta) + 0.5 * dth * np.cos(theta),
-        (np.cos(theta) - np.cos(theta + dth)) / safe,
-    )
+    big_s = np.where(small, 1.0 - dth * dth / 6.0, np.sin(dth) / safe)
+    half = np.sin(0.5 * dth)
+    big_c = np.where(small, -0.5 * dth, -2.0 * half * half / safe)  # (cos dth - 1) / dth
+    s1 = c0 * big_s + s0 * big_c
+    s2 = s0 * big_s - c0 * big_c
     step = v * dt_s
     return np.stack(
         [pose[..., 0] + step * s1, pose[..., 1] + step * s2, wrap_angle(theta + dth)], axis=-1

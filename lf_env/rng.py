@@ -71,7 +71,9 @@ def uniform(key: np.ndarray, counter: np.ndarray, stream: int, size: int) -> np.
 
 
 def normal(key: np.ndarray, counter: np.ndarray, stream: int, size: int) -> np.ndarray:
-    """Standard normal draws ``[B, size]`` (Box-Muller on two uniform streams)."""
-    u1 = uniform(key, counter, stream, size)
-    u2 = uniform(key, counter, stream + 7919, size)
-    return np.sqrt(-2.0 * np.log(u1)) * np.cos(2.0 * np.pi * u2)
+    """Standard normal draws ``[B, size]`` (Box-Muller, both outputs of each pair used)."""
+    pairs = (size + 1) // 2
+    u = uniform(key, counter, stream, 2 * pairs)
+    radius = np.sqrt(-2.0 * np.log(u[:, :pairs]))
+    angle = (2.0 * np.pi) * u[:, pairs:]
+    return np.concatenate([radius * np.cos(angle), radius * np.sin(angle)], axis=1)[:, :size]

@@ -88,6 +88,14 @@ class Script:
         idx = self.segment_index(t_s, speed_scale)
         return np.stack([self._l_d[idx], self._a_d[idx]], axis=-1)
 
+    def lookup(
+        self, t_s: np.ndarray, speed_scale: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(leader_command [B, 2], setpoint [B, 2], regime [B])`` with one segment search."""
+        idx = self.segment_index(t_s, speed_scale)
+        cmd = np.stack([self._v[idx] * speed_scale, self._w[idx] * speed_scale], axis=-1)
+        return cmd, np.stack([self._l_d[idx], self._a_d[idx]], axis=-1), self._regime[idx]
+
     def regime(self, t_s: np.ndarray, speed_scale: np.ndarray) -> np.ndarray:
         """Intended regime index ``[B]`` (0 low, 1 medium, 2 high) at times ``t_s``."""
         return self._regime[self.segment_index(t_s, speed_scale)]

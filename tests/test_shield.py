@@ -8,14 +8,13 @@ import pytest
 from lf_env import LeaderFollowerModel
 from safety_filters import (
     ConformalCBFShield,
-    ConformalWarning,
     GlobalCP,
     RiskAwareMondrianCP,
     cbf_constraints,
     solve_qp,
 )
-from safety_filters.shield import lie_derivatives
 from safety_filters.qp import cbf_residual
+from safety_filters.shield import lie_derivatives
 
 MODEL = LeaderFollowerModel()
 CP = RiskAwareMondrianCP.from_quantiles((0.1, 0.45), (0.01, 0.10, 0.45), [0.30, 0.12, 0.05], 0.12)

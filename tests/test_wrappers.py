@@ -6,7 +6,6 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-import lf_env
 from lf_env import FormationController, LeaderFollowerModel, leader_follower_v0
 from lf_env.gym_env import LeaderFollowerEnv, LeaderFollowerVectorEnv
 from safety_filters import (

@@ -162,9 +162,8 @@ def _write_sweep(summaries: dict, out: Path) -> None:
     print("\n| method | success per seed | mean | min | max |\n|---|---|---|---|---|")
     for m, r in rows.items():
         per = ", ".join(f"{v:.2f}" for v in r["success_rates"])
-        print(
-            f"| {m} | {per} | {r['success_mean']:.2f} | {r['success_min']:.2f} | {r['success_max']:.2f} |"
-        )
+        stats = f"{r['success_mean']:.2f} | {r['success_min']:.2f} | {r['success_max']:.2f}"
+        print(f"| {m} | {per} | {stats} |")
 
 
 if __name__ == "__main__":

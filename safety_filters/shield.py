@@ -352,10 +352,13 @@ class ConformalCBFShield:
             & np.all(np.isfinite(u_lead), -1)
         )
         lost = ~valid & (since > self.max_hold_steps)
-        # Sanitised copies so that assembly never sees NaN; their rows are overridden below.
-        xs = np.where(bad[:, None], _safe_state(x_hat), x_hat)
-        un = np.where(bad[:, None], self._stop, u_nom)
-        ul = np.where(bad[:, None], 0.0, u_lead)
+        if bad.any():
+            # Sanitised copies so that assembly never sees NaN; their rows are overridden.
+            xs = np.where(bad[:, None], _safe_state(x_hat), x_hat)
+            un = np.where(bad[:, None], self._stop, u_nom)
+            ul = np.where(bad[:, None], 0.0, u_lead)
+        else:
+            xs, un, ul = x_hat, u_nom, u_lead
         with np.errstate(all="ignore"):
             con = cbf_constraints(self.model, xs, ul, self.margin, self.cbf_gain)
         no_cert = ~np.isfinite(con.q_tilde) & ~bad
@@ -368,10 +371,15 @@ class ConformalCBFShield:
         active = np.zeros(con.b.shape, bool)
         relaxation = np.zeros(bsz)
         fallback = np.full(bsz, _NONE)
-        if solvable.any():
+        if solvable.all():
+            idx = np.arange(bsz)
+            res = solve_qp(un, con.A, con.b, self.u_min, self.u_max, backend=self.backend)
+        elif solvable.any():
             idx = np.flatnonzero(solvable)
-            A, b = con.A[idx], con.b[idx]
-            res = solve_qp(un[idx], A, b, self.u_min, self.u_max, backend=self.backend)
+            res = solve_qp(
+                un[idx], con.A[idx], con.b[idx], self.u_min, self.u_max, backend=self.backend
+            )
+        if solvable.any():
             u[idx] = res.u
             feasible[idx] = res.feasible
             active[idx] = res.active
@@ -386,19 +394,30 @@ class ConformalCBFShield:
         fallback[no_cert] = _NO_CERT
         fallback[bad] = _BAD_INPUT
         group_fn = getattr(self.margin, "group", None)
-        risk = np.where(bad, np.nan, con.risk)
         groups = np.zeros(bsz, dtype=int)
         if callable(group_fn):
             groups[~bad] = group_fn(con.risk[~bad])
+        du = u - un
+        intervention = (
+            np.sqrt(du[:, 0] * du[:, 0] + du[:, 1] * du[:, 1])
+            if m == 2
+            else (np.linalg.norm(du, axis=-1))
+        )
+        margin, risk, h_tilde = con.q_tilde, con.risk, con.h_tilde
+        if bad.any():
+            margin = np.where(bad, np.nan, margin)
+            risk = np.where(bad, np.nan, risk)
+            h_tilde = np.where(bad[:, None], np.nan, h_tilde)
+            intervention = np.where(bad, np.nan, intervention)
         report = ShieldReport(
             feasible=feasible,
             fallback=fallback,
-            margin=np.where(bad, np.nan, con.q_tilde),
+            margin=margin,
             risk=risk,
             risk_group=groups,
-            h_tilde=np.where(bad[:, None], np.nan, con.h_tilde),
+            h_tilde=h_tilde,
             active=active,
-            intervention=np.where(bad, np.nan, np.linalg.norm(u - un, axis=-1)),
+            intervention=intervention,
             relaxation=relaxation,
             estimate_held=~valid,
             u_nom=u_nom,

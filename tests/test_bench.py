@@ -123,6 +123,9 @@ def test_wilson_interval_against_known_values():
         (["reproduce", "--buffer", "0.5"], "buffer must be"),
         (["reproduce", "--seed", "-1"], "non-negative integer"),
         (["reproduce", "--collector", "risk_aware"], "invalid choice"),
+        (["reproduce", "--set", "sensor.nonsense=1"], "sensor has no field 'nonsense'"),
+        (["reproduce", "--set", "dt_s=-1"], "dt_s must be > 0"),
+        (["reproduce", "--set", "dt_s"], "expects PART.FIELD=VALUE"),
     ],
 )
 def test_cli_errors_exit_2_with_one_line(argv, message, capsys):
@@ -160,3 +163,9 @@ def test_import_lf_env_pulls_in_neither_cvxpy_nor_torch_nor_safety_filters():
 def test_safety_filters_does_not_import_lf_env():
     code = "import sys, safety_filters; sys.exit(1 if 'lf_env' in sys.modules else 0)"
     assert subprocess.run([sys.executable, "-c", code]).returncode == 0
+
+
+def test_cli_set_overrides_reach_the_world():
+    world = cli._world(["sensor.misclass_prob=0.2", "scenario.alpha_d_high_rad=1.1", "dt_s=0.1"])
+    assert world.sensor.misclass_prob == 0.2
+    assert world.scenario.alpha_d_high_rad == 1.1 and world.dt_s == 0.1

@@ -70,6 +70,11 @@ def _parser() -> argparse.ArgumentParser:
         p.add_argument("--collector", choices=COLLECTORS, default="nominal")
         p.add_argument("--backend", choices=("fast", "pybullet"), default="fast")
         p.add_argument("--safety-tol", type=float, default=1e-3)
+        p.add_argument(
+            "--set", dest="overrides", action="append", default=[], metavar="PART.FIELD=VALUE",
+            help="override a world setting, e.g. sensor.misclass_prob=0.1, "
+            "scenario.alpha_d_high_rad=1.0, dt_s=0.1 (repeatable)",
+        )  # fmt: skip
         p.add_argument("--no-figures", action="store_true")
         p.add_argument("--quiet", action="store_true", help="no progress bar")
 
@@ -84,11 +89,51 @@ def _parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _world(overrides: list[str]):
+    """A WorldConfig with ``part.field=value`` overrides applied (values parsed as Python)."""
+    import ast
+    from dataclasses import fields, is_dataclass, replace
+
+    from lf_env.config import WorldConfig
+
+    world = WorldConfig()
+    for item in overrides:
+        key, sep, text = item.partition("=")
+        if not sep:
+            raise ValueError(f"--set expects PART.FIELD=VALUE, got {item!r}")
+        try:
+            value = ast.literal_eval(text)
+        except (ValueError, SyntaxError):
+            value = text
+        path = key.strip().split(".")
+        if len(path) == 1:
+            names = {f.name for f in fields(world)}
+            if path[0] not in names:
+                raise ValueError(
+                    f"--set: unknown world field {path[0]!r}; expected one of {sorted(names)}"
+                )
+            world = replace(world, **{path[0]: value})
+        elif len(path) == 2:
+            part = getattr(world, path[0], None)
+            if not is_dataclass(part):
+                raise ValueError(f"--set: unknown part {path[0]!r} in {item!r}")
+            names = {f.name for f in fields(part)}
+            if path[1] not in names:
+                raise ValueError(
+                    f"--set: {path[0]} has no field {path[1]!r}; expected one of {sorted(names)}"
+                )
+            world = replace(world, **{path[0]: replace(part, **{path[1]: value})})
+        else:
+            raise ValueError(f"--set expects PART.FIELD=VALUE, got {item!r}")
+    return world
+
+
 def _config(args, seed: int):
     from lf_env.bench.protocol import ProtocolConfig
 
     methods = tuple(m for m in args.methods.split(",") if m)
     return ProtocolConfig(
+        world=_world(args.overrides),
         trials=args.trials,
         calibration_runs=args.calibration_runs,
         followers=args.followers,
@@ -122,7 +167,7 @@ def main(argv: list[str] | None = None) -> int:
         configs = [
             _config(args, s) for s in (args.seeds if args.command == "sweep" else [args.seed])
         ]
-    except ValueError as exc:
+    except (ValueError, TypeError) as exc:
         parser.exit(2, f"lf-bench: error: {exc}\n")
     del configs
     with warnings.catch_warnings():

@@ -1,0 +1,288 @@
+"""Configuration of the camera backend: scene appearance, RGB-D noise and randomisation.
+
+The world itself (robots' dynamics, scenario, camera mount and field of view) is configured
+by :class:`lf_env.config.WorldConfig`; these classes only say how it looks and how the
+simulated RGB-D sensor degrades the image. Every class checks its values in
+``__post_init__`` and raises :class:`ValueError` naming what it received.
+
+Default colours: the leader (ROSbot 2 Pro) is a saturated red, the only strongly saturated
+red in the scene, so that a colour detector can find it; followers (Jackals) are yellow with
+a black top (follower k >= 2 take the next colours of :attr:`SceneConfig.follower_rgb`, so
+a follower's predecessor has a colour of its own in a chain); the ground is a muted green,
+the track dark asphalt with white edge lines, the arena walls a light beige.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+__all__ = ["DepthNoiseConfig", "ImageNoiseConfig", "RenderConfig", "SceneConfig"]
+
+RGB = tuple[float, float, float]
+
+
+def _finite(name: str, value: float) -> None:
+    if not isinstance(value, (int, float)) or isinstance(value, bool) or not math.isfinite(value):
+        raise ValueError(f"{name} must be a finite number, got {value!r}")
+
+
+def _non_negative(name: str, value: float) -> None:
+    _finite(name, value)
+    if value < 0:
+        raise ValueError(f"{name} must be >= 0, got {value!r}")
+
+
+def _positive(name: str, value: float) -> None:
+    _finite(name, value)
+    if value <= 0:
+        raise ValueError(f"{name} must be > 0, got {value!r}")
+
+
+def _probability(name: str, value: float) -> None:
+    _finite(name, value)
+    if not 0.0 <= value <= 1.0:
+        raise ValueError(f"{name} must be in [0, 1], got {value!r}")
+
+
+def _rgb(name: str, value: object) -> None:
+    if (
+        not isinstance(value, tuple)
+        or len(value) != 3
+        or any(not isinstance(c, (int, float)) or not 0.0 <= c <= 1.0 for c in value)
+    ):
+        raise ValueError(f"{name} must be a tuple of 3 floats in [0, 1], got {value!r}")
+
+
+def _range(name: str, value: object, lo: float = -math.inf, hi: float = math.inf) -> None:
+    if not isinstance(value, tuple) or len(value) != 2:
+        raise ValueError(f"{name} must be a tuple (low, high), got {value!r}")
+    for v in value:
+        _finite(name, v)
+    if value[0] > value[1] or value[0] < lo or value[1] > hi:
+        raise ValueError(
+            f"{name} must be (low, high) with {lo} <= low <= high <= {hi}, got {value!r}"
+        )
+
+
+@dataclass(frozen=True)
+class SceneConfig:
+    """Geometry and base colours of the rendered world (all sizes in metres).
+
+    Attributes:
+        leader_size_m: Leader body (ROSbot 2 Pro) length, width, height.
+        follower_size_m: Follower body (Jackal) length, width, height.
+        leader_rgb: Base colour of the leader's body (RGB in [0, 1]).
+        follower_rgb: Body colours of followers 1, 2, ... (cycled for longer chains).
+        ground_rgb: Colour of the ground.
+        track_rgb: Colour of the track's surface.
+        line_rgb: Colour of the track's edge lines.
+        wall_rgb: Colour of the arena walls.
+        track_width_m: Width of the drawn track (the leader drives its centre line).
+        line_width_m: Width of each edge line.
+        arena_margin_m: Ground extends this far beyond the track on every side; walls stand
+            at its border.
+        wall_height_m: Height of the arena walls.
+        track_points: Points along the track's centre line used to draw it.
+    """
+
+    leader_size_m: tuple[float, float, float] = (0.24, 0.20, 0.15)
+    follower_size_m: tuple[float, float, float] = (0.51, 0.43, 0.25)
+    leader_rgb: RGB = (0.85, 0.06, 0.06)
+    follower_rgb: tuple[RGB, ...] = (
+        (0.95, 0.75, 0.05),
+        (0.10, 0.55, 0.95),
+        (0.60, 0.25, 0.85),
+        (0.10, 0.75, 0.65),
+    )
+    ground_rgb: RGB = (0.42, 0.48, 0.38)
+    track_rgb: RGB = (0.22, 0.22, 0.24)
+    line_rgb: RGB = (0.92, 0.92, 0.92)
+    wall_rgb: RGB = (0.78, 0.74, 0.66)
+    track_width_m: float = 1.8
+    line_width_m: float = 0.06
+    arena_margin_m: float = 6.0
+    wall_height_m: float = 0.8
+    track_points: int = 80
+
+    def __post_init__(self) -> None:
+        for name in ("leader_size_m", "follower_size_m"):
+            value = getattr(self, name)
+            if not isinstance(value, tuple) or len(value) != 3:
+                raise ValueError(f"{name} must be (length, width, height), got {value!r}")
+            for v in value:
+                _positive(name, v)
+        for name in ("leader_rgb", "ground_rgb", "track_rgb", "line_rgb", "wall_rgb"):
+            _rgb(name, getattr(self, name))
+        if not isinstance(self.follower_rgb, tuple) or len(self.follower_rgb) == 0:
+            raise ValueError(
+                f"follower_rgb must be a non-empty tuple of RGB, got {self.follower_rgb!r}"
+            )
+        for colour in self.follower_rgb:
+            _rgb("follower_rgb", colour)
+        for name in ("track_width_m", "line_width_m", "arena_margin_m", "wall_height_m"):
+            _positive(name, getattr(self, name))
+        if self.line_width_m * 2 >= self.track_width_m:
+            raise ValueError(
+                f"line_width_m must be < track_width_m / 2, got {self.line_width_m!r} "
+                f"with track_width_m={self.track_width_m!r}"
+            )
+        if not isinstance(self.track_points, int) or self.track_points < 16:
+            raise ValueError(f"track_points must be an int >= 16, got {self.track_points!r}")
+
+
+@dataclass(frozen=True)
+class DepthNoiseConfig:
+    """Degradation of the metric depth image (an active-stereo RGB-D sensor's error model).
+
+    A stereo sensor measures disparity; a disparity error maps to a depth error that grows
+    with the square of the depth z. Noise is therefore ``z^2`` times the sum of a per-pixel
+    component and a spatially smooth one (a coarse grid of normals, bilinearly upsampled,
+    drawn anew each frame), plus a small constant floor. Pixels outside
+    ``[min_range_m, max_range_m]`` (including those that see no surface), a random fraction
+    of the rest, and a fraction of the pixels at depth discontinuities ("flying pixels")
+    have no measurement and are set to **0.0**, as RealSense / Kinect drivers do.
+
+    Attributes:
+        enabled: Apply noise (False: exact depth, still with out-of-range pixels set to 0).
+        floor_std_m: Constant per-pixel std, m.
+        pixel_std_quad: Per-pixel std coefficient, 1/m (std = coeff * z^2).
+        smooth_std_quad: Std coefficient of the spatially smooth component, 1/m.
+        smooth_grid: Rows and columns of the smooth component's coarse grid.
+        min_range_m: Closest measurable depth, m.
+        max_range_m: Farthest measurable depth, m.
+        dropout_prob: Probability that a valid pixel is missing.
+        edge_dropout_prob: Probability that a pixel at a depth discontinuity is missing.
+        edge_jump_rel: A pixel is at a discontinuity when a 4-neighbour's depth differs by
+            more than this fraction of its own depth.
+    """
+
+    enabled: bool = True
+    floor_std_m: float = 0.002
+    pixel_std_quad: float = 0.008
+    smooth_std_quad: float = 0.004
+    smooth_grid: tuple[int, int] = (3, 4)
+    min_range_m: float = 0.15
+    max_range_m: float = 8.0
+    dropout_prob: float = 0.01
+    edge_dropout_prob: float = 0.35
+    edge_jump_rel: float = 0.1
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.enabled, bool):
+            raise ValueError(f"enabled must be a bool, got {self.enabled!r}")
+        for name in ("floor_std_m", "pixel_std_quad", "smooth_std_quad"):
+            _non_negative(name, getattr(self, name))
+        grid = self.smooth_grid
+        if (
+            not isinstance(grid, tuple)
+            or len(grid) != 2
+            or any(not isinstance(v, int) or v < 2 for v in grid)
+        ):
+            raise ValueError(f"smooth_grid must be (rows, cols) of ints >= 2, got {grid!r}")
+        _positive("min_range_m", self.min_range_m)
+        _positive("max_range_m", self.max_range_m)
+        if self.min_range_m >= self.max_range_m:
+            raise ValueError(
+                f"min_range_m must be < max_range_m, got {self.min_range_m!r} >= "
+                f"{self.max_range_m!r}"
+            )
+        _probability("dropout_prob", self.dropout_prob)
+        _probability("edge_dropout_prob", self.edge_dropout_prob)
+        _positive("edge_jump_rel", self.edge_jump_rel)
+
+
+@dataclass(frozen=True)
+class ImageNoiseConfig:
+    """Degradation and randomisation of the RGB image.
+
+    Per episode (on reset), when ``randomize`` is True: the light's direction, the ambient,
+    diffuse and specular coefficients, and every object's colour (a per-channel gain of
+    ``1 +- colour_jitter``; the leader's hue is kept within ``leader_hue_jitter``) are
+    drawn anew. Per frame: a global exposure gain ``1 +- exposure_jitter`` and Gaussian
+    pixel noise of std ``pixel_std`` (intensity levels out of 255).
+
+    Attributes:
+        randomize: Draw lighting and colours per episode (False: the defaults, fixed).
+        pixel_std: Std of the per-pixel RGB noise, intensity levels.
+        exposure_jitter: Half width of the per-frame global gain.
+        colour_jitter: Half width of the per-episode per-channel colour gain.
+        leader_hue_jitter: Half width of the leader's per-channel gain (kept small so its
+            colour stays distinctive).
+        light_elevation_deg: Range of the light's elevation above the horizon, degrees.
+        ambient_range: Range of the ambient coefficient.
+        diffuse_range: Range of the diffuse coefficient.
+        specular_range: Range of the specular coefficient.
+        shadows: Let the tiny renderer cast shadows (slower, about 2x).
+    """
+
+    randomize: bool = True
+    pixel_std: float = 2.0
+    exposure_jitter: float = 0.05
+    colour_jitter: float = 0.12
+    leader_hue_jitter: float = 0.06
+    light_elevation_deg: tuple[float, float] = (25.0, 85.0)
+    ambient_range: tuple[float, float] = (0.45, 0.75)
+    diffuse_range: tuple[float, float] = (0.3, 0.6)
+    specular_range: tuple[float, float] = (0.0, 0.15)
+    shadows: bool = False
+
+    def __post_init__(self) -> None:
+        for name in ("randomize", "shadows"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"{name} must be a bool, got {getattr(self, name)!r}")
+        _non_negative("pixel_std", self.pixel_std)
+        for name in ("exposure_jitter", "colour_jitter", "leader_hue_jitter"):
+            value = getattr(self, name)
+            _non_negative(name, value)
+            if value >= 1:
+                raise ValueError(f"{name} must be < 1, got {value!r}")
+        _range("light_elevation_deg", self.light_elevation_deg, 0.0, 90.0)
+        for name in ("ambient_range", "diffuse_range", "specular_range"):
+            _range(name, getattr(self, name), 0.0, 2.0)
+
+
+@dataclass(frozen=True)
+class RenderConfig:
+    """Everything the camera backend adds to a :class:`~lf_env.config.WorldConfig`.
+
+    Attributes:
+        scene: Geometry and colours.
+        depth: Depth-image degradation.
+        image: RGB degradation and randomisation.
+        near_m: Near clipping plane of the projection, m.
+        far_m: Far clipping plane, m (pixels beyond it see no surface).
+    """
+
+    scene: SceneConfig = field(default_factory=SceneConfig)
+    depth: DepthNoiseConfig = field(default_factory=DepthNoiseConfig)
+    image: ImageNoiseConfig = field(default_factory=ImageNoiseConfig)
+    near_m: float = 0.05
+    far_m: float = 30.0
+
+    def __post_init__(self) -> None:
+        for name, cls in (
+            ("scene", SceneConfig),
+            ("depth", DepthNoiseConfig),
+            ("image", ImageNoiseConfig),
+        ):
+            if not isinstance(getattr(self, name), cls):
+                raise ValueError(
+                    f"{name} must be a {cls.__name__}, got {type(getattr(self, name)).__name__}"
+                )
+        _positive("near_m", self.near_m)
+        _positive("far_m", self.far_m)
+        if self.near_m >= self.far_m:
+            raise ValueError(f"near_m must be < far_m, got {self.near_m!r} >= {self.far_m!r}")
+        if self.depth.max_range_m > self.far_m:
+            raise ValueError(
+                f"depth.max_range_m ({self.depth.max_range_m!r}) must be <= far_m ({self.far_m!r})"
+            )
+
+    @classmethod
+    def clean(cls) -> RenderConfig:
+        """No noise and no randomisation (exact images, for tests and debugging)."""
+        return cls(
+            depth=DepthNoiseConfig(enabled=False, dropout_prob=0.0, edge_dropout_prob=0.0),
+            image=ImageNoiseConfig(randomize=False, pixel_std=0.0, exposure_jitter=0.0),
+        )

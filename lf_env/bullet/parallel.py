@@ -1,0 +1,173 @@
+"""PettingZoo parallel camera environment: a leader and a chain of camera-equipped followers."""
+
+from __future__ import annotations
+
+import functools
+from typing import Any
+
+import numpy as np
+from gymnasium import spaces
+from pettingzoo import ParallelEnv
+
+from lf_env.bullet.config import RenderConfig
+from lf_env.bullet.env import (
+    RENDER_MODES,
+    camera_info,
+    camera_observation,
+    camera_observation_space,
+)
+from lf_env.bullet.rig import CameraRig
+from lf_env.bullet.sensor import Frame
+from lf_env.config import WorldConfig
+from lf_env.parallel_env import LEADER, LeaderFollowerParallelEnv
+
+__all__ = ["CameraParallelEnv"]
+
+
+class CameraParallelEnv(ParallelEnv):
+    """A leader and ``num_followers`` followers, each follower seeing its predecessor.
+
+    ## Description
+
+    :class:`lf_env.parallel_env.LeaderFollowerParallelEnv` (same agents, actions, rewards,
+    episode ends, dynamics, scenario and seeds) with each follower's perception estimate
+    replaced by the rendered RGB-D view of its camera. Follower i's camera sees robot i-1
+    (follower 1 sees the red leader; follower k >= 2 sees follower k-1, whose body colour
+    is the (k-1)-th of :attr:`lf_env.bullet.config.SceneConfig.follower_rgb`).
+
+    ## Observation Spaces
+
+    * followers: the ``Dict`` of :class:`lf_env.bullet.env.LeaderFollowerCameraEnv`
+      (``rgb``, ``depth``, ``heading_imu``, ``heading_pred``, ``u_pred``, ``setpoint``, and
+      ``leader_mask`` = the predecessor's segmentation with ``with_mask=True``);
+    * leader: ``Box(6,)`` as in the fast backend.
+
+    ## Info
+
+    Followers: the fast backend's keys with the camera changes of
+    :class:`~lf_env.bullet.env.LeaderFollowerCameraEnv` (``surrogate_x_hat`` instead of
+    ``x_hat``, ``camera_intrinsics``, ``camera_extrinsics``, ...). Leader: as the fast
+    backend.
+
+    ## Arguments
+
+    ``num_followers``, ``leader_mode``, ``config`` or keyword overrides (as the fast
+    backend), ``render_config`` (:class:`~lf_env.bullet.config.RenderConfig`),
+    ``with_mask``, ``render_mode`` (``None``, ``"rgb_array"``: chase view behind follower
+    1, or ``"human"``: pybullet GUI window).
+
+    Seeding: ``reset(seed=s)`` seeds the core and the image noise; the same seed and
+    actions give identical images.
+
+    ## Version History
+
+    * v0: initial version.
+    """
+
+    metadata = {
+        "render_modes": RENDER_MODES,
+        "name": "leader_follower_camera_v0",
+        "is_parallelizable": True,
+    }
+
+    def __init__(
+        self,
+        num_followers: int | None = None,
+        leader_mode: str = "scripted",
+        config: WorldConfig | None = None,
+        render_mode: str | None = None,
+        render_config: RenderConfig | None = None,
+        with_mask: bool = False,
+        **overrides,
+    ) -> None:
+        if render_mode not in (None, "rgb_array", "human"):
+            raise ValueError(
+                f"render_mode must be None, 'rgb_array' or 'human', got {render_mode!r}"
+            )
+        if render_config is not None and not isinstance(render_config, RenderConfig):
+            raise ValueError(
+                f"render_config must be a RenderConfig, got {type(render_config).__name__}"
+            )
+        self._inner = LeaderFollowerParallelEnv(
+            num_followers=num_followers, leader_mode=leader_mode, config=config, **overrides
+        )
+        self.config = self._inner.config
+        self.leader_mode = leader_mode
+        self.render_mode = render_mode
+        self.render_config = render_config or RenderConfig()
+        self.with_mask = bool(with_mask)
+        self.followers = list(self._inner.followers)
+        self.possible_agents = list(self._inner.possible_agents)
+        self.agents: list[str] = []
+        self.state_space = self._inner.state_space
+        self.rig = CameraRig(self.config, self.render_config, gui=render_mode == "human")
+        self._follower_obs = camera_observation_space(
+            self.config, self.render_config, self.with_mask
+        )
+        self._rng = np.random.default_rng()
+        self.frames: list[Frame] = []
+        self._poses: np.ndarray | None = None
+
+    @functools.cache  # noqa: B019 - spaces are fixed per instance
+    def observation_space(self, agent: str) -> spaces.Space:
+        if agent == LEADER:
+            return self._inner.observation_space(agent)
+        if agent not in self.possible_agents:
+            raise ValueError(f"unknown agent {agent!r}; agents are {self.possible_agents}")
+        return self._follower_obs
+
+    @functools.cache  # noqa: B019
+    def action_space(self, agent: str) -> spaces.Space:
+        return self._inner.action_space(agent)
+
+    @property
+    def control_affine_model(self):
+        """The follower's model for safety filters (as the fast backend's env)."""
+        from lf_env.model import LeaderFollowerModel
+
+        return LeaderFollowerModel.from_config(self.config)
+
+    @property
+    def camera(self):
+        """The followers' (shared) :class:`~lf_env.bullet.camera.CameraModel`."""
+        return self.rig.camera
+
+    def reset(self, seed: int | None = None, options: dict | None = None):
+        if seed is not None:
+            self._rng = np.random.default_rng(seed)
+        obs, infos = self._inner.reset(seed=seed, options=options)
+        self.rig.new_episode(self._rng)
+        self.agents = list(self._inner.agents)
+        return self._observe(obs, infos)
+
+    def step(self, actions: dict[str, Any]):
+        obs, rewards, terminations, truncations, infos = self._inner.step(actions)
+        obs, infos = self._observe(obs, infos)
+        self.agents = list(self._inner.agents)
+        return obs, rewards, terminations, truncations, infos
+
+    def _observe(self, obs: dict, infos: dict) -> tuple[dict, dict]:
+        poses = [infos[LEADER]["pose"]] + [infos[f]["pose"] for f in self.followers]
+        self._poses = np.stack(poses)
+        self.frames = self.rig.capture(self._poses, self._rng, masks=self.with_mask)
+        obs, infos = dict(obs), dict(infos)
+        for name, frame in zip(self.followers, self.frames, strict=True):
+            obs[name] = camera_observation(obs[name], frame, self.with_mask)
+            infos[name] = camera_info(infos[name], self.rig, frame, self.with_mask)
+        return obs, infos
+
+    def state(self) -> np.ndarray:
+        """World poses of all robots, flattened ``[3 (N+1)]`` float32."""
+        return self._inner.state()
+
+    def render(self):
+        if self._poses is None or self.render_mode is None:
+            return None
+        if self.render_mode == "human":
+            self.rig.scene.follow_in_gui(self._poses[1])
+            return None
+        return self.rig.chase_view(self._poses)
+
+    def close(self) -> None:
+        self.rig.close()
+        self._inner.close()

@@ -1,0 +1,159 @@
+"""Leader detection on the RGB image: colour segmentation in HSV and the largest blob.
+
+A real image method, not the simulator's segmentation: a pixel is a leader candidate when
+its hue is within ``hue_tol_deg`` of the leader's (saturated red by default), and it is
+saturated and bright enough; the box is the bounding box of the largest 8-connected
+candidate blob. Works batched on ``[B, H, W, 3]`` uint8 images (numpy + scipy.ndimage,
+no torch).
+
+Box convention: ``(u0, v0, u1, v1)`` in pixels, ``u`` the column and ``v`` the row, with
+``u1``/``v1`` exclusive (one past the last pixel), so the box's continuous centre is
+``((u0 + u1) / 2, (v0 + v1) / 2)`` in the image coordinates of
+:mod:`lf_env.bullet.camera`.
+
+Where it fails, and why that matters: when the leader is partly outside the image, the
+box is cut at the image border, so its centre is biased toward the image centre (SPEC
+section 9). When too few pixels remain (``min_area_px``), nothing is detected.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import ndimage
+
+__all__ = ["LEADER_RED", "ColourTarget", "Detections", "colour_mask", "detect"]
+
+
+@dataclass(frozen=True)
+class ColourTarget:
+    """An HSV colour window.
+
+    Attributes:
+        hue_deg: Hue at the window's centre, degrees in [0, 360).
+        hue_tol_deg: Half width of the hue window, degrees.
+        min_saturation: Lowest saturation (max - min) / max, in [0, 1].
+        min_value: Lowest value max / 255, in [0, 1].
+    """
+
+    hue_deg: float = 0.0
+    hue_tol_deg: float = 20.0
+    min_saturation: float = 0.55
+    min_value: float = 0.10
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.hue_deg < 360.0:
+            raise ValueError(f"hue_deg must be in [0, 360), got {self.hue_deg!r}")
+        if not 0.0 < self.hue_tol_deg <= 180.0:
+            raise ValueError(f"hue_tol_deg must be in (0, 180], got {self.hue_tol_deg!r}")
+        for name in ("min_saturation", "min_value"):
+            value = getattr(self, name)
+            if not 0.0 <= value <= 1.0:
+                raise ValueError(f"{name} must be in [0, 1], got {value!r}")
+
+
+#: The leader's default colour window (the camera backend's saturated-red ROSbot).
+LEADER_RED = ColourTarget()
+
+# 8-connectivity inside each image, never across the batch axis.
+_STRUCTURE = np.zeros((3, 3, 3), dtype=bool)
+_STRUCTURE[1] = True
+
+
+@dataclass
+class Detections:
+    """Detector output for a batch.
+
+    Attributes:
+        boxes: ``[B, 4]`` float (u0, v0, u1, v1) px; -1 where nothing was found.
+        found: ``[B]`` bool.
+        area_px: ``[B]`` int, pixels of the chosen blob (0 when not found).
+        mask: ``[B, H, W]`` bool, pixels of the chosen blob.
+    """
+
+    boxes: np.ndarray
+    found: np.ndarray
+    area_px: np.ndarray
+    mask: np.ndarray
+
+    @property
+    def centers(self) -> np.ndarray:
+        """``[B, 2]`` continuous box centres (u, v) px (NaN where not found)."""
+        c = np.stack(
+            [
+                0.5 * (self.boxes[:, 0] + self.boxes[:, 2]),
+                0.5 * (self.boxes[:, 1] + self.boxes[:, 3]),
+            ],
+            axis=-1,
+        )
+        return np.where(self.found[:, None], c, np.nan)
+
+
+def colour_mask(rgb: np.ndarray, target: ColourTarget = LEADER_RED) -> np.ndarray:
+    """Pixels inside the HSV window.
+
+    Args:
+        rgb: ``[..., H, W, 3]`` uint8 images.
+        target: Colour window.
+
+    Returns:
+        ``[..., H, W]`` bool.
+    """
+    rgb = np.asarray(rgb)
+    if rgb.dtype != np.uint8 or rgb.shape[-1] != 3:
+        raise ValueError(f"rgb must be uint8 [..., H, W, 3], got {rgb.dtype} {rgb.shape}")
+    img = rgb.astype(np.int16)
+    r, g, b = img[..., 0], img[..., 1], img[..., 2]
+    mx = np.maximum(np.maximum(r, g), b)
+    mn = np.minimum(np.minimum(r, g), b)
+    chroma = mx - mn
+    ok = (mx >= target.min_value * 255.0) & (chroma >= target.min_saturation * mx) & (chroma > 0)
+    safe = np.where(chroma > 0, chroma, 1).astype(np.float32)
+    # Hue in degrees, the usual piecewise formula.
+    hue = np.where(
+        mx == r,
+        np.mod((g - b) / safe, 6.0),
+        np.where(mx == g, (b - r) / safe + 2.0, (r - g) / safe + 4.0),
+    ) * np.float32(60.0)
+    diff = np.abs(np.mod(hue - target.hue_deg + 180.0, 360.0) - 180.0)
+    return ok & (diff <= target.hue_tol_deg)
+
+
+def detect(rgb: np.ndarray, target: ColourTarget = LEADER_RED, min_area_px: int = 3) -> Detections:
+    """Detect the target in a batch of images.
+
+    Args:
+        rgb: ``[B, H, W, 3]`` (or one ``[H, W, 3]``) uint8 images.
+        target: Colour window of the target.
+        min_area_px: Smallest blob accepted as a detection, px.
+
+    Returns:
+        The detections (batched even for a single image).
+    """
+    rgb = np.asarray(rgb)
+    if rgb.ndim == 3:
+        rgb = rgb[None]
+    if rgb.ndim != 4:
+        raise ValueError(f"rgb must be [B, H, W, 3] or [H, W, 3], got shape {rgb.shape}")
+    cand = colour_mask(rgb, target)
+    b = cand.shape[0]
+    labels, num = ndimage.label(cand, structure=_STRUCTURE)
+    boxes = np.full((b, 4), -1.0)
+    found = np.zeros(b, dtype=bool)
+    area = np.zeros(b, dtype=np.int64)
+    chosen = np.zeros(b, dtype=np.int64)
+    if num > 0:
+        sizes = np.bincount(labels.ravel(), minlength=num + 1)
+        slices = ndimage.find_objects(labels)
+        for lab, sl in enumerate(slices, start=1):
+            i = sl[0].start
+            if sizes[lab] > area[i]:
+                area[i], chosen[i] = sizes[lab], lab
+                boxes[i] = (sl[2].start, sl[1].start, sl[2].stop, sl[1].stop)
+        found = area >= min_area_px
+        boxes[~found] = -1.0
+        area[~found] = 0
+        chosen[~found] = 0
+    mask = (labels == chosen[:, None, None]) & (chosen[:, None, None] > 0)
+    return Detections(boxes=boxes, found=found, area_px=area, mask=mask)

@@ -1,0 +1,286 @@
+"""The perception pipeline x_hat = pi_theta(y) and a Gymnasium wrapper that runs it.
+
+Per image (batched):
+
+1. **detect** the leader by colour (:mod:`perception.detector`); no blob -> invalid;
+2. **bearing** phi_hat: the bearing network's predicted bin centre (the paper), or with
+   ``bearing="box"`` the geometric bearing of the box centre through the intrinsics;
+3. **range** L_hat: mean valid depth inside the (central half of the) box, converted from
+   z-depth to distance along the line of sight and corrected by the leader's
+   surface-to-centre distance (:mod:`perception.range`; the paper's plain mean depth in the
+   full box is ``range_box="full", euclidean=False, surface_offset_m=0``);
+4. **leader bearing** alpha_hat = wrap(theta_pred - theta_imu - phi_hat) (SPEC section 2
+   sign; theta_pred is the predecessor's broadcast heading, theta_imu the own IMU's).
+
+:class:`PerceptionWrapper` turns :class:`lf_env.bullet.LeaderFollowerCameraEnv` into an
+env with the fast backend's observation vector (layout :data:`lf_env.core.OBS_FIELDS`), so
+shields and nominal policies read the real pipeline's estimate exactly as they read the
+surrogate's.
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from lf_env.config import CameraConfig
+from lf_env.core import OBS_DIM, OBS_INDEX
+from lf_env.geometry import wrap_angle
+from perception.detector import LEADER_RED, ColourTarget, detect
+from perception.range import box_mean_depth, central_boxes, range_from_depth
+
+__all__ = ["PerceptionPipeline", "PerceptionResult", "PerceptionWrapper", "PipelineConfig"]
+
+
+@dataclass(frozen=True)
+class PipelineConfig:
+    """Choices of the perception pipeline.
+
+    Attributes:
+        bearing: ``"net"`` (bearing classifier, the paper) or ``"box"`` (box centre).
+        range_box: ``"central"`` (the box's central half: less background) or ``"full"``.
+        central_fraction: Size of the central box relative to the full one.
+        euclidean: Convert the mean z-depth to distance with cos(phi_hat).
+        surface_offset_m: Added to the range: the leader's visible surface lies about half
+            its length (0.12 m from behind) or width (0.10 m from the side) short of its
+            centre; 0.12 m is the measured mean offset of the default estimator (central
+            box, Euclidean; perception/README.md).
+        min_area_px: Smallest colour blob accepted as the leader, px.
+        target: The leader's colour window.
+        weights: Bearing-network weights (``None``: the shipped ones).
+    """
+
+    bearing: str = "net"
+    range_box: str = "central"
+    central_fraction: float = 0.5
+    euclidean: bool = True
+    surface_offset_m: float = 0.12
+    min_area_px: int = 3
+    target: ColourTarget = field(default_factory=lambda: LEADER_RED)
+    weights: str | Path | None = None
+
+    def __post_init__(self) -> None:
+        if self.bearing not in ("net", "box"):
+            raise ValueError(f"bearing must be 'net' or 'box', got {self.bearing!r}")
+        if self.range_box not in ("central", "full"):
+            raise ValueError(f"range_box must be 'central' or 'full', got {self.range_box!r}")
+        if not 0.0 < self.central_fraction <= 1.0:
+            raise ValueError(f"central_fraction must be in (0, 1], got {self.central_fraction!r}")
+        if not isinstance(self.min_area_px, int) or self.min_area_px < 1:
+            raise ValueError(f"min_area_px must be an int >= 1, got {self.min_area_px!r}")
+
+
+@dataclass
+class PerceptionResult:
+    """Everything the pipeline computed for a batch of B images.
+
+    Attributes:
+        x_hat: ``[B, 3]`` [L_hat, alpha_hat, phi_hat] (NaN where not valid).
+        valid: ``[B]`` the leader was detected (and had valid depth).
+        boxes: ``[B, 4]`` detector boxes (u0, v0, u1, v1), -1 where none.
+        phi_box: ``[B]`` geometric bearing of the box centre, rad.
+        phi_net: ``[B]`` bearing network's bin centre, rad (NaN with ``bearing="box"``).
+        mean_z: ``[B]`` mean z-depth inside the range box, m.
+    """
+
+    x_hat: np.ndarray
+    valid: np.ndarray
+    boxes: np.ndarray
+    phi_box: np.ndarray
+    phi_net: np.ndarray
+    mean_z: np.ndarray
+
+
+class PerceptionPipeline:
+    """Batched perception: RGB-D + headings -> relative-state estimate.
+
+    Args:
+        camera: The camera the images come from (intrinsics, resolution).
+        config: Pipeline choices.
+        model: A bearing network to use instead of loading ``config.weights``.
+
+    Raises:
+        perception.bearing_net.WeightsError: the weights are missing or corrupted.
+        ImportError: ``bearing="net"`` and torch is not installed.
+    """
+
+    def __init__(
+        self,
+        camera: CameraConfig | None = None,
+        config: PipelineConfig | None = None,
+        model: Any = None,
+    ) -> None:
+        from lf_env.bullet.camera import CameraModel
+
+        self.camera_config = camera or CameraConfig()
+        self.config = config or PipelineConfig()
+        self.camera = CameraModel(self.camera_config)
+        self.model = None
+        self.meta: dict[str, Any] = {}
+        if self.config.bearing == "net":
+            if model is None:
+                from perception.bearing_net import load_model
+
+                model, self.meta = load_model(self.config.weights)
+            self.model = model
+            net = model.config
+            if (net.width_px, net.height_px) != (
+                self.camera_config.width_px,
+                self.camera_config.height_px,
+            ):
+                warnings.warn(
+                    f"the bearing network was trained on {net.width_px}x{net.height_px} images "
+                    f"but the camera gives {self.camera_config.width_px}x"
+                    f"{self.camera_config.height_px}; its accuracy is unknown there. Retrain "
+                    "with `python -m perception.dataset --width W --height H` and "
+                    "`python -m perception.train`.",
+                    stacklevel=2,
+                )
+            if abs(net.psi_max_rad - self.camera_config.fov_rad / 2) > 1e-9:
+                raise ValueError(
+                    f"the bearing network's bins span psi_max = {net.psi_max_rad} rad, but "
+                    f"the camera's half FOV is {self.camera_config.fov_rad / 2} rad"
+                )
+
+    def estimate(
+        self,
+        rgb: np.ndarray,
+        depth: np.ndarray,
+        heading_imu: np.ndarray,
+        heading_pred: np.ndarray,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Estimate the relative state from a batch of observations.
+
+        Args:
+            rgb: ``[B, H, W, 3]`` uint8 images.
+            depth: ``[B, H, W]`` float depth, m (0 or NaN = missing).
+            heading_imu: ``[B]`` own IMU heading, rad.
+            heading_pred: ``[B]`` predecessor's broadcast heading, rad.
+
+        Returns:
+            ``(x_hat [B, 3], valid [B])``; ``x_hat`` is NaN where ``valid`` is False
+            (leader not detected, or no valid depth in its box).
+        """
+        res = self.run(rgb, depth, heading_imu, heading_pred)
+        return res.x_hat, res.valid
+
+    def run(
+        self,
+        rgb: np.ndarray,
+        depth: np.ndarray,
+        heading_imu: np.ndarray,
+        heading_pred: np.ndarray,
+    ) -> PerceptionResult:
+        """:meth:`estimate` with the intermediate results."""
+        rgb = np.asarray(rgb)
+        depth = np.asarray(depth)
+        if rgb.ndim != 4 or depth.shape != rgb.shape[:3]:
+            raise ValueError(
+                f"rgb must be [B, H, W, 3] and depth [B, H, W]; got {rgb.shape} and {depth.shape}"
+            )
+        b = rgb.shape[0]
+        heading_imu = np.asarray(heading_imu, dtype=float).reshape(b)
+        heading_pred = np.asarray(heading_pred, dtype=float).reshape(b)
+        cfg = self.config
+        det = detect(rgb, cfg.target, cfg.min_area_px)
+        phi_box = self.camera.bearing_of_column(det.centers[:, 0])
+        phi_net = np.full(b, np.nan)
+        if cfg.bearing == "net":
+            if det.found.any():
+                _, phi_net[det.found] = self.model.predict(rgb[det.found])
+            phi_hat = phi_net
+        else:
+            phi_hat = phi_box
+        boxes = (
+            central_boxes(det.boxes, cfg.central_fraction)
+            if cfg.range_box == "central"
+            else det.boxes
+        )
+        mean_z, _ = box_mean_depth(depth, boxes)
+        l_hat = range_from_depth(mean_z, phi_hat, cfg.euclidean, cfg.surface_offset_m)
+        alpha_hat = wrap_angle(heading_pred - heading_imu - phi_hat)
+        valid = det.found & np.isfinite(l_hat) & np.isfinite(phi_hat)
+        x_hat = np.stack([l_hat, alpha_hat, phi_hat], axis=-1)
+        x_hat[~valid] = np.nan
+        return PerceptionResult(x_hat, valid, det.boxes, phi_box, phi_net, mean_z)
+
+
+class PerceptionWrapper(gym.Wrapper):
+    """Run the perception pipeline on a camera env; observe like the fast backend.
+
+    The observation becomes the fast backend's ``Box(10,)`` vector (layout
+    :data:`lf_env.core.OBS_FIELDS`: x_hat, valid, heading_imu, heading_pred, u_pred,
+    setpoint), so :class:`lf_env.controllers.FormationController` and the safety
+    shields work unchanged. While the leader is not detected the last valid estimate is
+    held and ``valid`` is 0; ``info`` gains ``x_hat``, ``estimate_valid``,
+    ``steps_since_detection`` (0 when detected, counting up while held) and
+    ``leader_box`` (the detector's box, -1 when none).
+
+    At reset, if the leader is not detected there is nothing to hold: the estimate is the
+    prior "at the setpoint distance, in the image centre": ``[L_d, wrap(theta_pred -
+    theta_imu), 0]``, flagged invalid.
+
+    Args:
+        env: A :class:`lf_env.bullet.LeaderFollowerCameraEnv` (possibly wrapped).
+        pipeline: The pipeline (default: shipped weights, the env's camera).
+    """
+
+    def __init__(self, env: gym.Env, pipeline: PerceptionPipeline | None = None) -> None:
+        super().__init__(env)
+        space = env.observation_space
+        needed = ("rgb", "depth", "heading_imu", "heading_pred", "u_pred", "setpoint")
+        if not isinstance(space, gym.spaces.Dict) or any(k not in space.spaces for k in needed):
+            raise ValueError(
+                "PerceptionWrapper needs a camera env with a Dict observation holding "
+                f"{list(needed)}, got {space!r}"
+            )
+        from lf_env.gym_env import follower_observation_space
+
+        config = env.unwrapped.config
+        self.pipeline = pipeline or PerceptionPipeline(config.camera)
+        self.observation_space = follower_observation_space(config)
+        self._x_hat = np.zeros(3)
+        self._since = 0
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        obs, info = self.env.reset(seed=seed, options=options)
+        self._since = 0
+        return self._process(obs, info, reset=True)
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        obs, info = self._process(obs, info, reset=False)
+        return obs, reward, terminated, truncated, info
+
+    def _process(self, obs: dict, info: dict, reset: bool) -> tuple[np.ndarray, dict]:
+        th_imu = float(obs["heading_imu"][0])
+        th_pred = float(obs["heading_pred"][0])
+        res = self.pipeline.run(obs["rgb"][None], obs["depth"][None], [th_imu], [th_pred])
+        valid = bool(res.valid[0])
+        if valid:
+            self._x_hat = res.x_hat[0].copy()
+            self._since = 0
+        elif reset:
+            l_d = float(obs["setpoint"][0])
+            self._x_hat = np.array([l_d, float(wrap_angle(th_pred - th_imu)), 0.0])
+            self._since = 0
+        else:
+            self._since += 1
+        vec = np.empty(OBS_DIM, dtype=np.float32)
+        vec[OBS_INDEX["x_hat"]] = self._x_hat
+        vec[OBS_INDEX["valid"]] = float(valid)
+        for key in ("heading_imu", "heading_pred", "u_pred", "setpoint"):
+            vec[OBS_INDEX[key]] = obs[key]
+        # Keep the vector inside its Box even for an absurd range reading.
+        vec = np.clip(vec, self.observation_space.low, self.observation_space.high)
+        info = dict(info)
+        info["x_hat"] = self._x_hat.copy()
+        info["estimate_valid"] = valid
+        info["steps_since_detection"] = self._since
+        info["leader_box"] = res.boxes[0].copy()
+        return vec, info

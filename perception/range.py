@@ -1,0 +1,113 @@
+"""Range from the depth image: mean depth inside the leader's box (the paper) and variants.
+
+Depth images hold **z-depth**, the distance along the optical axis, not the distance from
+the camera: a point at bearing phi and horizontal distance r has ``z = r cos(phi)``. The
+paper's estimate, the mean depth in the box, is therefore short by the factor cos(phi)
+away from the image centre (6 % at the FOV edge, psi_max = 0.76 rad) and it measures the
+leader's visible *surface*, not its centre. :func:`range_from_depth` offers both
+corrections (``euclidean``: divide by cos(phi_hat); ``surface_offset_m``: add the distance
+from the visible surface to the body's centre); ``perception/README.md`` reports which
+is better, measured.
+
+Missing depth pixels (value 0.0, or NaN) are ignored. The box mean is computed with
+summed-area tables, batched, without a Python loop over images.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["box_mean_depth", "central_boxes", "range_from_depth"]
+
+
+def central_boxes(boxes: np.ndarray, fraction: float = 0.5) -> np.ndarray:
+    """The central part of each box (``fraction`` of its width and height), ``[B, 4]``.
+
+    The halved box keeps the leader's body and drops most of the background that a loose
+    or cut box mixes in. Boxes keep at least one pixel; -1 rows stay -1.
+    """
+    if not 0.0 < fraction <= 1.0:
+        raise ValueError(f"fraction must be in (0, 1], got {fraction!r}")
+    boxes = np.asarray(boxes, dtype=float)
+    cu = 0.5 * (boxes[:, 0] + boxes[:, 2])
+    cv = 0.5 * (boxes[:, 1] + boxes[:, 3])
+    hw = np.maximum(0.5 * fraction * (boxes[:, 2] - boxes[:, 0]), 0.5)
+    hh = np.maximum(0.5 * fraction * (boxes[:, 3] - boxes[:, 1]), 0.5)
+    out = np.stack(
+        [
+            np.floor(cu - hw + 0.5),
+            np.floor(cv - hh + 0.5),
+            np.ceil(cu + hw - 0.5),
+            np.ceil(cv + hh - 0.5),
+        ],
+        axis=-1,
+    )
+    out[:, 2] = np.maximum(out[:, 2], out[:, 0] + 1)
+    out[:, 3] = np.maximum(out[:, 3], out[:, 1] + 1)
+    return np.where(boxes[:, :1] < 0, -1.0, out)
+
+
+def box_mean_depth(depth: np.ndarray, boxes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Mean of the valid depth pixels inside each box.
+
+    Args:
+        depth: ``[B, H, W]`` depth, m; 0.0 or NaN = missing.
+        boxes: ``[B, 4]`` (u0, v0, u1, v1) px, exclusive upper corners; rows with u0 < 0
+            mean "no box".
+
+    Returns:
+        ``(mean_z [B], valid_px [B])``: NaN where the box is absent or has no valid pixel.
+    """
+    depth = np.asarray(depth, dtype=np.float64)
+    if depth.ndim == 2:
+        depth = depth[None]
+    boxes = np.asarray(boxes, dtype=float).reshape(-1, 4)
+    b, h, w = depth.shape
+    if boxes.shape[0] != b:
+        raise ValueError(f"need one box per image: {boxes.shape[0]} boxes for {b} images")
+    valid = np.isfinite(depth) & (depth > 0)
+    z = np.where(valid, depth, 0.0)
+    sat_z = np.zeros((b, h + 1, w + 1))
+    sat_n = np.zeros((b, h + 1, w + 1))
+    sat_z[:, 1:, 1:] = z.cumsum(axis=1).cumsum(axis=2)
+    sat_n[:, 1:, 1:] = valid.cumsum(axis=1).cumsum(axis=2)
+    present = boxes[:, 0] >= 0
+    bx = np.where(present[:, None], boxes, 0.0)
+    u0 = np.clip(bx[:, 0], 0, w).astype(int)
+    v0 = np.clip(bx[:, 1], 0, h).astype(int)
+    u1 = np.clip(bx[:, 2], 0, w).astype(int)
+    v1 = np.clip(bx[:, 3], 0, h).astype(int)
+    idx = np.arange(b)
+
+    def box_sum(sat):
+        return sat[idx, v1, u1] - sat[idx, v0, u1] - sat[idx, v1, u0] + sat[idx, v0, u0]
+
+    total, count = box_sum(sat_z), box_sum(sat_n)
+    count = np.where(present, count, 0.0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean = np.where(count > 0, total / np.maximum(count, 1.0), np.nan)
+    return mean, count.astype(np.int64)
+
+
+def range_from_depth(
+    mean_z: np.ndarray,
+    phi_hat: np.ndarray,
+    euclidean: bool = True,
+    surface_offset_m: float = 0.0,
+) -> np.ndarray:
+    """Turn a box's mean z-depth into the range estimate L_hat.
+
+    Args:
+        mean_z: ``[B]`` mean z-depth in the box, m.
+        phi_hat: ``[B]`` bearing estimate, rad (used when ``euclidean``).
+        euclidean: Divide by cos(phi_hat) (horizontal distance along the line of sight)
+            instead of using the z-depth as the paper does.
+        surface_offset_m: Added after the conversion: the distance from the leader's
+            visible surface to its centre.
+
+    Returns:
+        ``[B]`` L_hat, m.
+    """
+    mean_z = np.asarray(mean_z, dtype=float)
+    out = mean_z / np.cos(np.asarray(phi_hat, dtype=float)) if euclidean else mean_z.copy()
+    return out + surface_offset_m

@@ -1,0 +1,407 @@
+"""Tests for perception: detector, range, bearing network, pipeline, wrapper, training."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import warnings
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+from lf_env.bullet import CameraRig, LeaderFollowerCameraEnv, RenderConfig
+from lf_env.bullet.env import mask_bbox
+from lf_env.config import WorldConfig
+from lf_env.controllers import FormationController
+from lf_env.core import OBS_INDEX
+from lf_env.geometry import follower_pose_from_relative
+from perception.detector import ColourTarget, colour_mask, detect
+from perception.range import box_mean_depth, central_boxes, range_from_depth
+
+torch = pytest.importorskip("torch")
+
+from perception import bearing_net  # noqa: E402
+from perception.bearing_net import WeightsError, load_model  # noqa: E402
+from perception.pipeline import PerceptionPipeline, PerceptionWrapper, PipelineConfig  # noqa: E402
+
+D = 0.254
+PSI = 0.76
+
+
+def _render(n: int, seed: int, phi_lim: float = 0.6, l_range=(0.5, 3.0), rig=None):
+    """``n`` noisy frames of random fully-in-view poses: (rgb, depth, mask, x, poses)."""
+    rng = np.random.default_rng(seed)
+    own = rig is None
+    rig = rig or CameraRig(WorldConfig(), RenderConfig())
+    x = np.stack(
+        [rng.uniform(*l_range, n), rng.uniform(-1.0, 1.0, n), rng.uniform(-phi_lim, phi_lim, n)],
+        axis=1,
+    )
+    lead = np.stack([rng.uniform(0, 8, n), rng.uniform(-0.5, 0.5, n), rng.uniform(-3, 3, n)], 1)
+    poses = np.stack([lead, follower_pose_from_relative(lead, x, D)], axis=1)
+    frames = []
+    try:
+        for i in range(n):
+            rig.new_episode(rng)
+            frames.append(rig.capture(poses[i], rng, masks=True)[0])
+    finally:
+        if own:
+            rig.close()
+    rgb = np.stack([f.rgb for f in frames])
+    depth = np.stack([f.depth for f in frames])
+    mask = np.stack([f.mask for f in frames])
+    return rgb, depth, mask, x, poses
+
+
+@pytest.fixture(scope="module")
+def rendered():
+    return _render(80, seed=123)
+
+
+def _iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    iw = np.clip(np.minimum(a[:, 2], b[:, 2]) - np.maximum(a[:, 0], b[:, 0]), 0, None)
+    ih = np.clip(np.minimum(a[:, 3], b[:, 3]) - np.maximum(a[:, 1], b[:, 1]), 0, None)
+    inter = iw * ih
+    area = lambda r: (r[:, 2] - r[:, 0]) * (r[:, 3] - r[:, 1])  # noqa: E731
+    return inter / (area(a) + area(b) - inter)
+
+
+# ---------------------------------------------------------------- detector
+def test_detector_on_a_synthetic_image():
+    img = np.full((2, 72, 96, 3), 120, np.uint8)
+    img[0, 30:40, 10:25] = (200, 20, 15)
+    img[0, 5:7, 80:82] = (200, 20, 15)  # a smaller red blob: not the largest
+    det = detect(img)
+    assert det.found.tolist() == [True, False]
+    np.testing.assert_array_equal(det.boxes[0], [10, 30, 25, 40])
+    np.testing.assert_array_equal(det.boxes[1], [-1, -1, -1, -1])
+    assert det.area_px[0] == 150
+    np.testing.assert_allclose(det.centers[0], [17.5, 35.0])
+    # Other colours are not the leader; the hue window wraps around 0 degrees.
+    assert not colour_mask(np.array([[[240, 220, 20]]], np.uint8)).any()  # yellow
+    assert colour_mask(np.array([[[200, 10, 60]]], np.uint8)).all()  # hue ~ 343 deg
+
+
+def test_detector_matches_the_segmentation_box(rendered):
+    rgb, _, mask, _, _ = rendered
+    gt = np.stack([mask_bbox(m) for m in mask])
+    det = detect(rgb)
+    assert np.all(det.found)
+    iou = _iou(det.boxes, gt)
+    # The mask also covers the dark wheels under the red body, which colour ignores.
+    assert np.median(iou) > 0.7
+    assert np.mean(iou > 0.5) > 0.95
+
+
+def test_detector_validation():
+    with pytest.raises(ValueError, match="uint8"):
+        colour_mask(np.zeros((4, 4, 3), np.float32))
+    with pytest.raises(ValueError, match="hue_deg"):
+        ColourTarget(hue_deg=400.0)
+    with pytest.raises(ValueError, match=r"\[B, H, W, 3\]"):
+        detect(np.zeros((4, 4), np.uint8))
+
+
+# ------------------------------------------------------------------- range
+def test_box_mean_depth_ignores_missing_pixels():
+    depth = np.zeros((2, 10, 10))
+    depth[0, 2:6, 2:6] = 2.0
+    depth[0, 3, 3] = 0.0  # missing
+    depth[0, 4, 4] = np.nan  # missing
+    depth[0, 5, 5] = 4.0
+    boxes = np.array([[2, 2, 6, 6], [-1, -1, -1, -1]], float)
+    mean, n = box_mean_depth(depth, boxes)
+    assert n.tolist() == [14, 0]
+    assert mean[0] == pytest.approx((13 * 2.0 + 4.0) / 14)
+    assert np.isnan(mean[1])
+    np.testing.assert_array_equal(central_boxes(np.array([[0, 0, 8, 4.0]])), [[2, 1, 6, 3]])
+    assert range_from_depth(np.array([1.0]), np.array([np.pi / 3]))[0] == pytest.approx(2.0)
+    assert range_from_depth(np.array([1.0]), np.array([1.0]), euclidean=False)[0] == 1.0
+
+
+def test_range_from_rendered_depth(rendered):
+    rgb, depth, _, x, _ = rendered
+    pipe = PerceptionPipeline(config=PipelineConfig(bearing="box"))
+    res = pipe.run(rgb, depth, np.zeros(len(x)), np.zeros(len(x)))
+    err = res.x_hat[:, 0] - x[:, 0]
+    assert np.all(res.valid)
+    assert abs(np.median(err)) < 0.05
+    assert np.quantile(np.abs(err), 0.9) < 0.15
+
+
+# ------------------------------------------------------------- bearing net
+def test_bearing_net_shapes_and_bins():
+    net = bearing_net.BearingNet()
+    for h, w in ((72, 96), (224, 224)):
+        x = bearing_net.preprocess(np.zeros((2, h, w, 3), np.uint8))
+        assert x.shape == (2, 4, h, w)
+        assert net(x).shape == (2, 21)
+    from lf_env.sensors import bearing_bin_centers
+
+    np.testing.assert_allclose(net.config.bin_centers, bearing_bin_centers(PSI, 21))
+    assert bearing_net.bin_of(np.array([-2.0, 0.0, 0.7599, 2.0]), PSI, 21).tolist() == [
+        0,
+        10,
+        20,
+        20,
+    ]
+
+
+def test_shipped_model_accuracy_on_fresh_images():
+    model, meta = load_model()
+    assert meta["classes"] == 21
+    assert len(meta["bin_centers_rad"]) == 21
+    rgb, _, _, x, _ = _render(150, seed=98765, phi_lim=PSI - 0.1)
+    det = detect(rgb)
+    cls, _ = model.predict(rgb[det.found])
+    true = bearing_net.bin_of(x[det.found, 2], PSI, 21)
+    accuracy = np.mean(cls == true)
+    assert accuracy > 0.6  # chance is 1/21
+    assert np.mean(np.abs(cls - true) <= 1) > 0.95
+
+
+def test_training_smoke_run(tmp_path):
+    from perception.dataset import build_dataset
+    from perception.train import train
+
+    data = build_dataset(tmp_path / "data", 60, seed=5, progress=False)
+    meta = json.loads((data / "meta.json").read_text())
+    assert meta["n"] == 60
+    out = tmp_path / "w" / "net.pt"
+    small = bearing_net.NetConfig(dims=(8, 16, 16), depths=(1, 1, 1))
+    model, info = train(data, 1, out, batch_size=16, net=small, progress=False, threads=1)
+    assert out.is_file() and out.with_suffix(".json").is_file()
+    # Training flushes denormals to zero (process-wide) and must switch that back off.
+    assert (np.array([1e-310]) * np.array([1.0]))[0] > 0.0
+    loaded, meta = load_model(out)
+    assert meta["test_accuracy"] == info["test_accuracy"]
+    x = bearing_net.preprocess(np.zeros((1, 72, 96, 3), np.uint8))
+    torch.testing.assert_close(loaded(x), model(x))
+
+
+def test_missing_weights_say_what_to_do(tmp_path):
+    with pytest.raises(WeightsError, match=r"not found.*python -m perception.train"):
+        load_model(tmp_path / "nope.pt")
+    with pytest.raises(WeightsError, match="not found"):
+        PerceptionPipeline(config=PipelineConfig(weights=tmp_path / "nope.pt"))
+
+
+def test_corrupted_weights_say_what_to_do(tmp_path):
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"\x00garbage" * 50)
+    with pytest.raises(WeightsError, match=r"corrupted.*python -m perception.train"):
+        load_model(bad)
+    other = tmp_path / "other.pt"
+    torch.save({"weights": torch.zeros(3)}, other)
+    with pytest.raises(WeightsError, match="not a bearing-network weights file"):
+        load_model(other)
+    wrong = tmp_path / "wrong.pt"
+    net = bearing_net.BearingNet()
+    bearing_net.save_model(wrong, net, {})
+    payload = torch.load(wrong, weights_only=True)
+    payload["config"]["dims"] = [8, 8, 8]
+    torch.save(payload, wrong)
+    with pytest.raises(WeightsError, match="do not fit the network"):
+        load_model(wrong)
+
+
+def test_without_torch_the_error_names_the_extra():
+    code = (
+        "import sys; sys.modules['torch'] = None\n"
+        "import perception, perception.detector, perception.range\n"
+        "assert 'torch' not in [m for m in sys.modules if sys.modules[m] is not None]\n"
+        "from perception.pipeline import PerceptionPipeline, PipelineConfig\n"
+        "PerceptionPipeline(config=PipelineConfig(bearing='box'))\n"
+        "import perception.bearing_net\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert out.returncode != 0
+    assert "pip install 'lf-env[perception]'" in out.stderr
+
+
+# ---------------------------------------------------------------- pipeline
+def test_pipeline_estimates_the_relative_state(rendered):
+    rgb, depth, _, x, poses = rendered
+    pipe = PerceptionPipeline()
+    x_hat, valid = pipe.estimate(rgb, depth, poses[:, 1, 2], poses[:, 0, 2])
+    assert x_hat.shape == (len(x), 3) and valid.shape == (len(x),)
+    assert np.all(valid)
+    width = 2 * PSI / 21
+    assert np.mean(np.abs(x_hat[:, 2] - x[:, 2]) <= 1.5 * width) > 0.95
+    # alpha_hat = wrap(theta_pred - theta_imu - phi_hat): exact headings here.
+    err_a = np.angle(np.exp(1j * (x_hat[:, 1] - x[:, 1])))
+    np.testing.assert_allclose(err_a, -(x_hat[:, 2] - x[:, 2]), atol=1e-9)
+    assert np.median(np.abs(x_hat[:, 0] - x[:, 0])) < 0.08
+
+
+def test_leader_out_of_view_or_occluded_is_invalid():
+    import pybullet as p
+
+    rig = CameraRig(WorldConfig(), RenderConfig())
+    pipe = PerceptionPipeline()
+    try:
+        lead = np.array([2.0, 0.0, 0.0])
+        rng = np.random.default_rng(0)
+        frames = []
+        for x in ([1.5, -1.3, 1.3], [1.5, 1.3, -1.3], [1.5, 0.0, 0.0]):
+            pose = follower_pose_from_relative(lead, np.array(x), D)
+            frames.append(rig.capture(np.stack([lead, pose]), rng)[0])
+        # Fully occluded: a grey panel between the camera and the (in-view) leader.
+        cam = rig.camera.eye(pose)
+        vis = p.createVisualShape(
+            p.GEOM_BOX,
+            halfExtents=[0.02, 0.6, 0.5],
+            rgbaColor=[0.5, 0.5, 0.5, 1],
+            physicsClientId=rig.scene.client,
+        )
+        p.createMultiBody(
+            0, -1, vis, basePosition=[cam[0] + 0.6, cam[1], 0.4], physicsClientId=rig.scene.client
+        )
+        frames.append(rig.capture(np.stack([lead, pose]), rng)[0])
+    finally:
+        rig.close()
+    rgb = np.stack([f.rgb for f in frames])
+    depth = np.stack([f.depth for f in frames])
+    x_hat, valid = pipe.estimate(rgb, depth, np.zeros(4), np.zeros(4))
+    assert valid.tolist() == [False, False, True, False]
+    assert np.all(np.isnan(x_hat[~valid]))
+
+
+def test_pipeline_validation():
+    with pytest.raises(ValueError, match="bearing must be"):
+        PipelineConfig(bearing="magic")
+    with pytest.raises(ValueError, match="range_box"):
+        PipelineConfig(range_box="half")
+    pipe = PerceptionPipeline(config=PipelineConfig(bearing="box"))
+    with pytest.raises(ValueError, match=r"rgb must be \[B, H, W, 3\]"):
+        pipe.estimate(np.zeros((72, 96, 3), np.uint8), np.zeros((72, 96)), [0.0], [0.0])
+
+
+# ----------------------------------------------------------------- wrapper
+def test_perception_wrapper_observes_like_the_fast_backend():
+    env = PerceptionWrapper(LeaderFollowerCameraEnv())
+    fast = gym.make("LeaderFollower-v0")
+    assert env.observation_space == fast.observation_space
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)
+        check_env(env, skip_render_check=True)
+    obs, info = env.reset(seed=4)
+    f_obs, f_info = fast.reset(seed=4)
+    assert set(f_info) <= set(info)
+    ctrl = FormationController()
+    for _ in range(10):
+        obs, _, term, trunc, info = env.step(np.clip(ctrl(obs), -0.5, 2.0).astype(np.float32))
+    assert obs.shape == (10,) and obs.dtype == np.float32
+    assert info["estimate_valid"] and obs[OBS_INDEX["valid"]][0] == 1.0
+    np.testing.assert_allclose(obs[OBS_INDEX["x_hat"]], info["x_hat"], rtol=1e-6)
+    assert np.abs(info["x_hat"][0] - info["x_true"][0]) < 0.2
+    env.close()
+
+
+def test_perception_wrapper_holds_the_estimate_while_the_leader_is_lost():
+    env = PerceptionWrapper(LeaderFollowerCameraEnv(terminate_on_violation=False))
+    env.reset(seed=0)
+    held, lost = None, 0
+    for _ in range(40):  # spin in place: the leader leaves the image
+        _, _, _, _, info = env.step(np.array([0.0, 2.5], np.float32))
+        if not info["estimate_valid"]:
+            lost += 1
+            if held is None:
+                held = info["x_hat"]
+            np.testing.assert_array_equal(info["x_hat"], held)
+            assert info["steps_since_detection"] == lost
+            assert np.all(info["leader_box"] == -1)
+        elif held is not None:
+            break
+    assert lost >= 3
+    env.close()
+
+
+def test_perception_wrapper_rejects_other_envs():
+    with pytest.raises(ValueError, match="camera env with a Dict observation"):
+        PerceptionWrapper(gym.make("LeaderFollower-v0"))
+
+
+def test_safety_filter_runs_on_the_real_pipeline():
+    from safety_filters.wrappers import SafetyFilterWrapper
+
+    env = SafetyFilterWrapper(PerceptionWrapper(LeaderFollowerCameraEnv()), method="cbf")
+    obs, _ = env.reset(seed=1)
+    ctrl = FormationController()
+    for _ in range(5):
+        obs, _, _, _, info = env.step(np.clip(ctrl(obs), -0.5, 2.0).astype(np.float32))
+    assert info["safety_filter"]["feasible"]
+    env.close()
+    raw = SafetyFilterWrapper(LeaderFollowerCameraEnv(), method="cbf")
+    raw.reset(seed=1)
+    with pytest.raises(KeyError, match="x_hat"):
+        raw.step(np.array([0.5, 0.0], np.float32))
+    raw.close()
+
+
+def test_fit_recovers_known_surrogate_parameters():
+    from lf_env.config import SafeSetConfig, SensorConfig
+    from lf_env.sensors import NoiseState, perceive, visibility
+    from perception import fit as F
+
+    rng = np.random.default_rng(0)
+    n = 6000
+    x = np.stack(
+        [rng.uniform(0.5, 3.0, n), rng.uniform(-1, 1, n), rng.uniform(-0.9, 0.9, n)], axis=1
+    )
+    truth = SensorConfig(
+        leader_half_width_m=0.12,
+        bearing_noise_rad=0.01,
+        bearing_noise_cut_rad=0.04,
+        misclass_prob=0.05,
+        misclass_prob_cut=0.3,
+        range_noise_m=0.02,
+        range_noise_quad=0.01,
+        range_bias_cut=0.1,
+    )
+    noise = NoiseState.fresh(rng.standard_normal((n, 4)))
+    out = perceive(
+        x, np.zeros(n), np.zeros(n), noise, rng.uniform(size=(n, 2)), truth, SafeSetConfig()
+    )
+    det = out.detected
+    cls = bearing_net.bin_of(out.x_hat[det, 2], PSI, 21)
+    bfit = F.fit_bearing(x[det], cls, PSI, 21, half_widths=np.array([0.08, 0.12, 0.16]))
+    assert bfit.half_width_m == pytest.approx(0.12)
+    assert bfit.bearing_noise_rad == pytest.approx(0.01, rel=0.3)
+    assert bfit.misclass_prob == pytest.approx(0.05, abs=0.02)
+    assert bfit.misclass_prob_cut == pytest.approx(0.3, abs=0.12)
+    _, frac = visibility(x[det], PSI, 0.12)
+    rfit = F.fit_range(x[det, 0], out.x_hat[det, 0], 1.0 - frac)
+    assert rfit.range_noise_quad == pytest.approx(0.01, rel=0.15)
+    assert rfit.range_bias_cut == pytest.approx(0.1, abs=0.03)
+    _, frac_all = visibility(x, PSI, 0.12)
+    assert F.fit_detection(frac_all, det) == pytest.approx(truth.detect_min_visible, abs=0.02)
+    episode = np.repeat(np.arange(6), 1000)
+    series = np.zeros(n)
+    for t in range(1, n):
+        series[t] = 0.7 * series[t - 1] + rng.standard_normal()
+    assert F.autocorr_lag1(series, episode, np.ones(n, bool)) == pytest.approx(0.7, abs=0.05)
+
+
+@pytest.mark.slow
+def test_analysis_end_to_end(tmp_path):
+    from perception.analysis import analyse
+
+    res = analyse(
+        tmp_path, episodes=2, static=200, surrogate_episodes=5, progress=False, range_renders=100
+    )
+    for name in (
+        "heteroscedastic.png",
+        "errors.png",
+        "real_vs_surrogate.png",
+        "fitted_sensor_config.json",
+        "comparison.md",
+        "records.npz",
+    ):
+        assert (tmp_path / name).is_file()
+    from lf_env.config import SensorConfig, replace
+
+    replace(SensorConfig(), **res["result"]["sensor_config"])  # valid values

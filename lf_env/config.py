@@ -257,9 +257,19 @@ class SensorConfig:
     depth noise grows with L^2 and mixes in background once the box is cut; the bearing is
     quantised into ``num_bearing_bins`` classes over the FOV; errors are AR(1)-correlated.
 
+    The defaults are fitted (maximum likelihood per step, see ``perception.fit``) to the
+    real camera pipeline of the pybullet backend (HSV detector, central-box range, the
+    shipped ConvNeXt-style bearing net) in closed loop under the nominal controller:
+    ``python -m perception.analysis --out results/perception_analysis --episodes 30
+    --static 4000``. Notable findings of that fit: range noise grows with L^2 but slowly
+    (the box mean averages many pixels); the net shows little inward bias while the leader
+    is cut inside the FOV, and beyond the edge its estimate saturates at the last bin centre
+    (strongly inward); its closed-loop error autocorrelation is negative (quantisation limit
+    cycles), which an AR(1) cannot express, so the fitted correlation is 0.
+
     Attributes:
         leader_half_width_m: Half width of the leader's visible body, metres (ROSbot 2 Pro
-            is about 0.2 m wide and 0.24 m long; seen from a bearing its silhouette is wider).
+            is about 0.2 m wide and 0.24 m long).
         num_bearing_bins: Bearing classes over the FOV (paper: 21).
         bearing_noise_rad: Std of the classifier's pre-quantisation bearing noise when the
             leader is fully visible.
@@ -278,18 +288,18 @@ class SensorConfig:
             |phi_hat| <= psi_max (a bin centre cannot lie outside the image).
     """
 
-    leader_half_width_m: float = 0.14
+    leader_half_width_m: float = 0.11
     num_bearing_bins: int = 21
-    bearing_noise_rad: float = 0.015
-    bearing_noise_cut_rad: float = 0.06
-    misclass_prob: float = 0.03
-    misclass_prob_cut: float = 0.25
-    range_noise_m: float = 0.01
-    range_noise_quad: float = 0.012
-    range_bias_cut: float = 0.08
-    correlation: float = 0.8
+    bearing_noise_rad: float = 0.0079
+    bearing_noise_cut_rad: float = 0.025
+    misclass_prob: float = 0.0
+    misclass_prob_cut: float = 0.137
+    range_noise_m: float = 0.0145
+    range_noise_quad: float = 0.0021
+    range_bias_cut: float = 0.0431
+    correlation: float = 0.0
     heading_noise_rad: float = 0.01
-    detect_min_visible: float = 0.15
+    detect_min_visible: float = 0.01
     fov_margin_rad: float = 0.0
 
     def __post_init__(self) -> None:

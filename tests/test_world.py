@@ -192,18 +192,19 @@ def test_surrogate_error_is_biased_inward_when_cut():
     np.testing.assert_allclose(k, np.round(k), atol=1e-9)
 
 
-def test_range_noise_grows_with_distance():
-    sensor, ss = SensorConfig(correlation=0.0), SafeSetConfig()
-    rows = []
-    for dist in (0.6, 2.8):
-        n = 5000
+def test_range_noise_follows_the_quadratic_model():
+    """Range std = range_noise_m + range_noise_quad L^2 when the leader is fully visible."""
+    sensor, ss = SensorConfig(range_noise_m=0.01, range_noise_quad=0.01), SafeSetConfig()
+    n = 20000
+    for dist in (0.6, 1.5, 2.8):
         x = np.column_stack([np.full(n, dist), np.zeros(n), np.zeros(n)])
         draws = np.random.default_rng(3).normal(size=(n, 4))
-        out = perceive(
-            x, np.zeros(n), np.zeros(n), NoiseState.fresh(draws), np.full((n, 2), 0.9), sensor, ss
-        )
-        rows.append(np.std(out.x_hat[:, 0] - dist))
-    assert rows[1] > 5 * rows[0]
+        slip = np.full((n, 2), 0.9)
+        out = perceive(x, np.zeros(n), np.zeros(n), NoiseState.fresh(draws), slip, sensor, ss)
+        expected = 0.01 + 0.01 * dist * dist
+        err = out.x_hat[:, 0] - dist
+        assert abs(np.mean(err)) < 4 * expected / np.sqrt(n)
+        assert np.std(err) == pytest.approx(expected, rel=0.03)
 
 
 def test_rng_streams_uniform_and_normal_statistics():

@@ -3,6 +3,7 @@
 >>> from lf_env import leader_follower_v0
 >>> penv = leader_follower_v0.parallel_env(num_followers=2)   # parallel API
 >>> aec = leader_follower_v0.env(num_followers=2)             # AEC API (PettingZoo converter)
+>>> cam = leader_follower_v0.parallel_env(backend="pybullet")  # rendered RGB-D cameras
 
 See :class:`lf_env.parallel_env.LeaderFollowerParallelEnv` for spaces, rewards and info.
 """
@@ -13,12 +14,30 @@ from pettingzoo.utils.conversions import parallel_to_aec, parallel_to_aec_wrappe
 
 from lf_env.parallel_env import LeaderFollowerParallelEnv
 
-__all__ = ["env", "parallel_env", "raw_env"]
+__all__ = ["BACKENDS", "env", "parallel_env", "raw_env"]
 
 
-def parallel_env(**kwargs) -> LeaderFollowerParallelEnv:
-    """The parallel env; keyword arguments go to :class:`LeaderFollowerParallelEnv`."""
-    return LeaderFollowerParallelEnv(**kwargs)
+BACKENDS = ("fast", "pybullet")
+
+
+def parallel_env(backend: str = "fast", **kwargs):
+    """The parallel env.
+
+    Args:
+        backend: ``"fast"`` (the batched core with the surrogate perception,
+            :class:`LeaderFollowerParallelEnv`) or ``"pybullet"`` (each follower's rendered
+            RGB-D camera, :class:`lf_env.bullet.CameraParallelEnv`; imports pybullet).
+        **kwargs: Passed to the env class (``num_followers``, ``leader_mode``, ``config``,
+            ``render_mode``, world overrides; the camera env also takes ``render_config``
+            and ``with_mask``).
+    """
+    if backend == "fast":
+        return LeaderFollowerParallelEnv(**kwargs)
+    if backend == "pybullet":
+        from lf_env.bullet import CameraParallelEnv
+
+        return CameraParallelEnv(**kwargs)
+    raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
 
 
 def raw_env(**kwargs):

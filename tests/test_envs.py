@@ -227,3 +227,13 @@ def test_formation_controller_tracks_in_low_risk_segment():
         assert not term
         errs.append(abs(info["x_true"][0] - info["setpoint"][0]))
     assert np.mean(errs[-60:]) < 0.1
+
+
+def test_pettingzoo_pybullet_backend_through_the_factory():
+    penv = leader_follower_v0.parallel_env(backend="pybullet", num_followers=1)
+    obs, infos = penv.reset(seed=0)
+    assert obs["follower_1"]["rgb"].dtype == np.uint8
+    assert "x_true" in infos["follower_1"]
+    penv.close()
+    with pytest.raises(ValueError, match="backend must be one of"):
+        leader_follower_v0.parallel_env(backend="gazebo")

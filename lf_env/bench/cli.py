@@ -4,6 +4,11 @@
     lf-bench reproduce --trials 100 --calibration-runs 450 --followers 2 --seed 3 \\
         --out results/chain
     lf-bench sweep --seeds 0 1 2 3 4 --out results/seeds
+    lf-bench reproduce --backend pybullet --calibration-runs 100 --trials 20 \\
+        --out results/pybullet
+
+``--backend pybullet`` renders every follower's RGB-D camera and runs the real perception
+pipeline (needs pybullet and torch; LF_BENCH_RENDER_WORKERS render processes, default 2).
 
 Bad options give a one-line error and exit code 2.
 """
@@ -144,6 +149,7 @@ def _config(args, seed: int):
         buffer=args.buffer,
         collector=args.collector,
         safety_tol=args.safety_tol,
+        backend=args.backend,
     )
 
 
@@ -161,8 +167,6 @@ def _run_one(args, seed: int, out: Path) -> dict:
 def main(argv: list[str] | None = None) -> int:
     parser = _parser()
     args = parser.parse_args(argv)
-    if args.backend == "pybullet":
-        parser.exit(2, "lf-bench: error: --backend pybullet is not available yet (issue 5)\n")
     try:
         configs = [
             _config(args, s) for s in (args.seeds if args.command == "sweep" else [args.seed])

@@ -25,6 +25,7 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
+from lf_env.bench.camera_source import PerceptionSource, SurrogateSource
 from lf_env.config import SafeSetConfig, WorldConfig, replace
 from lf_env.controllers import formation_control
 from lf_env.core import World
@@ -41,6 +42,7 @@ from safety_filters import (
 
 __all__ = [
     "ALL_METHODS",
+    "BACKENDS",
     "COLLECTORS",
     "PAPER_METHODS",
     "Calibrations",
@@ -63,6 +65,8 @@ ALL_METHODS = (
 )
 PAPER_METHODS = ("nominal", "global_low", "global_high", "risk_aware")
 COLLECTORS = ("no_filter", "nominal", "oracle")
+#: Where the estimate comes from: the surrogate, or the camera pipeline on pybullet renders.
+BACKENDS = ("fast", "pybullet")
 
 
 @dataclass(frozen=True)
@@ -91,6 +95,9 @@ class ProtocolConfig:
             nothing a perception error does. 0 is the strict criterion.
         world: The world's configuration (termination is handled here, so
             ``terminate_on_violation`` is ignored).
+        backend: Where each follower's estimate comes from: ``"fast"`` (the batched
+            core's surrogate) or ``"pybullet"`` (its RGB-D camera rendered at the World's
+            poses and the real perception pipeline; lf_env.bench.camera_source).
     """
 
     trials: int = 100
@@ -109,8 +116,11 @@ class ProtocolConfig:
     qp_backend: str = "exact"
     safety_tol: float = 1e-3
     world: WorldConfig = field(default_factory=WorldConfig)
+    backend: str = "fast"
 
     def __post_init__(self) -> None:
+        if self.backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {BACKENDS}, got {self.backend!r}")
         for name in ("trials", "calibration_runs", "followers"):
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
@@ -248,6 +258,7 @@ def rollout(
     row_methods: Sequence[str],
     margins: dict[str, list[MarginSource]] | None = None,
     progress: Callable[[int], None] | None = None,
+    perception: PerceptionSource | None = None,
 ) -> Rollout:
     """Run one batch: row b uses method ``row_methods[b]`` and seed ``seeds[b]``.
 
@@ -257,6 +268,10 @@ def rollout(
         row_methods: ``[B]`` method names (:data:`ALL_METHODS`).
         margins: Method -> one margin source per follower, for the margin methods.
         progress: Called with the number of steps done since the last call.
+        perception: Where the estimate comes from (default: by ``config.backend``, the
+            surrogate or a :class:`~lf_env.bench.camera_source.CameraSource` built for
+            these seeds and closed at the end). Rows that are frozen and whose every
+            follower's trajectory is already cut (h(x) < 0 once) are marked not needed.
 
     Returns:
         The recorded arrays.
@@ -264,9 +279,27 @@ def rollout(
     wcfg = config.world_config()
     model = LeaderFollowerModel.from_config(wcfg)
     margins = margins or {}
+    world = World(wcfg, num_worlds=len(seeds))
+    owned = perception is None
+    if perception is None:
+        if config.backend == "pybullet":
+            from lf_env.bench.camera_source import CameraSource
+
+            perception = CameraSource(wcfg, seeds)
+        else:
+            perception = SurrogateSource()
+    try:
+        return _rollout(config, wcfg, model, world, seeds, row_methods, margins, progress,
+                        perception)  # fmt: skip
+    finally:
+        if owned:
+            perception.close()
+
+
+def _rollout(config, wcfg, model, world, seeds, row_methods, margins, progress, perception):
     bsz, n = len(seeds), wcfg.num_followers
-    world = World(wcfg, num_worlds=bsz)
     snap = world.reset(seeds=list(seeds))
+    est = perception.reset(snap)
     steps = world.horizon_steps
 
     # Instance i = (row, follower) flattened row-major; its margin source and input.
@@ -304,19 +337,21 @@ def rollout(
     infeasible = np.zeros(bsz, dtype=bool)
     fail_step = np.full(bsz, steps + 1)
 
-    def record(t: int, s) -> None:
-        x_true[t], x_hat[t] = s.x_true, s.x_hat
+    def record(t: int, s, e) -> None:
+        x_true[t], x_hat[t] = s.x_true, e[0]
         setpoint[t], regime[t] = s.setpoint, s.regime
 
-    record(0, snap)
+    record(0, snap, est)
     live = np.ones(bsz, dtype=bool)
+    cut = model.barriers(snap.x_true).min(-1) < 0  # [B, N] trajectory already cut
     chunk = 0
     for t in range(steps):
         # A step that starts unsafe is a violation (checked on the state the filter faces).
         h_true = model.barriers(snap.x_true).min(-1)  # [B, N]
         viol_now = live & np.any(h_true < -config.safety_tol, axis=-1)
+        est_x, est_valid, est_since = est
         u_nom = formation_control(
-            snap.x_hat, snap.u_pred, snap.setpoint[:, None, :], wcfg.camera.offset_m, wcfg.gains
+            est_x, snap.u_pred, snap.setpoint[:, None, :], wcfg.camera.offset_m, wcfg.gains
         )
         u = np.zeros_like(u_nom)  # frozen rows stand still
         infeas_now = np.zeros(bsz, dtype=bool)
@@ -324,19 +359,19 @@ def rollout(
         rows_f = np.flatnonzero(act & filtered)
         if rows_f.size:
             inst = (rows_f[:, None] * n + np.arange(n)[None, :]).reshape(-1)
-            xin = np.where(use_truth[:, None, None], snap.x_true, snap.x_hat)
+            xin = np.where(use_truth[:, None, None], snap.x_true, est_x)
             shield.margin = row_margins.subset(inst)
             uf, rep = shield.filter(
                 xin.reshape(-1, 3)[inst],
                 u_nom.reshape(-1, 2)[inst],
                 snap.u_pred.reshape(-1, 2)[inst],
                 estimate_valid=np.where(
-                    np.repeat(use_truth[rows_f], n), True, snap.detected[rows_f].reshape(-1)
+                    np.repeat(use_truth[rows_f], n), True, est_valid[rows_f].reshape(-1)
                 ),
                 steps_since_valid=np.where(
                     np.repeat(use_truth[rows_f], n),
                     0,
-                    snap.steps_since_detection[rows_f].reshape(-1),
+                    est_since[rows_f].reshape(-1),
                 ),
             )
             u[rows_f] = uf.reshape(-1, n, 2)
@@ -353,7 +388,9 @@ def rollout(
         fail_step = np.where(failed & live, t, fail_step)
         live = live & ~failed
         snap = world.step(u)
-        record(t + 1, snap)
+        cut |= model.barriers(snap.x_true).min(-1) < 0
+        est = perception.step(snap, live | ~np.all(cut, axis=-1))
+        record(t + 1, snap, est)
         alive[t + 1] = live
         chunk += 1
         if progress is not None and chunk == 50:

@@ -142,6 +142,14 @@ def _markdown(run: Run) -> str:
     parts = [
         "# lf-bench reproduction",
         "",
+        f"Backend `{cfg.backend}`: "
+        + (
+            "the estimate comes from the real camera pipeline on pybullet RGB-D renders "
+            "(colour detector, bearing network, range from depth, alpha from IMU/broadcast)."
+            if cfg.backend == "pybullet"
+            else "the estimate comes from the fast backend's perception surrogate."
+        ),
+        "",
         f"{cfg.calibration_runs} calibration runs (collector: `{cfg.collector}`), "
         f"{cfg.trials} test trials per method on the same seeds, {cfg.followers} follower(s), "
         f"seed {cfg.seed}. tau = {cfg.thresholds}, delta = {cfg.miscoverage}, "

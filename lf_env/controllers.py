@@ -10,7 +10,6 @@ from __future__ import annotations
 import numpy as np
 
 from lf_env.config import ControllerGains
-from lf_env.dynamics import f, g
 from lf_env.geometry import wrap_angle
 
 __all__ = ["formation_control", "FormationController"]
@@ -36,24 +35,30 @@ def formation_control(
         ``[..., 2]`` follower control [v, omega] (not clipped to the robot's box).
     """
     x = np.asarray(x, dtype=float)
+    u_pred = np.asarray(u_pred, dtype=float)
+    setpoint = np.asarray(setpoint, dtype=float)
     dist = np.maximum(x[..., 0], 1e-3)
-    xs = np.concatenate([dist[..., None], x[..., 1:]], axis=-1)
-    gz = g(xs, camera_offset_m)[..., :2, :]
-    fz = f(xs, u_pred)[..., :2]
-    e = np.stack(
-        [
-            gains.k_l * (setpoint[..., 0] - dist),
-            gains.k_alpha * wrap_angle(setpoint[..., 1] - x[..., 1]),
-        ],
-        axis=-1,
-    )
-    rhs = e - fz
+    alpha, phi = x[..., 1], x[..., 2]
+    d = camera_offset_m
+    # The first two rows of g and f (lf_env.dynamics) written out for z = [L, alpha], with the
+    # same operations in the same order, so the numbers equal the matrix form's.
+    sp, cp = np.sin(phi), np.cos(phi)
+    a = -cp
+    b = -d * sp
+    c = -(sp / dist)
+    dd = d * cp / dist
+    f0 = np.cos(alpha) * u_pred[..., 0]
+    f1 = u_pred[..., 1] - (np.sin(alpha) / dist) * u_pred[..., 0]
+    rhs0 = gains.k_l * (setpoint[..., 0] - dist) - f0
+    rhs1 = gains.k_alpha * wrap_angle(setpoint[..., 1] - alpha) - f1
     # Closed-form 2x2 inverse: [[a, b], [c, d]]^-1 = [[d, -b], [-c, a]] / det.
-    a, b, c, dd = gz[..., 0, 0], gz[..., 0, 1], gz[..., 1, 0], gz[..., 1, 1]
     det = a * dd - b * c
-    v = (dd * rhs[..., 0] - b * rhs[..., 1]) / det
-    w = (-c * rhs[..., 0] + a * rhs[..., 1]) / det
-    return np.stack([v, w], axis=-1)
+    v = (dd * rhs0 - b * rhs1) / det
+    w = (-c * rhs0 + a * rhs1) / det
+    out = np.empty(np.broadcast_shapes(v.shape, w.shape) + (2,))
+    out[..., 0] = v
+    out[..., 1] = w
+    return out
 
 
 class FormationController:

@@ -278,9 +278,12 @@ class World:
         act = _check_action(
             follower_actions, (b, n, 2), "follower_actions", _follower_name, ignore=reset
         )
-        act = np.where(reset[:, None, None], 0.0, act)
-        clipped = np.clip(act, self._f_lo, self._f_hi)
-        f_flag = np.any(clipped != act, axis=-1)
+        any_reset = bool(reset.any())
+        if any_reset:
+            act = np.where(reset[:, None, None], 0.0, act)
+        clipped = np.minimum(np.maximum(act, self._f_lo), self._f_hi)  # np.clip's arithmetic
+        changed = clipped != act
+        f_flag = changed[..., 0] | changed[..., 1]  # any over [v, omega]
         if self.leader_mode == "scripted":
             if leader_action is not None:
                 raise ValueError(
@@ -302,7 +305,7 @@ class World:
         self._poses = integrate_unicycle(self._poses, u_all, cfg.dt_s)
         self._applied = u_all
         self._step = self._step + 1
-        if reset.any():
+        if any_reset:
             self._init_episodes(reset, None)
         return self._observe(
             f_flag & ~reset[:, None], l_flag & ~reset, stepped=~reset, reset_mask=reset
@@ -325,13 +328,16 @@ class World:
         if stepped.any():
             draws = rng.normal(self._ep_key, self._step, _STREAM_NOISE, 4 * n).reshape(b, n, 4)
             adv = self._noise.advance(cfg.sensor.correlation, draws)
-            keep = ~stepped[:, None]
-            for name in ("bearing", "range", "heading_own", "heading_pred"):
-                setattr(
-                    self._noise,
-                    name,
-                    np.where(keep, getattr(self._noise, name), getattr(adv, name)),
-                )
+            if stepped.all():
+                self._noise = adv
+            else:
+                keep = ~stepped[:, None]
+                for name in ("bearing", "range", "heading_own", "heading_pred"):
+                    setattr(
+                        self._noise,
+                        name,
+                        np.where(keep, getattr(self._noise, name), getattr(adv, name)),
+                    )
         slip = rng.uniform(self._ep_key, self._step, _STREAM_SLIP, 2 * n).reshape(b, n, 2)
         out = perceive(
             x, poses[:, 1:, 2], poses[:, :-1, 2], self._noise, slip, cfg.sensor, cfg.safe_set
@@ -352,7 +358,11 @@ class World:
         u_pred = self._applied[:, :-1].copy()
         u_pred[:, 0] = leader_cmd
         hb = barriers(x, cfg.safe_set)
-        h = hb.min(axis=-1)
+        # min over the 4 barriers as a fold of np.minimum (what the reduction computes, but
+        # a reduction over a short last axis is several times slower).
+        h = np.minimum(hb[..., 0], hb[..., 1])
+        for k in range(2, hb.shape[-1]):
+            np.minimum(h, hb[..., k], out=h)
         safe = h >= 0.0
         e_l = x[..., 0] - setpoint[:, None, 0]
         e_a = wrap_angle(x[..., 1] - setpoint[:, None, 1])
@@ -410,6 +420,10 @@ def _check_action(action, shape, what, name_of, ignore) -> np.ndarray:
         ) from exc
     if arr.shape != shape:
         raise ValueError(f"{what} must have shape {shape}, got {arr.shape}")
+    with np.errstate(over="ignore", invalid="ignore"):
+        finite_sum = np.isfinite(arr.sum())
+    if finite_sum:  # a finite sum proves every entry finite (else the exact test below)
+        return arr
     bad = ~np.isfinite(arr) & ~ignore.reshape((-1,) + (1,) * (arr.ndim - 1))
     if bad.any():
         idx = tuple(int(i) for i in np.argwhere(bad)[0])

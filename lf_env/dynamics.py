@@ -31,8 +31,15 @@ def f(x: np.ndarray, u_leader: np.ndarray) -> np.ndarray:
     dist, alpha = x[..., 0], x[..., 1]
     v_l, w_l = u_leader[..., 0], u_leader[..., 1]
     sa = np.sin(alpha)
-    rows = np.broadcast_arrays(np.cos(alpha) * v_l, -sa / dist * v_l + w_l, sa / dist * v_l)
-    return np.stack(rows, axis=-1)
+    ratio = sa / dist  # (-sa) / dist is exactly -(sa / dist)
+    row0 = np.cos(alpha) * v_l
+    row2 = ratio * v_l
+    row1 = w_l - row2  # = -sa / dist * v_l + w_l, bit for bit
+    out = np.empty(np.broadcast_shapes(row0.shape, row1.shape, row2.shape) + (3,))
+    out[..., 0] = row0
+    out[..., 1] = row1
+    out[..., 2] = row2
+    return out
 
 
 def g(x: np.ndarray, camera_offset_m: float, *, paper_phi_row: bool = False) -> np.ndarray:
@@ -52,12 +59,16 @@ def g(x: np.ndarray, camera_offset_m: float, *, paper_phi_row: bool = False) -> 
     d = camera_offset_m
     sp, cp = np.sin(phi), np.cos(phi)
     out = np.empty(x.shape[:-1] + (3, 2))
-    out[..., 0, 0] = -cp
-    out[..., 0, 1] = -d * sp
-    out[..., 1, 0] = -sp / dist
-    out[..., 1, 1] = d * cp / dist
-    out[..., 2, 0] = sp / dist
-    out[..., 2, 1] = -d * cp / dist - (0.0 if paper_phi_row else 1.0)
+    # Negation is exact, so (-a) / b = -(a / b) and (-d) c / L = -(d c / L): each quotient
+    # is computed once.
+    s_l = sp / dist
+    dc_l = d * cp / dist
+    np.negative(cp, out=out[..., 0, 0])
+    np.multiply(-d, sp, out=out[..., 0, 1])
+    np.negative(s_l, out=out[..., 1, 0])
+    out[..., 1, 1] = dc_l
+    out[..., 2, 0] = s_l
+    np.subtract(np.negative(dc_l, out=dc_l), 0.0 if paper_phi_row else 1.0, out=out[..., 2, 1])
     return out
 
 
@@ -123,13 +134,19 @@ def integrate_unicycle(pose: np.ndarray, u: np.ndarray, dt_s: float) -> np.ndarr
     # (sin(th + dth) - sin th) / dth = c0 S + s0 C and (cos th - cos(th + dth)) / dth
     # = s0 S - c0 C, with S = sin(dth)/dth and C = (cos(dth) - 1)/dth, whose series are
     # used for tiny dth (no cancellation, smooth through omega = 0).
-    safe = np.where(small, 1.0, dth)
-    big_s = np.where(small, 1.0 - dth * dth / 6.0, np.sin(dth) / safe)
     half = np.sin(0.5 * dth)
-    big_c = np.where(small, -0.5 * dth, -2.0 * half * half / safe)  # (cos dth - 1) / dth
+    if small.any():
+        safe = np.where(small, 1.0, dth)
+        big_s = np.where(small, 1.0 - dth * dth / 6.0, np.sin(dth) / safe)
+        big_c = np.where(small, -0.5 * dth, -2.0 * half * half / safe)  # (cos dth - 1) / dth
+    else:  # the same numbers without the series branch
+        big_s = np.sin(dth) / dth
+        big_c = -2.0 * half * half / dth
     s1 = c0 * big_s + s0 * big_c
     s2 = s0 * big_s - c0 * big_c
     step = v * dt_s
-    return np.stack(
-        [pose[..., 0] + step * s1, pose[..., 1] + step * s2, wrap_angle(theta + dth)], axis=-1
-    )
+    out = np.empty(np.broadcast_shapes(pose.shape[:-1], v.shape) + (3,))
+    out[..., 0] = pose[..., 0] + step * s1
+    out[..., 1] = pose[..., 1] + step * s2
+    out[..., 2] = wrap_angle(theta + dth)
+    return out

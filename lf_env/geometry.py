@@ -61,9 +61,11 @@ def relative_state(
     dy = leader_pose[..., 1] - cy
     beta = np.arctan2(dy, dx)
     dist = np.hypot(dx, dy)
-    alpha = wrap_angle(leader_pose[..., 2] - beta)
-    phi = wrap_angle(beta - theta_f)
-    return np.stack([dist, alpha, phi], axis=-1)
+    out = np.empty(dist.shape + (3,))
+    out[..., 0] = dist
+    out[..., 1] = wrap_angle(leader_pose[..., 2] - beta)
+    out[..., 2] = wrap_angle(beta - theta_f)
+    return out
 
 
 def follower_pose_from_relative(

@@ -241,6 +241,7 @@ class LeaderFollowerVectorEnv(gym.vector.VectorEnv):
         self.action_space = batch_space(self.single_action_space, self.num_envs)
         self._autoreset = np.zeros(self.num_envs, dtype=bool)
         self._snap: Snapshot | None = None
+        self._present: np.ndarray | None = None
 
     def reset(self, *, seed: int | list[int | None] | None = None, options: dict | None = None):
         super().reset(seed=seed if isinstance(seed, int) else None)
@@ -303,8 +304,11 @@ class LeaderFollowerVectorEnv(gym.vector.VectorEnv):
             "regime": s.regime,
             "time_s": s.time_s,
         }
-        # Gymnasium's vector-info convention: "_key" marks which worlds carry "key" (all).
-        present = np.ones(self.num_envs, dtype=bool)
+        # Gymnasium's vector-info convention: "_key" marks which worlds carry "key" (all);
+        # one all-True mask, made once, serves every key of every step.
+        present = self._present
+        if present is None or present.shape != (self.num_envs,) or not present.all():
+            present = self._present = np.ones(self.num_envs, dtype=bool)
         infos.update({f"_{k}": present for k in list(infos)})
         return infos
 

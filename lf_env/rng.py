@@ -22,12 +22,26 @@ _ELEMENT = np.uint64(0xE7037ED1A0B428DB)
 _MASK64 = (1 << 64) - 1
 
 
+_S30, _S27, _S31 = np.uint64(30), np.uint64(27), np.uint64(31)
+
+
 def _mix(z: np.ndarray) -> np.ndarray:
     with np.errstate(over="ignore"):
         z = z + _GOLDEN
-        z = (z ^ (z >> np.uint64(30))) * _MIX1
-        z = (z ^ (z >> np.uint64(27))) * _MIX2
-        return z ^ (z >> np.uint64(31))
+        if not isinstance(z, np.ndarray) or z.ndim == 0:
+            z = (z ^ (z >> _S30)) * _MIX1
+            z = (z ^ (z >> _S27)) * _MIX2
+            return z ^ (z >> _S31)
+        # The same arithmetic in place on the fresh array (no temporaries per operation).
+        t = z >> _S30
+        z ^= t
+        z *= _MIX1
+        np.right_shift(z, _S27, out=t)
+        z ^= t
+        z *= _MIX2
+        np.right_shift(z, _S31, out=t)
+        z ^= t
+        return z
 
 
 def seed_key(seed: int | np.ndarray) -> np.ndarray:
@@ -66,14 +80,24 @@ def uniform(key: np.ndarray, counter: np.ndarray, stream: int, size: int) -> np.
         ``[B, size]`` float64 in the open interval (0, 1).
     """
     counter = np.broadcast_to(np.asarray(counter, dtype=np.uint64), key.shape)
-    top = _bits(key, counter, stream, size) >> np.uint64(11)
-    return (top.astype(np.float64) + 0.5) * (1.0 / 9007199254740992.0)
+    bits = _bits(key, counter, stream, size)
+    np.right_shift(bits, np.uint64(11), out=bits)
+    out = bits.astype(np.float64)
+    out += 0.5
+    out *= 1.0 / 9007199254740992.0
+    return out
 
 
 def normal(key: np.ndarray, counter: np.ndarray, stream: int, size: int) -> np.ndarray:
     """Standard normal draws ``[B, size]`` (Box-Muller, both outputs of each pair used)."""
     pairs = (size + 1) // 2
     u = uniform(key, counter, stream, 2 * pairs)
-    radius = np.sqrt(-2.0 * np.log(u[:, :pairs]))
-    angle = (2.0 * np.pi) * u[:, pairs:]
-    return np.concatenate([radius * np.cos(angle), radius * np.sin(angle)], axis=1)[:, :size]
+    radius = np.log(u[:, :pairs])
+    radius *= -2.0
+    np.sqrt(radius, out=radius)
+    angle = u[:, pairs:] * (2.0 * np.pi)
+    out = np.empty((u.shape[0], 2 * pairs))
+    np.multiply(radius, np.cos(angle), out=out[:, :pairs])
+    np.sin(angle, out=angle)
+    np.multiply(radius, angle, out=out[:, pairs:])
+    return out if size == 2 * pairs else out[:, :size]

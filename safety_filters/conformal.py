@@ -415,6 +415,15 @@ def _smooth_margin(
     j = np.maximum(g - 1, 0)
     offset = h - tau[j]
     in_buffer = (g >= 1) & (offset <= eps)
+    if q_tilde.ndim == 1 and q_tilde.size > 64:
+        # Batched hot path: the interpolation only where it can apply (elementwise the same
+        # operations, so the same numbers); everything else keeps q_active and slope 0.
+        sel = np.flatnonzero(in_buffer)
+        if sel.size:
+            q_t, dq_t = _buffer_margin(offset[sel], j[sel], q_active[sel], q, eps)
+            q_tilde[sel] = q_t
+            dq_dh[sel] = dq_t
+        return q_tilde, dq_dh
     q_lo, q_hi = q[j], q[j + 1]
     finite = np.isfinite(q_lo) & np.isfinite(q_hi)
     lo = np.where(finite, q_lo, 0.0)
@@ -431,6 +440,23 @@ def _smooth_margin(
     q_tilde = np.where(in_buffer & ~finite, math.inf, q_tilde)
     dq_dh = np.where(use_interp, slope, dq_dh)
     return q_tilde, dq_dh
+
+
+def _buffer_margin(
+    offset: np.ndarray, j: np.ndarray, q_active: np.ndarray, q: np.ndarray, eps: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """q_tilde and dq_dh of :func:`_smooth_margin` at points that are all inside a buffer."""
+    q_lo, q_hi = q[j], q[j + 1]
+    finite = np.isfinite(q_lo) & np.isfinite(q_hi)
+    lo = np.where(finite, q_lo, 0.0)
+    hi = np.where(finite, q_hi, 0.0)
+    slope = (hi - lo) / eps
+    frac = np.clip(offset / eps, 0.0, 1.0)
+    q_interp = np.clip((1.0 - frac) * lo + frac * hi, np.minimum(lo, hi), np.maximum(lo, hi))
+    use_interp = finite & (q_interp >= q_active)
+    q_tilde = np.where(use_interp, q_interp, q_active)
+    q_tilde = np.where(~finite, math.inf, q_tilde)
+    return q_tilde, np.where(use_interp, slope, 0.0)
 
 
 def smooth_margin(

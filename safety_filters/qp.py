@@ -288,16 +288,38 @@ def prepare_qp(
         )
 
     scale = 1.0 + np.maximum(np.abs(lo), np.abs(hi)).max(axis=1, initial=0.0)  # [B]
+    return _normalise(u_nom, A, b, lo, hi, scale, scale[:, None], float(tol))
+
+
+def _normalise(
+    u_nom: np.ndarray,
+    A: np.ndarray,
+    b: np.ndarray,
+    lo: np.ndarray,
+    hi: np.ndarray,
+    scale: np.ndarray,
+    scale_col: np.ndarray | float,
+    tol: float,
+) -> QPData:
+    """Row normalisation of :func:`prepare_qp` on already validated inputs.
+
+    ``scale_col`` is ``scale[:, None]`` or, for a box shared by the batch, the scalar scale
+    (the same numbers, broadcast).
+    """
     norm = np.hypot(A[..., 0], A[..., 1])  # [B, m], hypot: no overflow for huge rows
     zero_rows = norm == 0.0
-    safe_norm = np.where(zero_rows, 1.0, norm)
+    any_zero = bool(zero_rows.any())
+    safe_norm = np.where(zero_rows, 1.0, norm) if any_zero else norm
     normals = A / safe_norm[..., None]
     with np.errstate(over="ignore"):
         offsets = b / safe_norm
-    cap = _OFFSET_CLIP * scale[:, None]
-    offsets = np.minimum(np.maximum(offsets, -cap), cap)
-    offsets = np.where(zero_rows, -1.0, offsets)
-    zero_ok = ~(zero_rows & (b > tol)).any(axis=1)
+    cap = _OFFSET_CLIP * scale_col
+    offsets = np.minimum(np.maximum(offsets, -cap, out=offsets), cap, out=offsets)
+    if any_zero:
+        offsets = np.where(zero_rows, -1.0, offsets)
+        zero_ok = ~(zero_rows & (b > tol)).any(axis=1)
+    else:
+        zero_ok = np.ones(u_nom.shape[0], dtype=bool)
     return QPData(
         u_nom=u_nom,
         normals=normals,
@@ -308,8 +330,71 @@ def prepare_qp(
         b_raw=b,
         zero_rows=zero_rows,
         zero_ok=zero_ok,
-        tol=float(tol),
+        tol=tol,
     )
+
+
+def _solve_exact_trusted(
+    u_nom: np.ndarray,
+    A: np.ndarray,
+    b: np.ndarray,
+    u_min: np.ndarray,
+    u_max: np.ndarray,
+    scale: float,
+    *,
+    tol: float = 1e-9,
+    active_tol: float = 1e-6,
+) -> QPResult:
+    """``solve_qp(u_nom, A, b, u_min, u_max, "exact")`` without the input validation.
+
+    For internal callers (the shield) that have already guaranteed what :func:`prepare_qp`
+    checks: float arrays ``u_nom [B, 2]``, ``A [B, m, 2]``, ``b [B, m]``, all finite, and a
+    shared finite box ``u_min <= u_max`` of shape ``[2]`` whose scale
+    ``1 + max(|u_min|, |u_max|)`` is ``scale``. The numbers are those of :func:`solve_qp`:
+    the same operations, on the x and y components kept apart (so the normalised rows are
+    built once, contiguous) and with the shared box and scale broadcast as scalars.
+    """
+    batch, m = b.shape
+    ax, ay = A[..., 0], A[..., 1]
+    norm = np.hypot(ax, ay)  # [B, m]
+    zero_rows = norm == 0.0
+    any_zero = bool(zero_rows.any())
+    safe_norm = np.where(zero_rows, 1.0, norm) if any_zero else norm
+    nx = ax / safe_norm
+    ny = ay / safe_norm
+    with np.errstate(over="ignore"):
+        c = b / safe_norm
+    cap = _OFFSET_CLIP * scale
+    np.minimum(np.maximum(c, -cap, out=c), cap, out=c)
+    if any_zero:
+        c = np.where(zero_rows, -1.0, c)
+        zero_ok = ~(zero_rows & (b > tol)).any(axis=1)
+    else:
+        zero_ok = np.ones(batch, dtype=bool)
+    lo = np.broadcast_to(u_min, (batch, 2))
+    hi = np.broadcast_to(u_max, (batch, 2))
+    ux = np.ascontiguousarray(u_nom[:, 0:1])
+    uy = np.ascontiguousarray(u_nom[:, 1:2])
+    box = (lo[:, 0:1], lo[:, 1:2], hi[:, 0:1], hi[:, 1:2])
+    u, feasible, info = _exact_components(
+        ux, uy, box, nx, ny, c, scale, np.broadcast_to(scale, (batch, 1)), tol, zero_ok, 1e-12
+    )
+    # _finish on the components.
+    u = np.minimum(np.maximum(u, u_min), u_max)
+    all_feasible = bool(np.all(feasible))
+    if not all_feasible:
+        fallback = np.minimum(np.maximum(u_nom, u_min), u_max)
+        u = np.where(feasible[:, None], u, fallback)
+    gap = nx * u[:, 0:1]
+    gap += ny * u[:, 1:2]
+    gap -= c
+    np.abs(gap, out=gap)
+    active = gap <= active_tol * (scale + np.abs(c))
+    if any_zero:
+        active = np.where(zero_rows, np.abs(b) <= active_tol, active)
+    if not all_feasible:
+        active &= feasible[:, None]
+    return QPResult(u=u, feasible=feasible, active=active, info=info)
 
 
 def _exact_prepared(
@@ -340,25 +425,52 @@ def _exact_prepared(
     box = (data.u_min[:, 0:1], data.u_min[:, 1:2], data.u_max[:, 0:1], data.u_max[:, 1:2])
     nx = np.ascontiguousarray(data.normals[..., 0])  # [B, m]
     ny = np.ascontiguousarray(data.normals[..., 1])
-    c = data.offsets  # [B, m]
-    shift = data.tol * (data.scale[:, None] + np.abs(c)) - c  # a·u + shift ≥ 0: row holds
+    scale = data.scale[:, None]
+    return _exact_components(
+        ux, uy, box, nx, ny, data.offsets, scale, scale, data.tol, data.zero_ok, det_tol
+    )
 
-    batch = data.batch_size
+
+def _exact_components(
+    ux: np.ndarray,
+    uy: np.ndarray,
+    box: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray],
+    nx: np.ndarray,
+    ny: np.ndarray,
+    c: np.ndarray,
+    scale_col: np.ndarray | float,
+    scale_b1: np.ndarray,
+    tol: float,
+    zero_ok: np.ndarray,
+    det_tol: float,
+) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
+    """:func:`_exact_prepared` on the contiguous components (``scale_col`` may be a scalar
+    for a shared box; ``scale_b1`` is the ``[B, 1]`` scale the enumeration indexes)."""
+    shift = tol * (scale_col + np.abs(c)) - c  # a·u + shift ≥ 0: row holds
+
+    batch, m = c.shape
     x0 = np.minimum(np.maximum(ux, box[0]), box[2])
     y0 = np.minimum(np.maximum(uy, box[1]), box[3])
     best = np.zeros(batch, dtype=np.intp)
-    feasible = (x0 * nx + y0 * ny + shift >= 0.0).all(axis=1)
+    lhs = x0 * nx
+    lhs += y0 * ny
+    lhs += shift
+    holds = lhs >= 0.0
+    # Column by column: a reduction over a short last axis is several times slower.
+    feasible = np.ones(batch, dtype=bool) if m == 0 else holds[:, 0].copy()
+    for i in range(1, m):
+        feasible &= holds[:, i]
     u = np.hstack((x0, y0))
     hard = np.flatnonzero(~feasible)
     # Chunks keep the [chunk, K] temporaries in cache (measured ~30 % faster at B = 10k).
-    args = (ux, uy, *box, nx, ny, c, shift, data.scale[:, None])
+    args = (ux, uy, *box, nx, ny, c, shift, scale_b1)
     for start in range(0, hard.size, _CHUNK):
         # All instances hard (common for small B): slices are views, no gather needed.
         chunk = slice(start, start + _CHUNK) if hard.size == batch else hard[start : start + _CHUNK]
         u[chunk], feasible[chunk], best[chunk] = _enumerate(
-            *(arg[chunk] for arg in args), data.tol, det_tol
+            *(arg[chunk] for arg in args), tol, det_tol
         )
-    feasible &= data.zero_ok
+    feasible &= zero_ok
     info = {
         "backend": "exact",
         "iterations": None,
@@ -463,13 +575,19 @@ def _finish(
     active_tol: float,
 ) -> QPResult:
     """Apply the shared conventions: box clip, infeasible fallback, active set."""
-    fallback = np.clip(data.u_nom, data.u_min, data.u_max)
-    u = np.where(feasible[:, None], np.clip(u, data.u_min, data.u_max), fallback)
+    # np.minimum(np.maximum(.)) is np.clip's arithmetic without its Python-level overhead.
+    u = np.minimum(np.maximum(u, data.u_min), data.u_max)
+    all_feasible = bool(np.all(feasible))
+    if not all_feasible:
+        fallback = np.minimum(np.maximum(data.u_nom, data.u_min), data.u_max)
+        u = np.where(feasible[:, None], u, fallback)
     c = data.offsets
     gap = np.abs(data.normals[..., 0] * u[:, None, 0] + data.normals[..., 1] * u[:, None, 1] - c)
     active = gap <= active_tol * (data.scale[:, None] + np.abs(c))
-    active = np.where(data.zero_rows, np.abs(data.b_raw) <= active_tol, active)
-    active &= feasible[:, None]
+    if data.zero_rows.any():
+        active = np.where(data.zero_rows, np.abs(data.b_raw) <= active_tol, active)
+    if not all_feasible:
+        active &= feasible[:, None]
     return QPResult(u=u, feasible=np.asarray(feasible, dtype=bool), active=active, info=info)
 
 

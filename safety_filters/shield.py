@@ -46,7 +46,7 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 
 from safety_filters.conformal import MarginSource, ZeroMargin, check_compatible
-from safety_filters.qp import solve_qp
+from safety_filters.qp import QPResult, _solve_exact_trusted, solve_qp
 
 __all__ = [
     "FALLBACKS",
@@ -170,22 +170,37 @@ def cbf_constraints(
     """
     h = model.barriers(x_hat)
     lf_h, lg_h = lie_derivatives(model, x_hat, u_lead)
+    bsz, n_b = h.shape
     argmin = np.argmin(h, axis=-1)
-    rows = np.arange(h.shape[0])
-    risk = h[rows, argmin]
+    # Flat indices of (row, argmin): one 1-D gather instead of 2-D fancy indexing.
+    flat = np.arange(0, bsz * n_b, n_b) + argmin
+    risk = h.reshape(-1)[flat]
     q, dq = margin.margin(risk)
     q = np.asarray(q, dtype=float)
     dq = np.asarray(dq, dtype=float)
     lip = np.asarray(model.lipschitz, dtype=float)
     finite = np.isfinite(q)
-    q_f = np.where(finite, q, 0.0)
-    coef = lip[None, :] * np.where(finite, dq, 0.0)[:, None]  # [B, n_b]
+    all_finite = bool(finite.all())
+    q_f = q if all_finite else np.where(finite, q, 0.0)
+    coef = lip[None, :] * (dq if all_finite else np.where(finite, dq, 0.0))[:, None]  # [B, n_b]
     h_tilde = h - lip[None, :] * q_f[:, None]
-    lf = lf_h - coef * lf_h[rows, argmin][:, None]
-    lg = lg_h - coef[..., None] * lg_h[rows, argmin][:, None, :]
     gamma = np.broadcast_to(np.asarray(cbf_gain, dtype=float), h.shape[-1:])
-    b = -(lf + gamma[None, :] * h_tilde)
-    if not finite.all():
+    lf_star = lf_h.reshape(-1)[flat]  # [B]
+    lg_star = np.take(lg_h.reshape(bsz * n_b, lg_h.shape[-1]), flat, axis=0)  # [B, m]
+    # Column by column (the same products and differences as the broadcast expressions
+    # lf_h - coef * lf_star[:, None] and lg_h - coef[..., None] * lg_star[:, None, :]): long
+    # 1-D kernels instead of broadcasts over an inner axis of 2 or 4.
+    lf = np.empty_like(h)
+    lg = np.empty(lg_h.shape)
+    b = np.empty_like(h)
+    for l in range(n_b):
+        c_l = coef[:, l]
+        np.subtract(lf_h[:, l], c_l * lf_star, out=lf[:, l])
+        for k in range(lg.shape[-1]):
+            np.subtract(lg_h[:, l, k], c_l * lg_star[:, k], out=lg[:, l, k])
+        np.add(lf[:, l], gamma[l] * h_tilde[:, l], out=b[:, l])
+    np.negative(b, out=b)
+    if not all_finite:
         h_tilde = np.where(finite[:, None], h_tilde, -np.inf)
         b = np.where(finite[:, None], b, np.inf)
     return CBFConstraints(lg, b, h, h_tilde, lf, q, dq, risk, argmin)
@@ -305,6 +320,17 @@ class ConformalCBFShield:
         self.u_min = np.asarray(model.u_min, dtype=float)
         self.u_max = np.asarray(model.u_max, dtype=float)
         self._stop = np.clip(np.zeros_like(self.u_min), self.u_min, self.u_max)
+        # The exact backend's internal path needs a valid shared box [2] (solve_qp would
+        # reject anything else, so such models keep the public, validating call).
+        self._scale = None
+        if (
+            self.u_min.shape == (2,)
+            and self.u_max.shape == (2,)
+            and np.all(np.isfinite(self.u_min))
+            and np.all(np.isfinite(self.u_max))
+            and np.all(self.u_min <= self.u_max)
+        ):
+            self._scale = float(1.0 + np.maximum(np.abs(self.u_min), np.abs(self.u_max)).max())
 
     def filter(
         self,
@@ -346,13 +372,19 @@ class ConformalCBFShield:
                 f"{valid.shape} and {since.shape}"
             )
 
-        bad = ~(
-            np.all(np.isfinite(x_hat), -1)
-            & np.all(np.isfinite(u_nom), -1)
-            & np.all(np.isfinite(u_lead), -1)
-        )
+        # A finite sum proves every entry finite; only otherwise is the per-row test run.
+        if _all_finite(x_hat, u_nom, u_lead):
+            bad = np.zeros(bsz, bool)
+            any_bad = False
+        else:
+            bad = ~(
+                np.all(np.isfinite(x_hat), -1)
+                & np.all(np.isfinite(u_nom), -1)
+                & np.all(np.isfinite(u_lead), -1)
+            )
+            any_bad = bool(bad.any())
         lost = ~valid & (since > self.max_hold_steps)
-        if bad.any():
+        if any_bad:
             # Sanitised copies so that assembly never sees NaN; their rows are overridden.
             xs = np.where(bad[:, None], _safe_state(x_hat), x_hat)
             un = np.where(bad[:, None], self._stop, u_nom)
@@ -363,40 +395,47 @@ class ConformalCBFShield:
             con = cbf_constraints(self.model, xs, ul, self.margin, self.cbf_gain)
         no_cert = ~np.isfinite(con.q_tilde) & ~bad
         # A finite margin with non-finite QP data (e.g. L_hat = 0 in a 1/L term) is bad input.
-        bad |= ~no_cert & ~(np.all(np.isfinite(con.A), (1, 2)) & np.all(np.isfinite(con.b), 1))
+        if not _all_finite(con.A, con.b):
+            bad |= ~no_cert & ~(np.all(np.isfinite(con.A), (1, 2)) & np.all(np.isfinite(con.b), 1))
+            any_bad = bool(bad.any())
         solvable = ~(bad | no_cert | lost)
 
-        u = np.broadcast_to(self._stop, (bsz, m)).copy()
-        feasible = np.zeros(bsz, bool)
-        active = np.zeros(con.b.shape, bool)
-        relaxation = np.zeros(bsz)
-        fallback = np.full(bsz, _NONE)
         if solvable.all():
-            idx = np.arange(bsz)
-            res = solve_qp(un, con.A, con.b, self.u_min, self.u_max, backend=self.backend)
-        elif solvable.any():
-            idx = np.flatnonzero(solvable)
-            res = solve_qp(
-                un[idx], con.A[idx], con.b[idx], self.u_min, self.u_max, backend=self.backend
-            )
-        if solvable.any():
-            u[idx] = res.u
-            feasible[idx] = res.feasible
-            active[idx] = res.active
-            infeasible = idx[~res.feasible]
-            if infeasible.size:
-                u_r, s, act_r = self._relaxed(un[infeasible], con.A[infeasible], con.b[infeasible])
-                u[infeasible] = u_r
-                relaxation[infeasible] = s
-                active[infeasible] = act_r
-                fallback[infeasible] = _RELAXED
-        fallback[lost] = _LOST
-        fallback[no_cert] = _NO_CERT
-        fallback[bad] = _BAD_INPUT
+            # The common case: every instance goes to the QP and its arrays are the result.
+            res = self._solve(un, con.A, con.b)
+            u, feasible, active = res.u, res.feasible, res.active
+            relaxation = np.zeros(bsz)
+            fallback = np.full(bsz, _NONE)
+            if not feasible.all():
+                u, feasible, active = u.copy(), feasible.copy(), active.copy()
+                infeasible = np.flatnonzero(~res.feasible)
+                self._apply_relaxed(infeasible, un, con, u, active, relaxation, fallback)
+        else:
+            u = np.broadcast_to(self._stop, (bsz, m)).copy()
+            feasible = np.zeros(bsz, bool)
+            active = np.zeros(con.b.shape, bool)
+            relaxation = np.zeros(bsz)
+            fallback = np.full(bsz, _NONE)
+            if solvable.any():
+                idx = np.flatnonzero(solvable)
+                res = self._solve(un[idx], con.A[idx], con.b[idx])
+                u[idx] = res.u
+                feasible[idx] = res.feasible
+                active[idx] = res.active
+                infeasible = idx[~res.feasible]
+                if infeasible.size:
+                    self._apply_relaxed(infeasible, un, con, u, active, relaxation, fallback)
+            fallback[lost] = _LOST
+            fallback[no_cert] = _NO_CERT
+            fallback[bad] = _BAD_INPUT
         group_fn = getattr(self.margin, "group", None)
-        groups = np.zeros(bsz, dtype=int)
-        if callable(group_fn):
+        if not callable(group_fn):
+            groups = np.zeros(bsz, dtype=int)
+        elif any_bad:
+            groups = np.zeros(bsz, dtype=int)
             groups[~bad] = group_fn(con.risk[~bad])
+        else:
+            groups = np.asarray(group_fn(con.risk)).astype(int, copy=False)
         du = u - un
         intervention = (
             np.sqrt(du[:, 0] * du[:, 0] + du[:, 1] * du[:, 1])
@@ -404,7 +443,7 @@ class ConformalCBFShield:
             else (np.linalg.norm(du, axis=-1))
         )
         margin, risk, h_tilde = con.q_tilde, con.risk, con.h_tilde
-        if bad.any():
+        if any_bad:
             margin = np.where(bad, np.nan, margin)
             risk = np.where(bad, np.nan, risk)
             h_tilde = np.where(bad[:, None], np.nan, h_tilde)
@@ -424,6 +463,20 @@ class ConformalCBFShield:
             solve_time_s=time.perf_counter() - t0,
         )
         return u, report
+
+    def _solve(self, u_nom: np.ndarray, A: np.ndarray, b: np.ndarray) -> QPResult:
+        """The QP of the backend; the exact one skips the validation filter() already did."""
+        if self.backend == "exact" and self._scale is not None:
+            return _solve_exact_trusted(u_nom, A, b, self.u_min, self.u_max, self._scale)
+        return solve_qp(u_nom, A, b, self.u_min, self.u_max, backend=self.backend)
+
+    def _apply_relaxed(self, infeasible, un, con, u, active, relaxation, fallback) -> None:
+        """The relaxed fallback for the rows ``infeasible``, written in place."""
+        u_r, s, act_r = self._relaxed(un[infeasible], con.A[infeasible], con.b[infeasible])
+        u[infeasible] = u_r
+        relaxation[infeasible] = s
+        active[infeasible] = act_r
+        fallback[infeasible] = _RELAXED
 
     def _relaxed(
         self, u_nom: np.ndarray, A: np.ndarray, b: np.ndarray
@@ -448,6 +501,15 @@ class ConformalCBFShield:
                 break
         res = solve_qp(u_nom, A, b - hi[:, None] * w, self.u_min, self.u_max, "exact")
         return res.u, hi, res.active
+
+
+def _all_finite(*arrays: np.ndarray) -> bool:
+    """Every entry of every array is finite (a finite sum proves it; cheaper than isfinite).
+
+    A sum can also be non-finite by overflow; callers then run the exact per-row test.
+    """
+    with np.errstate(over="ignore", invalid="ignore"):
+        return bool(np.isfinite(sum(float(a.sum()) for a in arrays)))
 
 
 def _safe_state(x: np.ndarray) -> np.ndarray:

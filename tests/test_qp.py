@@ -636,3 +636,24 @@ def test_option_validation():
         CvxpyBackend(solver="NOPE")
     with pytest.raises(TypeError):
         solve_qp(u, A, b, LO, HI, "exact", eps_abs=1e-3)
+
+
+def test_trusted_exact_path_equals_public_solve_qp():
+    """The shield's unvalidated fast path gives the public solver's numbers, bit for bit."""
+    from safety_filters.qp import _solve_exact_trusted
+
+    rng = np.random.default_rng(77)
+    lo, hi = np.array([-0.5, -2.5]), np.array([2.0, 2.5])
+    scale = 1.0 + float(np.maximum(np.abs(lo), np.abs(hi)).max())
+    for m in (1, 4, 6):
+        u_nom = rng.uniform(-3, 3, (500, 2))
+        A = rng.normal(size=(500, m, 2)) * np.exp(rng.normal(0, 2, (500, m, 1)))
+        b = rng.normal(size=(500, m))
+        A[:20, 0] = 0.0  # zero rows, satisfied or not
+        b[:10, 0] = -1.0
+        A[20:40, 1 % m] = A[20:40, 0]  # parallel duplicates
+        ref = solve_qp(u_nom, A, b, lo, hi)
+        fast = _solve_exact_trusted(u_nom, A, b, lo, hi, scale)
+        np.testing.assert_array_equal(fast.u, ref.u)
+        np.testing.assert_array_equal(fast.feasible, ref.feasible)
+        np.testing.assert_array_equal(fast.active, ref.active)

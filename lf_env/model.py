@@ -74,6 +74,14 @@ class LeaderFollowerModel:
         """
         fx = self.f(x, u_lead)
         gx = self.g(x)
-        lf = np.stack([fx[:, 0], -fx[:, 0], fx[:, 2], -fx[:, 2]], axis=-1)
-        lg = np.stack([gx[:, 0], -gx[:, 0], gx[:, 2], -gx[:, 2]], axis=1)
+        lf = np.empty(fx.shape[:-1] + (4,))
+        lf[..., 0] = fx[..., 0]
+        np.negative(fx[..., 0], out=lf[..., 1])
+        lf[..., 2] = fx[..., 2]
+        np.negative(fx[..., 2], out=lf[..., 3])
+        lg = np.empty(gx.shape[:-2] + (4, gx.shape[-1]))
+        lg[..., 0, :] = gx[..., 0, :]
+        np.negative(gx[..., 0, :], out=lg[..., 1, :])
+        lg[..., 2, :] = gx[..., 2, :]
+        np.negative(gx[..., 2, :], out=lg[..., 3, :])
         return lf, lg

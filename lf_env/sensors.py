@@ -167,6 +167,8 @@ def perceive(
 
     th_own = wrap_angle(heading_own + sensor.heading_noise_rad * noise.heading_own)
     th_pred = wrap_angle(heading_pred + sensor.heading_noise_rad * noise.heading_pred)
-    alpha_hat = wrap_angle(th_pred - th_own - phi_hat)
-    x_hat = np.stack([l_hat, alpha_hat, phi_hat], axis=-1)
+    x_hat = np.empty(dist.shape + (3,))
+    x_hat[..., 0] = l_hat
+    x_hat[..., 1] = wrap_angle(th_pred - th_own - phi_hat)
+    x_hat[..., 2] = phi_hat
     return PerceptionOutput(x_hat, detected, th_own, th_pred, cut)

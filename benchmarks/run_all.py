@@ -16,6 +16,16 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 
 
+def _flatten(tree: dict, prefix: str = ""):
+    """(dotted key, number) pairs of a nested result dict."""
+    for key, value in tree.items():
+        name = f"{prefix}{key}"
+        if isinstance(value, dict):
+            yield from _flatten(value, name + ".")
+        elif isinstance(value, (int, float)) and not isinstance(value, bool):
+            yield name, value
+
+
 def main() -> int:
     results = {}
     for name in ("bench_qp", "bench_env", "bench_camera"):
@@ -25,9 +35,8 @@ def main() -> int:
         print(f"\n== {name}")
         res = module.run(quick="--quick" in sys.argv)
         results[name] = res
-        for key, value in res.items():
-            if isinstance(value, (int, float)):
-                print(f"  {key:44s} {value:14.3f}")
+        for key, value in _flatten(res):
+            print(f"  {key:44s} {value:14.3f}")
     out = Path("results")
     out.mkdir(exist_ok=True)
     (out / "bench.json.tmp").write_text(json.dumps(results, indent=2, default=str))

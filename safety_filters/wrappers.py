@@ -166,7 +166,46 @@ class _Filter:
         return u, report.as_dict(0 if batch is None else None)
 
 
-class SafetyFilterWrapper(gym.Wrapper):
+class _ShieldedWrapper:
+    """What the Gymnasium and the vector wrapper share: set-up, reset and the filtered step.
+
+    ``batch`` is None for a single env (actions ``[m]``) and B for a vector env.
+    """
+
+    env: Any
+    _batch: int | None
+
+    def _setup(self, space, method, calibration, model, keys, info_key, shield_kwargs) -> None:
+        if not isinstance(space, gym.spaces.Box):
+            raise ValueError(f"{type(self).__name__} needs a Box action space, got {space}")
+        self._space = space
+        self._filter = _Filter(method, _model_of(self.env, model), calibration, keys, shield_kwargs)
+        self.info_key = info_key
+        self._last_info: dict | None = None
+
+    @property
+    def method(self) -> str:
+        """The filtering method."""
+        return self._filter.method
+
+    def reset(self, **kwargs):
+        obs, info = self.env.reset(**kwargs)
+        self._last_info = info
+        return obs, info
+
+    def step(self, action):
+        if self._last_info is None:
+            raise RuntimeError("call reset() before step()")
+        u, report = self._filter(self._last_info, action, self._batch)
+        applied = (u[0] if self._batch is None else u).astype(self._space.dtype)
+        obs, reward, terminated, truncated, info = self.env.step(applied)
+        info = dict(info)
+        info[self.info_key] = {**report, "method": self.method, "applied_action": applied}
+        self._last_info = info
+        return obs, reward, terminated, truncated, info
+
+
+class SafetyFilterWrapper(_ShieldedWrapper, gym.Wrapper):
     """Shield a single Gymnasium env's actions with a conformal CBF-QP.
 
     The policy acts as usual; the wrapper executes the filtered action. The report goes
@@ -197,38 +236,12 @@ class SafetyFilterWrapper(gym.Wrapper):
         info_key: str = "safety_filter",
         **shield_kwargs: Any,
     ) -> None:
-        super().__init__(env)
-        if not isinstance(env.action_space, gym.spaces.Box):
-            raise ValueError(
-                f"SafetyFilterWrapper needs a Box action space, got {env.action_space}"
-            )
-        self._filter = _Filter(method, _model_of(env, model), calibration, keys, shield_kwargs)
-        self.info_key = info_key
-        self._last_info: dict | None = None
-
-    @property
-    def method(self) -> str:
-        """The filtering method."""
-        return self._filter.method
-
-    def reset(self, **kwargs):
-        obs, info = self.env.reset(**kwargs)
-        self._last_info = info
-        return obs, info
-
-    def step(self, action):
-        if self._last_info is None:
-            raise RuntimeError("call reset() before step()")
-        u, report = self._filter(self._last_info, action, None)
-        applied = u[0].astype(self.env.action_space.dtype)
-        obs, reward, terminated, truncated, info = self.env.step(applied)
-        info = dict(info)
-        info[self.info_key] = {**report, "method": self.method, "applied_action": applied}
-        self._last_info = info
-        return obs, reward, terminated, truncated, info
+        gym.Wrapper.__init__(self, env)
+        self._batch = None
+        self._setup(env.action_space, method, calibration, model, keys, info_key, shield_kwargs)
 
 
-class VectorSafetyFilterWrapper(gym.vector.VectorWrapper):
+class VectorSafetyFilterWrapper(_ShieldedWrapper, gym.vector.VectorWrapper):
     """Shield a Gymnasium vector env (e.g. lf_env's native one) in one batched call.
 
     ``infos[info_key]`` holds the report as arrays with a leading ``[B]`` axis.
@@ -249,35 +262,11 @@ class VectorSafetyFilterWrapper(gym.vector.VectorWrapper):
         info_key: str = "safety_filter",
         **shield_kwargs: Any,
     ) -> None:
-        super().__init__(env)
-        if not isinstance(env.single_action_space, gym.spaces.Box):
-            raise ValueError(
-                f"VectorSafetyFilterWrapper needs Box actions, got {env.single_action_space}"
-            )
-        self._filter = _Filter(method, _model_of(env, model), calibration, keys, shield_kwargs)
-        self.info_key = info_key
-        self._last_info: dict | None = None
-
-    @property
-    def method(self) -> str:
-        """The filtering method."""
-        return self._filter.method
-
-    def reset(self, **kwargs):
-        obs, infos = self.env.reset(**kwargs)
-        self._last_info = infos
-        return obs, infos
-
-    def step(self, actions):
-        if self._last_info is None:
-            raise RuntimeError("call reset() before step()")
-        u, report = self._filter(self._last_info, actions, self.num_envs)
-        applied = u.astype(self.env.single_action_space.dtype)
-        obs, rewards, terminations, truncations, infos = self.env.step(applied)
-        infos = dict(infos)
-        infos[self.info_key] = {**report, "applied_action": applied}
-        self._last_info = infos
-        return obs, rewards, terminations, truncations, infos
+        gym.vector.VectorWrapper.__init__(self, env)
+        self._batch = self.num_envs
+        self._setup(
+            env.single_action_space, method, calibration, model, keys, info_key, shield_kwargs
+        )
 
 
 class ParallelSafetyFilterWrapper(BaseParallelWrapper):

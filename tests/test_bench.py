@@ -103,6 +103,8 @@ def test_chain_two_followers_each_calibrated():
     cals = run.calibrations.by_method["risk_aware"]
     assert len(cals) == 2 and not np.array_equal(cals[0].scores_[2], cals[1].scores_[2])
     assert len(run.summary["risk_aware"]["coverage_by_group"]) == 2
+    # The chain's bound sums both followers' visited groups: below any single follower's.
+    assert run.summary["risk_aware"]["union_bound"] < 1 - 0.45 - 0.10 + 1e-9
 
 
 def test_wilson_interval_against_known_values():

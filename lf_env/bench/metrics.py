@@ -170,12 +170,17 @@ def summarise(
             entry["coverage_by_group"] = _coverage(rollout, rows, srcs, thresholds, n_groups)
         if method in miscoverage:
             deltas = miscoverage[method]
+            # A trial is safe only if every follower is: the bound of a chain sums the
+            # miscoverage of every group each follower visits (Theorem 1 per follower plus
+            # a union bound over followers).
             bounds = []
             for b in rows:
+                total = 0.0
                 for i in range(rollout.x_hat.shape[2]):
-                    x, xh = rollout.cut_pairs(b, i)
+                    _, xh = rollout.cut_pairs(b, i)
                     h_hat = barriers(xh, rollout.safe_set).min(-1)
-                    bounds.append(1.0 - sum(deltas[g] for g in _visited_groups(h_hat, thresholds)))
+                    total += sum(deltas[g] for g in _visited_groups(h_hat, thresholds))
+                bounds.append(1.0 - total)
             entry["union_bound"] = float(np.mean(bounds))
         out[method] = entry
     return out

@@ -169,7 +169,7 @@ def _markdown(run: Run) -> str:
         if m in run.summary and run.summary[m]["union_bound"] is not None:
             s = run.summary[m]
             parts.append(
-                f"- `{m}`: union bound 1 - sum of delta over visited groups = "
+                f"- `{m}`: union bound 1 - sum of delta over the groups each follower visits = "
                 f"{s['union_bound']:.2f} (mean over trials); empirical safety rate "
                 f"{1 - s['violation_rate']:.2f}, success rate {s['success_rate']:.2f}."
             )

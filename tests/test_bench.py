@@ -171,3 +171,18 @@ def test_cli_set_overrides_reach_the_world():
     world = cli._world(["sensor.misclass_prob=0.2", "scenario.alpha_d_high_rad=1.1", "dt_s=0.1"])
     assert world.sensor.misclass_prob == 0.2
     assert world.scenario.alpha_d_high_rad == 1.1 and world.dt_s == 0.1
+
+
+def test_calibration_refinement_pools_runs_under_each_shield():
+    base = dict(trials=2, calibration_runs=12, methods=("risk_aware", "global_low"))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        once = run_reproduction(ProtocolConfig(**base), progress=False)
+        twice = run_reproduction(ProtocolConfig(**base, calibration_iterations=1), progress=False)
+    c0 = once.calibrations.by_method["risk_aware"][0]
+    c1 = twice.calibrations.by_method["risk_aware"][0]
+    # The low-risk group is visited by every run: pooled counts double.
+    assert c1.counts_[2] == 2 * c0.counts_[2]
+    assert c1.source_["iteration"] == 1 and "risk_aware" in c1.source_["collector"]
+    with pytest.raises(ValueError, match="calibration_iterations must be a non-negative"):
+        ProtocolConfig(calibration_iterations=-1)

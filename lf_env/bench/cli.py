@@ -73,6 +73,10 @@ def _parser() -> argparse.ArgumentParser:
         )
         p.add_argument("--buffer", type=float, default=0.12, help="smooth-margin buffer epsilon")
         p.add_argument("--collector", choices=COLLECTORS, default="nominal")
+        p.add_argument(
+            "--calibration-iterations", type=_non_negative_int, default=0,
+            help="refine each margin method's calibration on runs under its own shield",
+        )  # fmt: skip
         p.add_argument("--backend", choices=("fast", "pybullet"), default="fast")
         p.add_argument("--safety-tol", type=float, default=1e-3)
         p.add_argument(
@@ -148,6 +152,7 @@ def _config(args, seed: int):
         miscoverage=args.miscoverage,
         buffer=args.buffer,
         collector=args.collector,
+        calibration_iterations=args.calibration_iterations,
         safety_tol=args.safety_tol,
         backend=args.backend,
     )

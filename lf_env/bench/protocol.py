@@ -87,6 +87,12 @@ class ProtocolConfig:
         global_low_miscoverage: delta of the low-risk-only global bound.
         global_high_miscoverage: delta of the high-risk-only global bound.
         collector: Method that collects the calibration runs (:data:`COLLECTORS`).
+        calibration_iterations: Fixed-point refinements of the calibrations (0 = the
+            paper's single pass). In each, every margin method collects fresh calibration
+            runs under its OWN shield with its current calibration and is refitted on those
+            runs pooled with the earlier ones (the collector's included), so that the
+            calibration contains trajectories of the closed loop it is tested in
+            (trajectory exchangeability, Assumption 1, holds only within one closed loop).
         cbf_gain: gamma of every CBF.
         qp_backend: QP backend of the shield.
         safety_tol: A true state with h(x) >= -safety_tol counts as safe. The
@@ -112,6 +118,7 @@ class ProtocolConfig:
     global_low_miscoverage: float = 0.45
     global_high_miscoverage: float = 0.01
     collector: str = "nominal"
+    calibration_iterations: int = 0
     cbf_gain: float = 3.0
     qp_backend: str = "exact"
     safety_tol: float = 1e-3
@@ -152,6 +159,15 @@ class ProtocolConfig:
             raise ValueError(
                 f"buffer must be > 0 and smaller than every threshold gap {gaps.tolist()}, "
                 f"got {self.buffer}"
+            )
+        if (
+            not isinstance(self.calibration_iterations, int)
+            or isinstance(self.calibration_iterations, bool)
+            or self.calibration_iterations < 0
+        ):
+            raise ValueError(
+                "calibration_iterations must be a non-negative integer, got "
+                f"{self.calibration_iterations!r}"
             )
         if self.collector not in COLLECTORS:
             raise ValueError(f"collector must be one of {COLLECTORS}, got {self.collector!r}")
@@ -429,48 +445,80 @@ def collect(config: ProtocolConfig, progress: Callable[[int], None] | None = Non
     return rollout(config, seeds, [config.collector] * len(seeds), progress=progress)
 
 
-def fit_calibrations(config: ProtocolConfig, data: Rollout) -> Calibrations:
-    """Fit every margin method per follower on the cut calibration trajectories."""
+MARGIN_METHODS = ("risk_aware", "mondrian", "global_low", "global_high")
+
+
+def _fit_one(config: ProtocolConfig, method: str, trues, ests, risk_fn, src) -> MarginSource:
+    """Fit one margin method on one follower's cut trajectory pairs."""
+    high, low = 0, len(config.thresholds)
+    if method == "risk_aware":
+        cp = RiskAwareMondrianCP(config.thresholds, config.miscoverage, config.buffer)
+        return cp.fit(trues, ests, risk_fn, source=src)
+    if method == "mondrian":
+        cp = RiskAwareMondrianCP(config.thresholds, config.mondrian_miscoverage, config.buffer)
+        return cp.fit(trues, ests, risk_fn, source=src)
+    delta, group = (
+        (config.global_low_miscoverage, low)
+        if method == "global_low"
+        else (config.global_high_miscoverage, high)
+    )
+    return GlobalCP(delta).fit(
+        trues, ests, risk_fn, group=group, thresholds=config.thresholds, source=src
+    )
+
+
+def _pairs(data: Rollout, rows, follower: int) -> tuple[list, list]:
+    trues, ests = zip(*(data.cut_pairs(j, follower) for j in rows), strict=True)
+    return list(trues), list(ests)
+
+
+def fit_calibrations(
+    config: ProtocolConfig, data: Rollout, progress: Callable[[int], None] | None = None
+) -> Calibrations:
+    """Fit every margin method per follower on the cut calibration trajectories.
+
+    With ``config.calibration_iterations`` > 0 the fits are then refined (see
+    :class:`ProtocolConfig`); ``data`` and ``pairs`` stay those of the collector's runs.
+    """
     model = LeaderFollowerModel.from_config(config.world_config())
 
     def risk_fn(x_hat: np.ndarray) -> np.ndarray:
         return model.barriers(x_hat).min(-1)
 
     source = {"collector": config.collector, "runs": config.calibration_runs, "seed": config.seed}
-    by_method: dict[str, list[MarginSource]] = {
-        "risk_aware": [], "mondrian": [], "global_low": [], "global_high": [],
-    }  # fmt: skip
+    by_method: dict[str, list[MarginSource]] = {m: [] for m in MARGIN_METHODS}
     pairs = []
-    high, low = 0, len(config.thresholds)
+    rows = range(data.x_true.shape[1])
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", ConformalWarning)
         for i in range(config.followers):
-            trues, ests = zip(
-                *(data.cut_pairs(j, i) for j in range(data.x_true.shape[1])), strict=True
-            )
-            trues, ests = list(trues), list(ests)
+            trues, ests = _pairs(data, rows, i)
             pairs.append((trues, ests))
-            src = {**source, "follower": i + 1}
-            by_method["risk_aware"].append(
-                RiskAwareMondrianCP(config.thresholds, config.miscoverage, config.buffer).fit(
-                    trues, ests, risk_fn, source=src
-                )
-            )
-            by_method["mondrian"].append(
-                RiskAwareMondrianCP(
-                    config.thresholds, config.mondrian_miscoverage, config.buffer
-                ).fit(trues, ests, risk_fn, source=src)
-            )
-            by_method["global_low"].append(
-                GlobalCP(config.global_low_miscoverage).fit(
-                    trues, ests, risk_fn, group=low, thresholds=config.thresholds, source=src
-                )
-            )
-            by_method["global_high"].append(
-                GlobalCP(config.global_high_miscoverage).fit(
-                    trues, ests, risk_fn, group=high, thresholds=config.thresholds, source=src
-                )
-            )
+            src = {**source, "follower": i + 1, "iteration": 0}
+            for m in MARGIN_METHODS:
+                by_method[m].append(_fit_one(config, m, trues, ests, risk_fn, src))
+        base = config.calibration_seeds()
+        n = len(base)
+        # Refinements pool their runs with the collector's: a shield that keeps its closed
+        # loop out of the high-risk group collects no data there, and dropping the
+        # collector's runs would leave that group without a certificate.
+        pooled = {m: [(list(t), list(e)) for t, e in pairs] for m in MARGIN_METHODS}
+        for k in range(config.calibration_iterations):
+            caught.clear()  # only the last iteration's warnings describe the final fits
+            seeds = [s + (k + 1) * 1_000_000 for s in base]
+            row_methods = [m for m in MARGIN_METHODS for _ in seeds]
+            again = rollout(config, seeds * len(MARGIN_METHODS), row_methods, by_method, progress)
+            for j, m in enumerate(MARGIN_METHODS):
+                src = {**source, "collector": f"{config.collector} + {m}", "iteration": k + 1}
+                refitted = []
+                for i in range(config.followers):
+                    trues, ests = _pairs(again, range(j * n, (j + 1) * n), i)
+                    pooled[m][i][0].extend(trues)
+                    pooled[m][i][1].extend(ests)
+                    refitted.append(
+                        _fit_one(config, m, *pooled[m][i], risk_fn, {**src, "follower": i + 1})
+                    )
+                by_method[m] = refitted
     for w in caught:  # re-emit once each, attributed to the protocol
         warnings.warn(str(w.message), ConformalWarning, stacklevel=2)
     return Calibrations(by_method, data, pairs)

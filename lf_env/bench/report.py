@@ -59,13 +59,16 @@ def run_reproduction(config: ProtocolConfig, progress: bool = True) -> Run:
     from lf_env.core import World
 
     steps = World(config.world_config()).horizon_steps
-    bar = tqdm(total=2 * steps, desc="lf-bench", unit="step", disable=not progress, leave=False)
+    total = (2 + config.calibration_iterations) * steps
+    bar = tqdm(total=total, desc="lf-bench", unit="step", disable=not progress, leave=False)
     timings = {}
     try:
         t0 = time.perf_counter()
         bar.set_postfix_str(f"calibration: {config.calibration_runs} runs")
         data = collect(config, progress=bar.update)
-        cal = fit_calibrations(config, data)
+        if config.calibration_iterations:
+            bar.set_postfix_str(f"calibration: {config.calibration_iterations} refinements")
+        cal = fit_calibrations(config, data, progress=bar.update)
         t1 = time.perf_counter()
         timings["calibration"] = t1 - t0
         seeds = config.trial_seeds()

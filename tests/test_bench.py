@@ -128,6 +128,7 @@ def test_wilson_interval_against_known_values():
         (["reproduce", "--set", "sensor.nonsense=1"], "sensor has no field 'nonsense'"),
         (["reproduce", "--set", "dt_s=-1"], "dt_s must be > 0"),
         (["reproduce", "--set", "dt_s"], "expects PART.FIELD=VALUE"),
+        (["reproduce", "--backend", "pybullet", "--followers", "2"], "supports followers=1"),
     ],
 )
 def test_cli_errors_exit_2_with_one_line(argv, message, capsys):

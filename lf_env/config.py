@@ -11,6 +11,10 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field, replace
 
+from lf_env._validate import finite as _finite
+from lf_env._validate import non_negative as _non_negative
+from lf_env._validate import positive as _positive
+
 __all__ = [
     "CameraConfig",
     "ControllerGains",
@@ -22,23 +26,6 @@ __all__ = [
     "WorldConfig",
     "replace",
 ]
-
-
-def _finite(name: str, value: float) -> None:
-    if not isinstance(value, (int, float)) or not math.isfinite(value):
-        raise ValueError(f"{name} must be a finite number, got {value!r}")
-
-
-def _positive(name: str, value: float) -> None:
-    _finite(name, value)
-    if value <= 0:
-        raise ValueError(f"{name} must be > 0, got {value!r}")
-
-
-def _non_negative(name: str, value: float) -> None:
-    _finite(name, value)
-    if value < 0:
-        raise ValueError(f"{name} must be >= 0, got {value!r}")
 
 
 @dataclass(frozen=True)

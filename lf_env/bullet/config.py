@@ -17,32 +17,14 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
+from lf_env._validate import finite as _finite
+from lf_env._validate import non_negative as _non_negative
+from lf_env._validate import positive as _positive
+from lf_env._validate import probability as _probability
+
 __all__ = ["DepthNoiseConfig", "ImageNoiseConfig", "RenderConfig", "SceneConfig"]
 
 RGB = tuple[float, float, float]
-
-
-def _finite(name: str, value: float) -> None:
-    if not isinstance(value, (int, float)) or isinstance(value, bool) or not math.isfinite(value):
-        raise ValueError(f"{name} must be a finite number, got {value!r}")
-
-
-def _non_negative(name: str, value: float) -> None:
-    _finite(name, value)
-    if value < 0:
-        raise ValueError(f"{name} must be >= 0, got {value!r}")
-
-
-def _positive(name: str, value: float) -> None:
-    _finite(name, value)
-    if value <= 0:
-        raise ValueError(f"{name} must be > 0, got {value!r}")
-
-
-def _probability(name: str, value: float) -> None:
-    _finite(name, value)
-    if not 0.0 <= value <= 1.0:
-        raise ValueError(f"{name} must be in [0, 1], got {value!r}")
 
 
 def _rgb(name: str, value: object) -> None:

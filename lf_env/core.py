@@ -164,7 +164,6 @@ class World:
         self._since = np.zeros((b, n), dtype=np.int64)
         self._seeded = False
         self._plan = np.zeros((b, 2))
-        self._last: Snapshot | None = None
 
     # ------------------------------------------------------------------ reset
     @property
@@ -403,7 +402,6 @@ class World:
             terminated=terminated,
             truncated=truncated,
         )
-        self._last = snap
         return snap
 
 

@@ -18,6 +18,7 @@ from gymnasium.vector.utils import batch_space
 
 from lf_env.config import WorldConfig
 from lf_env.core import OBS_DIM, OBS_INDEX, Snapshot, World
+from lf_env.model import ProvidesControlAffineModel
 
 __all__ = ["LeaderFollowerEnv", "LeaderFollowerVectorEnv", "follower_observation_space"]
 
@@ -59,7 +60,7 @@ def _follower_info(snap: Snapshot, b: int, i: int) -> dict[str, Any]:
     }
 
 
-class LeaderFollowerEnv(gym.Env):
+class LeaderFollowerEnv(ProvidesControlAffineModel, gym.Env):
     """One follower keeps formation behind a scripted leader on an oval race track.
 
     ## Description
@@ -172,14 +173,6 @@ class LeaderFollowerEnv(gym.Env):
     def _obs(self) -> np.ndarray:
         return self._snap.obs[0, 0].astype(np.float32)
 
-    @property
-    def control_affine_model(self):
-        """The follower's model for safety filters (f, g, barriers, box): a
-        :class:`lf_env.model.LeaderFollowerModel` of this env's configuration."""
-        from lf_env.model import LeaderFollowerModel
-
-        return LeaderFollowerModel.from_config(self.config)
-
     def render(self):
         if self.render_mode != "rgb_array" or self._snap is None:
             return None
@@ -191,7 +184,7 @@ class LeaderFollowerEnv(gym.Env):
         )
 
 
-class LeaderFollowerVectorEnv(gym.vector.VectorEnv):
+class LeaderFollowerVectorEnv(ProvidesControlAffineModel, gym.vector.VectorEnv):
     """B copies of ``LeaderFollower-v0`` on one batched world (native vectorisation).
 
     Observations ``[B, 10]``, actions ``[B, 2]``, rewards/terminations/truncations ``[B]``.
@@ -274,14 +267,6 @@ class LeaderFollowerVectorEnv(gym.vector.VectorEnv):
 
     def _obs(self) -> np.ndarray:
         return self._snap.obs[:, 0].astype(np.float32)
-
-    @property
-    def control_affine_model(self):
-        """The follower's model for safety filters (f, g, barriers, box): a
-        :class:`lf_env.model.LeaderFollowerModel` of this env's configuration."""
-        from lf_env.model import LeaderFollowerModel
-
-        return LeaderFollowerModel.from_config(self.config)
 
     def _infos(self) -> dict[str, np.ndarray]:
         s = self._snap

@@ -13,7 +13,7 @@ import numpy as np
 from lf_env import dynamics, safe_set
 from lf_env.config import RobotLimits, SafeSetConfig, WorldConfig
 
-__all__ = ["LeaderFollowerModel"]
+__all__ = ["LeaderFollowerModel", "ProvidesControlAffineModel"]
 
 
 class LeaderFollowerModel:
@@ -85,3 +85,15 @@ class LeaderFollowerModel:
         lg[..., 2, :] = gx[..., 2, :]
         np.negative(gx[..., 2, :], out=lg[..., 3, :])
         return lf, lg
+
+
+class ProvidesControlAffineModel:
+    """Mixin of the environments: the documented ``control_affine_model`` attribute that
+    safety-filter wrappers read (the followers' model of the env's ``config``)."""
+
+    config: WorldConfig
+
+    @property
+    def control_affine_model(self) -> LeaderFollowerModel:
+        """The follower's model for safety filters (f, g, barriers, box)."""
+        return LeaderFollowerModel.from_config(self.config)

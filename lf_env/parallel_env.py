@@ -12,13 +12,14 @@ from pettingzoo import ParallelEnv
 from lf_env.config import WorldConfig
 from lf_env.core import Snapshot, World
 from lf_env.gym_env import _follower_info, _make_config, follower_observation_space
+from lf_env.model import ProvidesControlAffineModel
 
 __all__ = ["LeaderFollowerParallelEnv"]
 
 LEADER = "leader_0"
 
 
-class LeaderFollowerParallelEnv(ParallelEnv):
+class LeaderFollowerParallelEnv(ProvidesControlAffineModel, ParallelEnv):
     """A leader and ``num_followers`` followers in a chain on the oval race track.
 
     ## Description
@@ -202,13 +203,6 @@ class LeaderFollowerParallelEnv(ParallelEnv):
             "time_s": float(s.time_s[0]),
         }
         return infos
-
-    @property
-    def control_affine_model(self):
-        """The followers' model for safety filters: a :class:`lf_env.model.LeaderFollowerModel`."""
-        from lf_env.model import LeaderFollowerModel
-
-        return LeaderFollowerModel.from_config(self.config)
 
     def state(self) -> np.ndarray:
         """World poses of all robots, flattened ``[3 (N+1)]`` float32."""

@@ -22,7 +22,13 @@ from lf_env._validate import non_negative as _non_negative
 from lf_env._validate import positive as _positive
 from lf_env._validate import probability as _probability
 
-__all__ = ["DepthNoiseConfig", "ImageNoiseConfig", "RenderConfig", "SceneConfig"]
+__all__ = [
+    "DepthNoiseConfig",
+    "ImageNoiseConfig",
+    "RenderConfig",
+    "SceneConfig",
+    "check_camera_arguments",
+]
 
 RGB = tuple[float, float, float]
 
@@ -267,4 +273,14 @@ class RenderConfig:
         return cls(
             depth=DepthNoiseConfig(enabled=False, dropout_prob=0.0, edge_dropout_prob=0.0),
             image=ImageNoiseConfig(randomize=False, pixel_std=0.0, exposure_jitter=0.0),
+        )
+
+
+def check_camera_arguments(render_mode: str | None, render_config: object) -> None:
+    """Validate the arguments the camera envs share (a clear ValueError otherwise)."""
+    if render_mode not in (None, "rgb_array", "human"):
+        raise ValueError(f"render_mode must be None, 'rgb_array' or 'human', got {render_mode!r}")
+    if render_config is not None and not isinstance(render_config, RenderConfig):
+        raise ValueError(
+            f"render_config must be a RenderConfig, got {type(render_config).__name__}"
         )

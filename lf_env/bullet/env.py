@@ -15,13 +15,14 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from lf_env.bullet.config import RenderConfig
+from lf_env.bullet.config import RenderConfig, check_camera_arguments
 from lf_env.bullet.rig import CameraRig
 from lf_env.bullet.scene import display_available
 from lf_env.bullet.sensor import Frame
 from lf_env.config import WorldConfig
 from lf_env.core import OBS_INDEX
 from lf_env.gym_env import LeaderFollowerEnv, follower_observation_space
+from lf_env.model import ProvidesControlAffineModel
 
 __all__ = [
     "CAMERA_OBS_KEYS",
@@ -110,7 +111,7 @@ def mask_bbox(mask: np.ndarray) -> np.ndarray:
     return np.array([cols[0], rows[0], cols[-1] + 1, rows[-1] + 1], dtype=float)
 
 
-class LeaderFollowerCameraEnv(gym.Env):
+class LeaderFollowerCameraEnv(ProvidesControlAffineModel, gym.Env):
     """One follower keeps formation behind a scripted leader, seen through an RGB-D camera.
 
     ## Description
@@ -189,14 +190,7 @@ class LeaderFollowerCameraEnv(gym.Env):
         with_mask: bool = False,
         **overrides,
     ) -> None:
-        if render_mode not in (None, "rgb_array", "human"):
-            raise ValueError(
-                f"render_mode must be None, 'rgb_array' or 'human', got {render_mode!r}"
-            )
-        if render_config is not None and not isinstance(render_config, RenderConfig):
-            raise ValueError(
-                f"render_config must be a RenderConfig, got {type(render_config).__name__}"
-            )
+        check_camera_arguments(render_mode, render_config)
         self._inner = LeaderFollowerEnv(config, **overrides)
         self.config = self._inner.config
         self.render_config = render_config or RenderConfig()
@@ -215,13 +209,6 @@ class LeaderFollowerCameraEnv(gym.Env):
     def world(self):
         """The batched core (one world) this env renders."""
         return self._inner.world
-
-    @property
-    def control_affine_model(self):
-        """The follower's model for safety filters (as the fast backend's env)."""
-        from lf_env.model import LeaderFollowerModel
-
-        return LeaderFollowerModel.from_config(self.config)
 
     @property
     def camera(self):

@@ -9,7 +9,7 @@ import numpy as np
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
-from lf_env.bullet.config import RenderConfig
+from lf_env.bullet.config import RenderConfig, check_camera_arguments
 from lf_env.bullet.env import (
     RENDER_MODES,
     camera_info,
@@ -19,12 +19,13 @@ from lf_env.bullet.env import (
 from lf_env.bullet.rig import CameraRig
 from lf_env.bullet.sensor import Frame
 from lf_env.config import WorldConfig
+from lf_env.model import ProvidesControlAffineModel
 from lf_env.parallel_env import LEADER, LeaderFollowerParallelEnv
 
 __all__ = ["CameraParallelEnv"]
 
 
-class CameraParallelEnv(ParallelEnv):
+class CameraParallelEnv(ProvidesControlAffineModel, ParallelEnv):
     """A leader and ``num_followers`` followers, each follower seeing its predecessor.
 
     ## Description
@@ -80,14 +81,7 @@ class CameraParallelEnv(ParallelEnv):
         with_mask: bool = False,
         **overrides,
     ) -> None:
-        if render_mode not in (None, "rgb_array", "human"):
-            raise ValueError(
-                f"render_mode must be None, 'rgb_array' or 'human', got {render_mode!r}"
-            )
-        if render_config is not None and not isinstance(render_config, RenderConfig):
-            raise ValueError(
-                f"render_config must be a RenderConfig, got {type(render_config).__name__}"
-            )
+        check_camera_arguments(render_mode, render_config)
         self._inner = LeaderFollowerParallelEnv(
             num_followers=num_followers, leader_mode=leader_mode, config=config, **overrides
         )
@@ -119,13 +113,6 @@ class CameraParallelEnv(ParallelEnv):
     @functools.cache  # noqa: B019
     def action_space(self, agent: str) -> spaces.Space:
         return self._inner.action_space(agent)
-
-    @property
-    def control_affine_model(self):
-        """The follower's model for safety filters (as the fast backend's env)."""
-        from lf_env.model import LeaderFollowerModel
-
-        return LeaderFollowerModel.from_config(self.config)
 
     @property
     def camera(self):

@@ -17,9 +17,18 @@ this pipeline, with the same observation space and info keys as the surrogate:
    and latency, alpha_hat from that frame's IMU and broadcast headings, hold-last-valid.
 
 Rendering: one scene per worker process, reposed (and recoloured) for each world in turn;
-worlds are dealt to workers by ``world % workers``. Each worker runs the pipeline on its
-worlds (the network batched, torch on one thread) and sends back only L_hat, phi_hat and the
-detection. Memory is one scene per worker whatever the number of worlds. Workers are
+at each reset the distinct seeds are dealt to the workers in turn, so worlds seeded alike
+share a worker. Each worker runs the pipeline on its worlds (the network batched, torch on
+one thread) and sends back only L_hat, phi_hat and the detection. Memory is one scene per
+worker whatever the number of worlds.
+
+Twins: a frame is a function of the poses, the world's generator state and its appearance.
+Worlds started from one seed together (the protocol's trials: every method runs the same
+seeds, paired) have equal generators and appearances, and until their closed loops part
+(a shield first changes an action) they are at equal poses too: such a frame is rendered
+and perceived once, and the twins' generators are set to where the rendering world's went.
+Each world's estimates are those it gets alone (``tests/test_camera_twins.py``); the
+counters report the frames served this way (``shared_frames``). Workers are
 forked, or spawned when torch is already imported in the caller (a script then needs the
 usual ``if __name__ == "__main__":`` guard). With ``engine="ray"`` the workers are Ray
 actors instead (:mod:`perception.ray_workers`), on this machine or across a cluster, with the
@@ -90,8 +99,20 @@ class _Renderer:
         self.types = predecessor_types(self.n)
         self.rngs: list[Any] = [None] * count
         self.appearances: list[Any] = [None] * count
+        # Twins: worlds whose generator states and appearances are equal, because they were
+        # started from the same seed together and have drawn the same frames since. A group
+        # id per world; -1 before its first episode.
+        self.twin = np.full(count, -1, dtype=np.int64)
+        self._next_twin = 0
         self._painted: int | None = None
-        self.counters = {"frames": 0, "calls": 0, "render_s": 0.0, "perceive_s": 0.0}
+        self.counters = {
+            "frames": 0, "shared_frames": 0, "calls": 0, "render_s": 0.0, "perceive_s": 0.0
+        }  # fmt: skip
+
+    def _new_twins(self, count: int) -> np.ndarray:
+        ids = np.arange(self._next_twin, self._next_twin + count, dtype=np.int64)
+        self._next_twin += count
+        return ids
 
     def start(self, local: Sequence[int], seeds: Sequence[int | None]) -> None:
         """New episodes: as ``LeaderFollowerCameraEnv.reset(seed)``, the generator from the
@@ -100,6 +121,7 @@ class _Renderer:
 
         from lf_env.bullet import sample_appearance
 
+        by_seed: dict[int, int] = {}
         for r, seed in zip(local, seeds, strict=True):
             r = int(r)
             if seed is not None or self.rngs[r] is None:
@@ -107,6 +129,14 @@ class _Renderer:
             self.appearances[r] = sample_appearance(
                 self.rngs[r], self.render.scene, self.render.image, self.n
             )
+            # Worlds seeded alike in one call are twins; a world going on from its own
+            # generator is alone.
+            if seed is None:
+                self.twin[r] = self._new_twins(1)[0]
+            else:
+                if int(seed) not in by_seed:
+                    by_seed[int(seed)] = int(self._new_twins(1)[0])
+                self.twin[r] = by_seed[int(seed)]
             if self._painted == r:
                 self._painted = None
 
@@ -117,23 +147,44 @@ class _Renderer:
         if k == 0:
             empty = np.zeros((0, n))
             return empty, empty.copy(), np.zeros((0, n), dtype=bool), empty.copy()
-        h, w = self.rig.camera.height, self.rig.camera.width
-        rgb = np.empty((k * n, h, w, 3), dtype=np.uint8)
-        depth = np.empty((k * n, h, w), dtype=np.float32)
-        t0 = time.perf_counter()
+        local = np.asarray(local, dtype=np.int64)
+        poses = np.asarray(poses, dtype=float)
+        # A frame depends only on the poses, the world's generator state and its appearance:
+        # twins at the same poses see the same frame. It is rendered and perceived once, and
+        # each twin's generator is set to where the rendering one's went (as if it had drawn
+        # the frame itself). Twins at different poses stop being twins.
+        keys: dict[tuple[int, bytes], int] = {}
+        first: list[int] = []  # per distinct frame, the position in local that renders it
+        which = np.empty(k, dtype=np.int64)  # per world, its distinct frame
         for j, r in enumerate(local):
-            r = int(r)
+            key = (int(self.twin[r]), poses[j].tobytes())
+            if key not in keys:
+                keys[key] = len(first)
+                first.append(j)
+            which[j] = keys[key]
+        u = len(first)
+        self.twin[local] = self._new_twins(u)[which]
+        h, w = self.rig.camera.height, self.rig.camera.width
+        rgb = np.empty((u * n, h, w, 3), dtype=np.uint8)
+        depth = np.empty((u * n, h, w), dtype=np.float32)
+        t0 = time.perf_counter()
+        for f, j in enumerate(first):
+            r = int(local[j])
             if self._painted != r:
                 self.rig.appearance = self.appearances[r]
                 self.rig.scene.apply_appearance(self.appearances[r])
                 self._painted = r
             for i, frame in enumerate(self.rig.capture(poses[j], self.rngs[r])):
-                rgb[j * n + i] = frame.rgb
-                depth[j * n + i] = frame.depth
+                rgb[f * n + i] = frame.rgb
+                depth[f * n + i] = frame.depth
+        for j, r in enumerate(local):
+            lead = int(local[first[which[j]]])
+            if lead != r:
+                self.rngs[r].bit_generator.state = self.rngs[lead].bit_generator.state
         t1 = time.perf_counter()
         # alpha_hat is the seam's (from the frame's headings), so the pipeline's is unused.
-        zeros = np.zeros(k * n)
-        types = np.tile(self.types, k)
+        zeros = np.zeros(u * n)
+        types = np.tile(self.types, u)
         if self.threads is None:
             res = self.pipeline.run(rgb, depth, zeros, zeros, types)
         else:
@@ -146,16 +197,17 @@ class _Renderer:
             finally:
                 torch.set_num_threads(before)
         c = self.counters
-        c["frames"] += k * n
+        c["frames"] += u * n
+        c["shared_frames"] += (k - u) * n
         c["calls"] += 1
         c["render_s"] += t1 - t0
         c["perceive_s"] += time.perf_counter() - t1
         phi_box = np.where(res.boxes[:, 0] >= 0, res.phi_box, np.nan)
         return (
-            res.x_hat[:, 0].reshape(k, n),
-            res.x_hat[:, 2].reshape(k, n),
-            res.valid.reshape(k, n),
-            phi_box.reshape(k, n),
+            res.x_hat[:, 0].reshape(u, n)[which],
+            res.x_hat[:, 2].reshape(u, n)[which],
+            res.valid.reshape(u, n)[which],
+            phi_box.reshape(u, n)[which],
         )
 
     def stats(self) -> dict[str, float]:
@@ -255,6 +307,8 @@ class CameraEstimator(FrameEstimator):
             raise ValueError(f"torch_threads must be None or an int >= 1, got {torch_threads!r}")
         self.workers = workers
         self.engine = engine
+        # Which worker renders each world (re-dealt at each start, see _start).
+        self._owner = np.arange(b) % max(workers, 1)
         self.last_phi_box = np.full((b, config.num_followers), np.nan)
         self._local: _Renderer | None = None
         self._procs: list[Any] = []
@@ -269,8 +323,7 @@ class CameraEstimator(FrameEstimator):
             from perception.ray_workers import RayRenderPool
 
             def args_of(w: int) -> tuple:
-                count = len(range(w, b, workers))
-                return config, count, render_config, pipeline, torch_threads, True
+                return config, b, render_config, pipeline, torch_threads, True
 
             self._pool = RayRenderPool(_Renderer, workers, args_of)
             return
@@ -283,10 +336,9 @@ class CameraEstimator(FrameEstimator):
         try:
             for w in range(workers):
                 parent, child = ctx.Pipe()
-                count = len(range(w, b, workers))
                 proc = ctx.Process(
                     target=_worker,
-                    args=(child, config, count, render_config, pipeline, torch_threads),
+                    args=(child, config, b, render_config, pipeline, torch_threads),
                     daemon=True,
                 )
                 proc.start()
@@ -313,19 +365,24 @@ class CameraEstimator(FrameEstimator):
         """Run ``what`` on every worker for its share of ``rows`` (global world indices)."""
         if self._local is not None:
             return [(rows, self._local.__getattribute__(what)(rows, *extra(rows)))]
-        w = self.workers
+        parts = [rows[self._owner[rows] == k] for k in range(self.workers)]
         if self._pool is not None:
-            parts = [rows[rows % w == k] for k in range(w)]
-            results = self._pool.call(what, [(mine // w, *extra(mine)) for mine in parts])
+            results = self._pool.call(what, [(mine, *extra(mine)) for mine in parts])
             return list(zip(parts, results, strict=True))
-        jobs = []
-        for k, conn in enumerate(self._conns):
-            mine = rows[rows % w == k]
-            conn.send((what, (mine // w, *extra(mine))))
-            jobs.append((mine, conn))
-        return [(mine, self._recv(conn)) for mine, conn in jobs]
+        for mine, conn in zip(parts, self._conns, strict=True):
+            conn.send((what, (mine, *extra(mine))))
+        return [(mine, self._recv(conn)) for mine, conn in zip(parts, self._conns, strict=True)]
 
     def _start(self, rows: np.ndarray, seeds: list[int | None], truth: GroundTruth) -> None:
+        if self.workers:
+            # Worlds seeded alike go to the same worker, which then renders their frames
+            # once while their closed loops agree (twins, see _Renderer.measure): the
+            # distinct seeds are dealt in turn. A world going on from its own generator
+            # stays where that generator is.
+            order: dict[int, int] = {}
+            for r, seed in zip(rows.tolist(), seeds, strict=True):
+                if seed is not None:
+                    self._owner[r] = order.setdefault(int(seed), len(order)) % self.workers
         by_row = dict(zip(rows.tolist(), seeds, strict=True))
         self._call("start", rows, lambda part: ([by_row[int(r)] for r in part],))
 
@@ -350,7 +407,8 @@ class CameraEstimator(FrameEstimator):
         return l_hat, phi_hat, valid
 
     def stats(self) -> dict[str, Any]:
-        """Where the time went: ``frames`` rendered and perceived, seconds spent rendering
+        """Where the time went: ``frames`` rendered and perceived, ``shared_frames`` served
+        by a twin's frame instead (see the module docstring), seconds spent rendering
         (``render_s``: posing, tiny renderer, RGB-D noise) and perceiving (``perceive_s``:
         the batched pipeline), summed over the render workers, and ``workers``: the same
         per worker (their seconds overlap in wall time)."""

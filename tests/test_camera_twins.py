@@ -1,0 +1,77 @@
+"""Twin worlds on cameras: worlds seeded alike share their frames while their closed loops
+agree, and every world's estimates are those it gets alone."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+pytest.importorskip("pybullet")
+pytest.importorskip("torch")
+
+from lf_env.config import WorldConfig  # noqa: E402
+from lf_env.core import World  # noqa: E402
+
+CONFIG = WorldConfig(horizon_s=2.0)
+SEEDS = [3, 3, 3, 4, 3]
+STEPS = 5
+
+
+def _actions(step: int) -> np.ndarray:
+    """``[5, 1, 2]``: worlds 0, 1 and 4 always alike, world 2 leaves them at step 2."""
+    u = np.tile([0.4, 0.1], (len(SEEDS), 1, 1))
+    if step >= 2:
+        u[2, 0] = [0.2, -0.3]
+    u[3, 0] = [0.3, 0.2]
+    return u
+
+
+def _needed(step: int) -> np.ndarray:
+    """World 4 is not rendered at step 1 (its generator falls behind its twins')."""
+    need = np.ones(len(SEEDS), dtype=bool)
+    need[4] = step != 1
+    return need
+
+
+def _run(seeds, rows, workers, actions=_actions, needed=_needed):
+    world = World(CONFIG, len(rows), estimator="camera", estimator_kwargs={"workers": workers})
+    try:
+        out = [world.reset(seeds=seeds).x_hat]
+        for t in range(STEPS):
+            out.append(world.step(actions(t)[rows], need=needed(t)[rows]).x_hat)
+        return np.stack(out), world.estimator.stats()
+    finally:
+        world.close()
+
+
+@pytest.fixture(scope="module")
+def alone():
+    """Each world in a world of its own (no twins)."""
+    return np.concatenate([_run([s], [b], 0)[0] for b, s in enumerate(SEEDS)], axis=1)
+
+
+@pytest.mark.parametrize("workers", [0, 2], ids=["in_process", "processes"])
+def test_twins_give_each_world_its_own_estimates(alone, workers):
+    together, stats = _run(SEEDS, list(range(len(SEEDS))), workers)
+    # Batch composition may move a float's last bit (as across worker counts).
+    np.testing.assert_allclose(together, alone, rtol=0, atol=1e-9)
+    assert np.isfinite(together[:, :4]).all()
+    # Rendered: the reset 2 distinct (seed 3, seed 4); step 0 the same; step 1 world 4
+    # sits out (3 rendered: worlds 0-2 as one, world 3); step 2 on, world 2 has left and
+    # world 4 is behind its twins: 4 distinct of 5.
+    assert stats["frames"] == 2 + 2 + 2 + 4 * 3
+    assert stats["shared_frames"] == 3 + 3 + 2 + 1 * 3
+    assert sum(w["frames"] for w in stats["workers"]) == stats["frames"]
+
+
+def test_twins_are_dealt_to_one_worker():
+    """Worlds seeded alike meet on one worker (whatever their indices), so that they share
+    their frames: two seeds, two workers, one distinct frame per worker and step."""
+    rows = list(range(5))
+    same = lambda t: np.tile([0.4, 0.1], (5, 1, 1))  # noqa: E731
+    everyone = lambda t: np.ones(5, dtype=bool)  # noqa: E731
+    x_hat, stats = _run([7, 8, 7, 8, 7], rows, 2, same, everyone)
+    assert [w["frames"] for w in stats["workers"]] == [STEPS + 1, STEPS + 1]
+    assert stats["shared_frames"] == 3 * (STEPS + 1)
+    np.testing.assert_array_equal(x_hat[:, 2], x_hat[:, 0])
+    np.testing.assert_array_equal(x_hat[:, 3], x_hat[:, 1])

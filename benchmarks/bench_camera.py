@@ -12,6 +12,10 @@ run (realistic / primitive, net / colour detector) are the robust figures.
 * ``detect_hsv_ms``, ``detect_net_ms``, ``bearing_net_ms``, ``range_ms``: the pipeline's
   parts on one frame, and per image in a batch of 64 (``..._batch64``: how the protocol
   runs them, batched across worlds); ``perceive_ms.<detector>`` the whole pipeline;
+* ``worker.*``: a render worker's loop (a batch of 350 worlds, 128 with ``--quick``,
+  rendered then perceived per call), ms per frame of each part, with glibc's default
+  allocator settings and with the workers' (:func:`perception.estimator.keep_freed_memory`),
+  each in a fresh process; ``worker.perceive_ratio`` kept / default;
 * ``camera_env_step_ms``: ``LeaderFollowerCamera-v0.step`` (core step + render);
 * ``step_ms`` / ``steps_per_s``: the whole closed-loop step, ``LeaderFollower-v0`` with the
   camera estimator + formation controller (default scene and pipeline), the number the goal
@@ -109,6 +113,57 @@ def _render_ms(world, style: str, views: list[np.ndarray]) -> float:
         rig.close()
 
 
+def _worker_loop(keep: bool, worlds: int, calls: int) -> dict:
+    """A render worker's loop in this (fresh) process: ``calls`` frames of ``worlds``
+    worlds, rendered and perceived as one batch each; ms per frame of each part."""
+    import torch
+
+    from lf_env.config import WorldConfig
+    from perception.dataset import SamplingConfig, sample_chain_poses
+    from perception.estimator import _Renderer, keep_freed_memory
+
+    torch.set_num_threads(1)
+    kept = keep_freed_memory() if keep else False
+    world = WorldConfig()
+    renderer = _Renderer(world, worlds, None, None, 1, own_process=False)
+    chain = sample_chain_poses(np.random.default_rng(0), 3 * worlds, world, SamplingConfig())
+    # One-follower worlds: the chain views' leader and camera follower.
+    poses = chain["poses"][:, [0, 3]].reshape(3, worlds, 2, 3)
+    rows = np.arange(worlds)
+    renderer.start(rows, list(range(worlds)))
+    try:
+        renderer.measure(rows, poses[0])  # warm-up
+        before = dict(renderer.counters)
+        for k in range(calls):
+            renderer.measure(rows, poses[k % 3])
+        c = renderer.counters
+        frames = c["frames"] - before["frames"]
+        return {
+            "kept": kept,
+            "render_ms": 1000 * (c["render_s"] - before["render_s"]) / frames,
+            "perceive_ms": 1000 * (c["perceive_s"] - before["perceive_s"]) / frames,
+        }
+    finally:
+        renderer.close()
+
+
+def _worker_frame_ms(worlds: int, calls: int) -> dict:
+    """:func:`_worker_loop` with the allocator's default and with render workers' setting
+    (:func:`perception.estimator.keep_freed_memory`), each in a fresh spawned process."""
+    import multiprocessing as mp
+
+    with mp.get_context("spawn").Pool(1, maxtasksperchild=1) as pool:
+        default = pool.apply(_worker_loop, (False, worlds, calls))
+        kept = pool.apply(_worker_loop, (True, worlds, calls))
+    return {
+        "render_ms.default": default["render_ms"],
+        "perceive_ms.default": default["perceive_ms"],
+        "render_ms.kept": kept["render_ms"],
+        "perceive_ms.kept": kept["perceive_ms"],
+        "perceive_ratio": kept["perceive_ms"] / default["perceive_ms"],
+    }
+
+
 def run(quick: bool = False) -> dict:
     """Measure and return the timings (ms) and rates (steps/s)."""
     import gymnasium as gym
@@ -158,6 +213,8 @@ def run(quick: bool = False) -> dict:
         d: _median_ms(lambda p=p: p.run(rgb64, depth64, np.zeros(64), np.zeros(64)), m) / 64
         for d, p in pipes.items()
     }
+
+    out["worker"] = _worker_frame_ms(worlds=128 if quick else 350, calls=2 if quick else 4)
 
     env = LeaderFollowerCameraEnv()
     env.reset(seed=0)

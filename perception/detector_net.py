@@ -132,6 +132,7 @@ class DetectorNet(nn.Module):
         self.dec2 = _conv(c3 + c2, c2)
         self.dec1 = _conv(c2 + c1, c1)
         self.head = nn.Conv2d(c1, 1 + self.config.num_types + self.config.extra_classes, 1)
+        self._folded: tuple | None = None  # (parameter versions, folded layers) of infer
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         size = x.shape[-2:]
@@ -141,6 +142,26 @@ class DetectorNet(nn.Module):
         d2 = self.dec2(torch.cat([_up(e3, e2), e2], 1))
         d1 = self.dec1(torch.cat([_up(d2, e1), e1], 1))
         return F.interpolate(self.head(d1), size=size, mode="bilinear", align_corners=False)
+
+    def infer(self, x: torch.Tensor) -> torch.Tensor:
+        """:meth:`forward` in eval mode, computed faster: each BatchNorm folded into its
+        convolution, and each decoder convolution of a concatenation split into the sum of
+        its two halves' (no concatenated copy). The same function; the floats may differ
+        in their last bits (``tests/test_detector_net.py`` checks the labels)."""
+        key = tuple((t.data_ptr(), t._version) for t in self.state_dict().values())
+        if self._folded is None or self._folded[0] != key:
+            self._folded = (key, [_fold(m) for m in self._folded_layers()])
+        p = self._folded[1]
+        size = x.shape[-2:]
+        e1 = _conv_relu(x, p[0])
+        e2 = _conv_relu(_conv_relu(e1, p[1]), p[2])
+        e3 = _conv_relu(_conv_relu(e2, p[3]), p[4])
+        d2 = _conv_relu(_up(e3, e2), p[5], e2)
+        d1 = _conv_relu(_up(d2, e1), p[6], e1)
+        return F.interpolate(self.head(d1), size=size, mode="bilinear", align_corners=False)
+
+    def _folded_layers(self) -> list[nn.Sequential]:
+        return [self.enc1, *self.enc2, *self.enc3, self.dec2, self.dec1]
 
     def labels(self, rgb: np.ndarray, batch_size: int = 256) -> np.ndarray:
         """``[B, H, W]`` uint8 per-pixel labels (0 background, 1 + type, then the extra
@@ -160,7 +181,7 @@ class DetectorNet(nn.Module):
                 if scale != 1.0:
                     size = (max(8, round(h * scale)), self.config.width_px)
                     x = F.interpolate(x, size=size, mode="area" if scale < 1 else "bilinear")
-                logits = self(x)
+                logits = self.infer(x)
                 if scale != 1.0:
                     logits = F.interpolate(logits, size=(h, w), mode="bilinear")
                 out[start : start + batch_size] = logits.argmax(1).to(torch.uint8).numpy()
@@ -185,6 +206,26 @@ class DetectorNet(nn.Module):
 
 def _up(x: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
     return F.interpolate(x, size=like.shape[-2:], mode="bilinear", align_corners=False)
+
+
+def _fold(block: nn.Sequential) -> tuple:
+    """A conv + BatchNorm (eval) + ReLU block as one conv's ``(weight, bias, stride,
+    padding, dilation)``."""
+    conv, bn = block[0], block[1]
+    scale = bn.weight / torch.sqrt(bn.running_var + bn.eps)
+    weight = conv.weight * scale[:, None, None, None]
+    return weight, bn.bias - bn.running_mean * scale, conv.stride, conv.padding, conv.dilation
+
+
+def _conv_relu(x: torch.Tensor, folded: tuple, skip: torch.Tensor | None = None) -> torch.Tensor:
+    """ReLU of a folded conv of ``x`` or, with ``skip``, of the concatenation ``[x, skip]``
+    along channels (as a sum of the two halves' convolutions)."""
+    weight, bias, stride, padding, dilation = folded
+    if skip is None:
+        return F.relu(F.conv2d(x, weight, bias, stride, padding, dilation))
+    k = x.shape[1]
+    y = F.conv2d(x, weight[:, :k], bias, stride, padding, dilation)
+    return F.relu(y.add_(F.conv2d(skip, weight[:, k:], None, stride, padding, dilation)))
 
 
 def preprocess(rgb: np.ndarray | torch.Tensor) -> torch.Tensor:

@@ -73,6 +73,32 @@ def default_workers(num_worlds: int) -> int:
     return max(1, min(cores, num_worlds))
 
 
+def keep_freed_memory() -> bool:
+    """Let this process's allocator keep the memory it frees (glibc only; True if set).
+
+    The pipeline's activations are megabytes per batch; by default glibc hands such blocks
+    to the kernel when they are freed and faults fresh zeroed pages in at the next batch,
+    which cost a render worker a fifth to a third of its perception time (measured by
+    ``benchmarks/bench_camera.py``, ``worker.perceive_ratio``). Blocks up to 32 MiB (glibc's
+    largest threshold) then come from the heap, and the heap is never trimmed. Called in
+    render workers only (they own their process); a caller's process is left alone.
+    """
+    import ctypes
+    import ctypes.util
+
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        mallopt = libc.mallopt
+    except (OSError, AttributeError):  # not glibc
+        return False
+    m_trim_threshold, m_mmap_threshold = -1, -3
+    trim = mallopt(m_trim_threshold, ctypes.c_int(2**31 - 1))
+    mmap = mallopt(m_mmap_threshold, ctypes.c_int(32 * 2**20))
+    return bool(trim and mmap)
+
+
 class _Renderer:
     """One scene + pipeline serving a fixed set of worlds (in a worker or in process)."""
 
@@ -90,6 +116,8 @@ class _Renderer:
             import torch
 
             torch.set_num_threads(threads)
+        if own_process:
+            keep_freed_memory()
         self.render = render_config or RenderConfig()
         self.rig = CameraRig(world, self.render)
         if pipeline is None or isinstance(pipeline, PipelineConfig):

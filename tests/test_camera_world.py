@@ -231,6 +231,29 @@ def test_learned_detector_finds_both_robot_types_in_held_out_renders(style):
     assert rep["all"]["miss_rate"] < 0.1
 
 
+def test_detector_fast_inference_is_its_forward():
+    """``infer`` (BatchNorm folded, no concatenation) computes ``forward`` in eval mode: the
+    same labels on held-out renders, logits equal to float32 rounding, and it follows a
+    change of the weights (the folded copy is not stale)."""
+    import torch
+
+    rgb, *_ = _held_out("realistic", n=16, seed=77)
+    model, _ = detector_net.load_model()
+    x = detector_net.preprocess(rgb)
+    with torch.inference_mode():
+        ref, fast = model(x), model.infer(x)
+    np.testing.assert_allclose(fast.numpy(), ref.numpy(), rtol=0, atol=1e-4)
+    np.testing.assert_array_equal(fast.argmax(1).numpy(), ref.argmax(1).numpy())
+    labels = model.labels(rgb)
+    np.testing.assert_array_equal(labels, ref.argmax(1).numpy())
+    with torch.no_grad():
+        model.enc1[1].running_mean.add_(0.5)
+        model.dec1[0].weight.mul_(1.5)
+    with torch.inference_mode():
+        np.testing.assert_allclose(model.infer(x).numpy(), model(x).numpy(), rtol=0, atol=1e-4)
+        assert not np.allclose(model.infer(x).numpy(), fast.numpy(), atol=1e-2)
+
+
 def test_colour_detector_finds_both_types_in_the_primitive_scene():
     rgb, kind, boxes, vis, _ = _held_out("primitive", seed=99)
     det = detect_types(rgb, kind)

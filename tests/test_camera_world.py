@@ -96,6 +96,39 @@ def test_each_follower_sees_its_predecessor_and_not_itself(style):
         rig.close()
 
 
+def test_hiding_a_robot_by_transparency_renders_what_moving_it_away_did():
+    """Realistic robots are hidden from their own cameras by making them transparent; the
+    frames of a three-follower chain (each follower seeing the one hidden from the
+    previous camera) are bit for bit those of moving the robot away."""
+    from perception.dataset import SamplingConfig, sample_chain_poses
+
+    world = WorldConfig(num_followers=3)
+    chain = sample_chain_poses(np.random.default_rng(3), 12, world, SamplingConfig())
+    frames = {}
+    for by_alpha in (True, False):
+        rig = CameraRig(world, RenderConfig())
+        rig.scene._hide_by_alpha = by_alpha
+        followers = rig.scene.follower_ids
+        rng = np.random.default_rng(0)
+        rig.new_episode(rng)
+        try:
+            frames[by_alpha] = [
+                (f.rgb, f.depth, f.segmentation)
+                for poses in chain["poses"]
+                for f in rig.capture(poses, rng, segmentation=True)
+            ]
+        finally:
+            rig.close()
+    assert len(frames[True]) == 36
+    seen = 0
+    for (rgb, depth, seg), (rgb0, depth0, seg0) in zip(frames[True], frames[False], strict=True):
+        np.testing.assert_array_equal(rgb, rgb0)
+        np.testing.assert_array_equal(depth, depth0)
+        np.testing.assert_array_equal(seg, seg0)
+        seen += np.isin(seg, followers[:2]).any()  # each hidden from its own camera
+    assert seen >= 6  # the hidden robots are back for the cameras behind them
+
+
 #: sha256 of six RGB-D frames of LeaderFollowerCamera-v0 (seed 7, the actions below) rendered
 #: by commit 1e45539, before the realistic scene existed.
 PRIMITIVE_FRAMES_1E45539 = "0bf4424f9cfc6d474199add36f87f41ccc99328d70c05b29c284c076d38eb031"

@@ -33,10 +33,19 @@ from dataclasses import dataclass
 
 import pybullet as p
 
-__all__ = ["JACKAL", "ROSBOT_2_PRO", "Part", "build_compound_robot", "build_primitive_robot"]
+__all__ = [
+    "DARK_RGBA",
+    "GREY_RGBA",
+    "JACKAL",
+    "ROSBOT_2_PRO",
+    "Part",
+    "build_compound_robot",
+    "build_primitive_robot",
+]
 
-_DARK = (0.06, 0.06, 0.07, 1.0)
-_GREY = (0.42, 0.43, 0.45, 1.0)
+#: Colours of the realistic robots' dark and grey groups (links 0 and 1).
+DARK_RGBA = (0.06, 0.06, 0.07, 1.0)
+GREY_RGBA = (0.42, 0.43, 0.45, 1.0)
 # A cylinder's axis is its local z; a quarter turn about x lays a wheel on its side.
 _QUAT_WHEEL = (math.sin(math.pi / 4), 0.0, 0.0, math.cos(math.pi / 4))
 _QUAT_ID = (0.0, 0.0, 0.0, 1.0)
@@ -165,8 +174,8 @@ def build_compound_robot(client: int, parts: tuple[Part, ...], rgb) -> int:
     episode through ``changeVisualShape(body, -1, ...)``), dark and grey are links 0, 1."""
     by_group = {g: [part for part in parts if part.group == g] for g in _GROUPS}
     base = _shape_array(client, by_group["accent"], (*rgb, 1.0))
-    links = [_shape_array(client, by_group["dark"], _DARK)]
-    links.append(_shape_array(client, by_group["grey"], _GREY))
+    links = [_shape_array(client, by_group["dark"], DARK_RGBA)]
+    links.append(_shape_array(client, by_group["grey"], GREY_RGBA))
     return _multibody(client, base, links)
 
 
@@ -204,7 +213,7 @@ def build_primitive_robot(client: int, size, rgb, leader: bool) -> int:
         radii=radii,
         lengths=lengths,
         halfExtents=extents,
-        rgbaColors=[list(_DARK)] * len(shapes),
+        rgbaColors=[list(DARK_RGBA)] * len(shapes),
         visualFramePositions=positions,
         visualFrameOrientations=orients,
         physicsClientId=client,

@@ -33,6 +33,7 @@ __all__ = ["Scene", "display_available"]
 # raised by this gain so that a textured surface is as bright as its base colour says.
 _TEXTURE_GAIN = 1.25
 _TEXTURED = ("ground", "track", "wall")
+_CLEAR = [0.0, 0.0, 0.0, 0.0]  # a transparent object is skipped by the tiny renderer
 
 
 def display_available() -> bool:
@@ -99,6 +100,15 @@ class Scene:
         self._sky: np.ndarray | None = None
         self._sky_key: tuple | None = None
         self._placed: dict[int, tuple[list[float], list[float]]] = {}
+        # The colour of each (body, link) a hidden body is restored to: a realistic robot is
+        # hidden by making it transparent (the tiny renderer skips a transparent object
+        # whole, where a moved one is still transformed and clipped triangle by triangle).
+        self._rgba: dict[tuple[int, int], list[float]] = {}
+        self._hide_by_alpha = sc.style == "realistic"
+        if self._hide_by_alpha:
+            for body in self.robot_ids:
+                self._rgba[(body, 0)] = list(robots.DARK_RGBA)
+                self._rgba[(body, 1)] = list(robots.GREY_RGBA)
 
     @property
     def robot_types(self) -> list[int]:
@@ -128,7 +138,10 @@ class Scene:
         cid = self.client
 
         def paint(body: int, rgb) -> None:
-            p.changeVisualShape(body, -1, rgbaColor=[*map(float, rgb), 1.0], physicsClientId=cid)
+            rgba = [*map(float, rgb), 1.0]
+            p.changeVisualShape(body, -1, rgbaColor=rgba, physicsClientId=cid)
+            if self._hide_by_alpha:
+                self._rgba[(body, -1)] = rgba
 
         paint(self.leader_id, appearance.leader_rgb)
         for body, rgb in zip(self.follower_ids, appearance.follower_rgb, strict=True):
@@ -167,22 +180,33 @@ class Scene:
             hide: Robot bodies to leave out of this frame (the camera's own robot: it is
                 never in its own view, and the tiny renderer's cost explodes for
                 triangles just behind the camera, such as those of its own camera
-                housing). They are moved away and put back.
+                housing). Realistic robots are made transparent and repainted, others
+                moved away and put back; the images are the same either way.
 
         Returns:
             ``(rgb [H, W, 3] uint8, zbuffer [H, W] float32 in [0, 1],
             seg [H, W] int32 body ids (-1 none) or None)``.
         """
-        for body in hide:
+        cid = self.client
+        by_alpha = [b for b in hide if self._hide_by_alpha and (b, -1) in self._rgba]
+        moved = [b for b in hide if b not in by_alpha]
+        for body in by_alpha:
+            for link in (-1, 0, 1):
+                p.changeVisualShape(body, link, rgbaColor=_CLEAR, physicsClientId=cid)
+        for body in moved:
             p.resetBasePositionAndOrientation(
-                body, [0.0, 0.0, -100.0], [0.0, 0.0, 0.0, 1.0], physicsClientId=self.client
+                body, [0.0, 0.0, -100.0], [0.0, 0.0, 0.0, 1.0], physicsClientId=cid
             )
         try:
             out = self._render(view, projection, width, height, appearance, segmentation)
         finally:
-            for body in hide:
+            for body in by_alpha:
+                for link in (-1, 0, 1):
+                    rgba = self._rgba[(body, link)]
+                    p.changeVisualShape(body, link, rgbaColor=rgba, physicsClientId=cid)
+            for body in moved:
                 pos, orn = self._placed.get(body, ([0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0]))
-                p.resetBasePositionAndOrientation(body, pos, orn, physicsClientId=self.client)
+                p.resetBasePositionAndOrientation(body, pos, orn, physicsClientId=cid)
         return out
 
     def _render(self, view, projection, width, height, appearance, segmentation):

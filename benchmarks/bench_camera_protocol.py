@@ -12,8 +12,10 @@ runs (450 calibration runs, 7 methods x 100 trials, the paper's defaults; the sa
 counters read before each rollout closes it, and writes ``OUT/camera_timing.json``: the
 wall time of the calibration and of the trials, the simulated row-steps (every world of a
 batch steps, also the frozen ones), the frames rendered and perceived (frozen rows that
-are already cut are not rendered), the seconds the render workers spent rendering and
-perceiving, and the load of the machine. Not part of ``make bench`` (it takes about an
+are already cut are not rendered; ``shared_frames``: frames a twin world's rendering served,
+see :mod:`perception.estimator`), the seconds the render workers spent rendering and
+perceiving, the CPU seconds (user, system) of this process and its workers, and the load
+of the machine. Not part of ``make bench`` (it takes about an
 hour on two cores); ``--calibration-runs`` and ``--trials`` make it smaller to try.
 """
 
@@ -74,9 +76,15 @@ def run(
         pipeline=pipeline,
     )
     load0 = os.getloadavg()
+    cpu0 = os.times()
     t0 = time.perf_counter()
     result = run_reproduction(config, progress=progress)
     wall = time.perf_counter() - t0
+    cpu1 = os.times()  # the workers have exited: their CPU time is the children's
+    cpu = {
+        "user": cpu1.user + cpu1.children_user - cpu0.user - cpu0.children_user,
+        "system": cpu1.system + cpu1.children_system - cpu0.system - cpu0.children_system,
+    }
     out = Path(out)
     write_outputs(result, out)
     steps = result.trials.x_true.shape[0] - 1
@@ -100,6 +108,9 @@ def run(
         "row_steps_per_s": row_steps / wall,
         "frames": frames,
         "frames_per_s": frames / wall,
+        "shared_frames": sum(r.get("shared_frames", 0) for r in rollouts),
+        "cpu_s": cpu,
+        "cores_busy": (cpu["user"] + cpu["system"]) / wall,
         "render_s": sum(r["render_s"] for r in rollouts),
         "perceive_s": sum(r["perceive_s"] for r in rollouts),
         "rollouts": rollouts,
@@ -136,7 +147,10 @@ def main() -> int:
         args.pipeline,
         progress=not args.quiet,
     )
-    keys = ("wall_s", "row_steps_per_s", "frames", "frames_per_s", "render_s", "perceive_s")
+    keys = (
+        "wall_s", "row_steps_per_s", "frames", "shared_frames", "frames_per_s", "render_s",
+        "perceive_s", "cores_busy",
+    )  # fmt: skip
     for key in keys:
         print(f"  {key:20s} {rec[key]:12.1f}")
     print(f"  timings_s            {rec['timings_s']}")

@@ -362,7 +362,7 @@ class CameraEstimator(FrameEstimator):
         method = "fork" if "torch" not in sys.modules and os.name == "posix" else "spawn"
         ctx = mp.get_context(method)
         try:
-            for w in range(workers):
+            for _ in range(workers):
                 parent, child = ctx.Pipe()
                 proc = ctx.Process(
                     target=_worker,

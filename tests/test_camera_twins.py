@@ -75,3 +75,17 @@ def test_twins_are_dealt_to_one_worker():
     assert stats["shared_frames"] == 3 * (STEPS + 1)
     np.testing.assert_array_equal(x_hat[:, 2], x_hat[:, 0])
     np.testing.assert_array_equal(x_hat[:, 3], x_hat[:, 1])
+
+
+def test_render_workers_keep_freed_memory_on_glibc():
+    """The allocator setting of render workers (perception.estimator.keep_freed_memory)
+    takes on glibc Linux, in a process of its own."""
+    import platform
+    import subprocess
+    import sys
+
+    if not sys.platform.startswith("linux") or platform.libc_ver()[0] != "glibc":
+        pytest.skip("glibc only")
+    code = "from perception.estimator import keep_freed_memory; print(keep_freed_memory())"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "True"

@@ -27,7 +27,7 @@ Worlds started from one seed together (the protocol's trials: every method runs 
 seeds, paired) have equal generators and appearances, and until their closed loops part
 (a shield first changes an action) they are at equal poses too: such a frame is rendered
 and perceived once, and the twins' generators are set to where the rendering world's went.
-Each world's estimates are those it gets alone (``tests/test_camera_twins.py``); the
+Each world's estimates are those it gets alone (``tests/test_camera_workers.py``); the
 counters report the frames served this way (``shared_frames``). Workers are
 forked, or spawned when torch is already imported in the caller (a script then needs the
 usual ``if __name__ == "__main__":`` guard). With ``engine="ray"`` the workers are Ray

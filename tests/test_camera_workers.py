@@ -1,5 +1,6 @@
-"""Twin worlds on cameras: worlds seeded alike share their frames while their closed loops
-agree, and every world's estimates are those it gets alone."""
+"""The camera estimator's render workers: twin worlds (seeded alike) share their frames
+while their closed loops agree, every world's estimates being those it gets alone; and the
+workers' allocator setting."""
 
 from __future__ import annotations
 

@@ -129,6 +129,31 @@ def test_hiding_a_robot_by_transparency_renders_what_moving_it_away_did():
     assert seen >= 6  # the hidden robots are back for the cameras behind them
 
 
+def test_look_at_is_the_vector_form_bit_for_bit():
+    """The scalar view matrix equals gluLookAt's vector form, float for float."""
+    from lf_env.bullet.camera import look_at
+
+    def vector_form(eye, target, up):
+        f = target - eye
+        f = f / np.sqrt(np.sum(f * f))
+        s = np.cross(f, up)
+        s = s / np.sqrt(np.sum(s * s))
+        u = np.cross(s, f)
+        m = np.eye(4)
+        m[0, :3], m[1, :3], m[2, :3] = s, u, -f
+        m[:3, 3] = (-(s * eye).sum(), -(u * eye).sum(), (f * eye).sum())
+        return m.T.reshape(-1).tolist()
+
+    rng = np.random.default_rng(0)
+    for _ in range(2000):
+        eye, up = rng.uniform(-10, 10, 3), np.array([0.0, 0.0, 1.0])
+        th = rng.uniform(-7, 7)
+        target = eye + (
+            np.array([np.cos(th), np.sin(th), 0.0]) if rng.random() < 0.7 else rng.normal(size=3)
+        )
+        assert look_at(eye, target, up) == vector_form(eye, target, up)
+
+
 #: sha256 of six RGB-D frames of LeaderFollowerCamera-v0 (seed 7, the actions below) rendered
 #: by commit 1e45539, before the realistic scene existed.
 PRIMITIVE_FRAMES_1E45539 = "0bf4424f9cfc6d474199add36f87f41ccc99328d70c05b29c284c076d38eb031"

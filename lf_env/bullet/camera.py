@@ -169,13 +169,27 @@ def perspective(fov_v_rad: float, aspect: float, near: float, far: float) -> lis
 
 
 def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray) -> list[float]:
-    """OpenGL view matrix (gluLookAt) from ``eye`` to ``target`` (``[3]`` each, m)."""
-    f = target - eye
-    f = f / np.linalg.norm(f)
-    s = np.cross(f, up)
-    s = s / np.linalg.norm(s)
-    u = np.cross(s, f)
-    m = np.eye(4)
-    m[0, :3], m[1, :3], m[2, :3] = s, u, -f
-    m[:3, 3] = (-s @ eye, -u @ eye, f @ eye)
-    return m.T.reshape(-1).tolist()
+    """OpenGL view matrix (gluLookAt) from ``eye`` to ``target`` (``[3]`` each, m).
+
+    In scalar float arithmetic (one call per rendered frame: numpy's small-array overhead
+    was most of its cost), the same operations in the same order as the vector form
+    ``f = (target - eye) / |target - eye|``, ``s = f x up / |f x up|``, ``u = s x f``, so
+    the same floats (``tests/test_camera_world.py`` checks it bit for bit).
+    """
+    ex, ey, ez = (float(v) for v in eye)
+    tx, ty, tz = (float(v) for v in target)
+    ux, uy, uz = (float(v) for v in up)
+    fx, fy, fz = tx - ex, ty - ey, tz - ez
+    norm = math.sqrt(fx * fx + fy * fy + fz * fz)
+    fx, fy, fz = fx / norm, fy / norm, fz / norm
+    sx, sy, sz = fy * uz - fz * uy, fz * ux - fx * uz, fx * uy - fy * ux
+    norm = math.sqrt(sx * sx + sy * sy + sz * sz)
+    sx, sy, sz = sx / norm, sy / norm, sz / norm
+    vx, vy, vz = sy * fz - sz * fy, sz * fx - sx * fz, sx * fy - sy * fx
+    return [
+        sx, vx, -fx, 0.0,
+        sy, vy, -fy, 0.0,
+        sz, vz, -fz, 0.0,
+        -(sx * ex + sy * ey + sz * ez), -(vx * ex + vy * ey + vz * ez),
+        fx * ex + fy * ey + fz * ez, 1.0,
+    ]  # fmt: skip

@@ -15,7 +15,8 @@ run (realistic / primitive, net / colour detector) are the robust figures.
 * ``worker.*``: a render worker's loop (a batch of 350 worlds, 128 with ``--quick``,
   rendered then perceived per call), ms per frame of each part, with glibc's default
   allocator settings and with the workers' (:func:`perception.estimator.keep_freed_memory`),
-  each in a fresh process; ``worker.perceive_ratio`` kept / default;
+  two fresh processes side by side per setting (as the protocol's two workers);
+  ``worker.perceive_ratio`` kept / default;
 * ``camera_env_step_ms``: ``LeaderFollowerCamera-v0.step`` (core step + render);
 * ``step_ms`` / ``steps_per_s``: the whole closed-loop step, ``LeaderFollower-v0`` with the
   camera estimator + formation controller (default scene and pipeline), the number the goal
@@ -149,19 +150,18 @@ def _worker_loop(keep: bool, worlds: int, calls: int) -> dict:
 
 def _worker_frame_ms(worlds: int, calls: int) -> dict:
     """:func:`_worker_loop` with the allocator's default and with render workers' setting
-    (:func:`perception.estimator.keep_freed_memory`), each in a fresh spawned process."""
+    (:func:`perception.estimator.keep_freed_memory`): two fresh spawned processes at once
+    per setting, as the protocol's two render workers run; their mean ms per frame."""
     import multiprocessing as mp
 
-    with mp.get_context("spawn").Pool(1, maxtasksperchild=1) as pool:
-        default = pool.apply(_worker_loop, (False, worlds, calls))
-        kept = pool.apply(_worker_loop, (True, worlds, calls))
-    return {
-        "render_ms.default": default["render_ms"],
-        "perceive_ms.default": default["perceive_ms"],
-        "render_ms.kept": kept["render_ms"],
-        "perceive_ms.kept": kept["perceive_ms"],
-        "perceive_ratio": kept["perceive_ms"] / default["perceive_ms"],
-    }
+    out: dict = {}
+    for name, keep in (("default", False), ("kept", True)):
+        with mp.get_context("spawn").Pool(2, maxtasksperchild=1) as pool:
+            runs = pool.starmap(_worker_loop, [(keep, worlds, calls)] * 2)
+        for part in ("render_ms", "perceive_ms"):
+            out[f"{part}.{name}"] = float(np.mean([r[part] for r in runs]))
+    out["perceive_ratio"] = out["perceive_ms.kept"] / out["perceive_ms.default"]
+    return out
 
 
 def run(quick: bool = False) -> dict:

@@ -77,11 +77,13 @@ def keep_freed_memory() -> bool:
     """Let this process's allocator keep the memory it frees (glibc only; True if set).
 
     The pipeline's activations are megabytes per batch; by default glibc hands such blocks
-    to the kernel when they are freed and faults fresh zeroed pages in at the next batch,
-    which cost a render worker a fifth to a third of its perception time (measured by
-    ``benchmarks/bench_camera.py``, ``worker.perceive_ratio``). Blocks up to 32 MiB (glibc's
-    largest threshold) then come from the heap, and the heap is never trimmed. Called in
-    render workers only (they own their process); a caller's process is left alone.
+    to the kernel when they are freed and faults fresh zeroed pages in at the next batch.
+    That cost two render workers side by side an eighth of their perception time
+    (``benchmarks/bench_camera.py``, ``worker.perceive_ratio`` 0.87), a third beside a
+    training job (0.68), and the full-size camera protocol 11 min of system time (37 s
+    with this). Blocks up to 32 MiB (glibc's largest threshold) then come from the heap,
+    and the heap is never trimmed. Called in render workers only (they own their
+    process); a caller's process is left alone.
     """
     import ctypes
     import ctypes.util

@@ -15,8 +15,8 @@ batch steps, also the frozen ones), the frames rendered and perceived (frozen ro
 are already cut are not rendered; ``shared_frames``: frames a twin world's rendering served,
 see :mod:`perception.estimator`), the seconds the render workers spent rendering and
 perceiving, the CPU seconds (user, system) of this process and its workers, and the load
-of the machine. Not part of ``make bench`` (it takes about an
-hour on two cores); ``--calibration-runs`` and ``--trials`` make it smaller to try.
+of the machine. Not part of ``make bench`` (it takes about half
+an hour on two cores); ``--calibration-runs`` and ``--trials`` make it smaller to try.
 """
 
 from __future__ import annotations

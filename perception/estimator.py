@@ -17,8 +17,8 @@ this pipeline, with the same observation space and info keys as the surrogate:
    and latency, alpha_hat from that frame's IMU and broadcast headings, hold-last-valid.
 
 Rendering: one scene per worker process, reposed (and recoloured) for each world in turn;
-at each reset the distinct seeds are dealt to the workers in turn, so worlds seeded alike
-share a worker. Each worker runs the pipeline on its worlds (the network batched, torch on
+at each reset every distinct seed goes, with all its worlds, to the worker with the fewest
+worlds, so worlds seeded alike share a worker. Each worker runs the pipeline on its worlds (the network batched, torch on
 one thread) and sends back only L_hat, phi_hat and the detection. Memory is one scene per
 worker whatever the number of worlds.
 
@@ -406,13 +406,21 @@ class CameraEstimator(FrameEstimator):
     def _start(self, rows: np.ndarray, seeds: list[int | None], truth: GroundTruth) -> None:
         if self.workers:
             # Worlds seeded alike go to the same worker, which then renders their frames
-            # once while their closed loops agree (twins, see _Renderer.measure): the
-            # distinct seeds are dealt in turn. A world going on from its own generator
-            # stays where that generator is.
-            order: dict[int, int] = {}
+            # once while their closed loops agree (twins, see _Renderer.measure): each
+            # distinct seed goes, with all its worlds, to the worker with the fewest worlds
+            # (a full reset deals the seeds in turn). A world going on from its own
+            # generator stays where that generator is.
+            groups: dict[int, list[int]] = {}
             for r, seed in zip(rows.tolist(), seeds, strict=True):
                 if seed is not None:
-                    self._owner[r] = order.setdefault(int(seed), len(order)) % self.workers
+                    groups.setdefault(int(seed), []).append(r)
+            moving = np.zeros(self.num_worlds, dtype=bool)
+            moving[[r for members in groups.values() for r in members]] = True
+            load = np.bincount(self._owner[~moving], minlength=self.workers)
+            for members in groups.values():
+                k = int(np.argmin(load))
+                self._owner[members] = k
+                load[k] += len(members)
         by_row = dict(zip(rows.tolist(), seeds, strict=True))
         self._call("start", rows, lambda part: ([by_row[int(r)] for r in part],))
 

@@ -90,3 +90,23 @@ def test_render_workers_keep_freed_memory_on_glibc():
     code = "from perception.estimator import keep_freed_memory; print(keep_freed_memory())"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "True"
+
+
+def test_reseeding_some_worlds_keeps_the_workers_balanced():
+    """Worlds reset one seed at a time go to the worker with the fewest worlds, twins
+    together, and a world going on from its own generator stays where it is."""
+    from perception.estimator import CameraEstimator
+
+    est = CameraEstimator.__new__(CameraEstimator)  # the deal only: no workers started
+    est.num_worlds, est.workers = 6, 2
+    est._owner = np.arange(6) % 2
+    est._call = lambda *args: []
+    est._start(np.arange(6), [1, 1, 1, 2, 3, 4], None)
+    np.testing.assert_array_equal(est._owner, [0, 0, 0, 1, 1, 1])  # twins together, 3 + 3
+    est._owner[:] = 0  # everything on worker 0, then the worlds reseeded one at a time
+    for row in range(6):
+        est._start(np.array([row]), [100 + row], None)
+    assert np.bincount(est._owner, minlength=2).tolist() == [3, 3]
+    before = est._owner.copy()
+    est._start(np.arange(6), [None] * 6, None)
+    np.testing.assert_array_equal(est._owner, before)

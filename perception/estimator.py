@@ -18,9 +18,9 @@ this pipeline, with the same observation space and info keys as the surrogate:
 
 Rendering: one scene per worker process, reposed (and recoloured) for each world in turn;
 at each reset every distinct seed goes, with all its worlds, to the worker with the fewest
-worlds, so worlds seeded alike share a worker. Each worker runs the pipeline on its worlds (the network batched, torch on
-one thread) and sends back only L_hat, phi_hat and the detection. Memory is one scene per
-worker whatever the number of worlds.
+worlds, so worlds seeded alike share a worker. Each worker runs the pipeline on its
+worlds (the network batched, torch on one thread) and sends back only L_hat, phi_hat and
+the detection. Memory is one scene per worker whatever the number of worlds.
 
 Twins: a frame is a function of the poses, the world's generator state and its appearance.
 Worlds started from one seed together (the protocol's trials: every method runs the same

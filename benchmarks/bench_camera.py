@@ -12,6 +12,11 @@ run (realistic / primitive, net / colour detector) are the robust figures.
 * ``detect_hsv_ms``, ``detect_net_ms``, ``bearing_net_ms``, ``range_ms``: the pipeline's
   parts on one frame, and per image in a batch of 64 (``..._batch64``: how the protocol
   runs them, batched across worlds); ``perceive_ms.<detector>`` the whole pipeline;
+* ``tiny_renderer.*``: where a frame's time goes in pybullet's tiny renderer (mean ms):
+  an empty view, a quad filling the image, a ground quad filling its lower half (clipped at
+  the near plane) and the extra cost of the same quad again hidden below it, the realistic
+  scene looking at an empty sky and the robots' part of that, a frame with the camera's
+  own robot moved away against made transparent, and one frame's RGB-D noise;
 * ``worker.*``: a render worker's loop (a batch of 350 worlds, 128 with ``--quick``,
   rendered then perceived per call), ms per frame of each part, with glibc's default
   allocator settings and with the workers' (:func:`perception.estimator.keep_freed_memory`),
@@ -114,6 +119,109 @@ def _render_ms(world, style: str, views: list[np.ndarray]) -> float:
         rig.close()
 
 
+def _tiny_renderer_costs(n: int = 300) -> dict:
+    """Where a 96 x 72 frame's time goes in pybullet's tiny renderer (mean ms of
+    ``getCameraImage``): bare quads in an empty client, the realistic scene looking at an
+    empty sky (every triangle transformed, none drawn), a camera's own robot moved away
+    against made transparent (the same views), and the RGB-D noise draws of one frame."""
+    import pybullet as p
+
+    from lf_env.bullet import CameraRig, RenderConfig
+    from lf_env.bullet.camera import CameraModel, look_at
+    from lf_env.bullet.noise import degrade_depth, degrade_rgb
+    from lf_env.bullet.robots import DARK_RGBA, GREY_RGBA
+    from lf_env.config import WorldConfig
+
+    world, render = WorldConfig(), RenderConfig()
+    cam = CameraModel(world.camera, render.near_m, render.far_m)
+    proj = cam.projection_matrix
+    flags = p.ER_NO_SEGMENTATION_MASK
+
+    def mean_ms(fn) -> float:
+        fn()
+        t0 = time.perf_counter()
+        for _ in range(n):
+            fn()
+        return 1000.0 * (time.perf_counter() - t0) / n
+
+    def image(client, view):
+        return p.getCameraImage(
+            cam.width, cam.height, view, proj, renderer=p.ER_TINY_RENDERER, flags=flags,
+            physicsClientId=client,
+        )  # fmt: skip
+
+    def quad(client, corners, normal) -> None:
+        vis = p.createVisualShape(
+            p.GEOM_MESH, vertices=corners, indices=[0, 1, 2, 0, 2, 3], normals=[normal] * 4,
+            physicsClientId=client,
+        )  # fmt: skip
+        p.createMultiBody(0.0, -1, vis, [0.0, 0.0, 0.0], physicsClientId=client)
+
+    ahead = look_at(np.array([0.0, 0.0, 0.3]), np.array([5.0, 0.0, 0.3]), np.array([0, 0, 1.0]))
+    out: dict = {}
+    client = p.connect(p.DIRECT)
+    try:
+        out["empty_ms"] = mean_ms(lambda: image(client, ahead))
+        quad(client, [[2, -20, -20], [2, -20, 20], [2, 20, 20], [2, 20, -20]], [-1, 0, 0])
+        out["full_image_quad_ms"] = mean_ms(lambda: image(client, ahead))
+    finally:
+        p.disconnect(client)
+    client = p.connect(p.DIRECT)
+    try:
+        ground = [[-20, -20, 0.0], [20, -20, 0.0], [20, 20, 0.0], [-20, 20, 0.0]]
+        quad(client, ground, [0, 0, 1])
+        out["ground_quad_ms"] = mean_ms(lambda: image(client, ahead))
+        quad(client, [[x, y, -0.01] for x, y, _ in ground], [0, 0, 1])
+        out["ground_quad_hidden_below_extra_ms"] = (
+            mean_ms(lambda: image(client, ahead)) - out["ground_quad_ms"]
+        )
+    finally:
+        p.disconnect(client)
+
+    rig = CameraRig(world, render)
+    scene = rig.scene
+    try:
+        scene.set_poses(np.array([[2.0, 0.0, 0.0], [0.0, 0.0, 0.0]]))
+        sky = look_at(
+            np.array([0.0, 0.0, 0.3]), np.array([0.0, 0.001, 10.0]), np.array([0, 0, 1.0])
+        )
+        out["sky_view_ms"] = mean_ms(lambda: image(scene.client, sky))
+        with_robots = out["sky_view_ms"]
+        for body in scene.robot_ids:
+            for link in (-1, 0, 1):
+                p.changeVisualShape(
+                    body, link, rgbaColor=[0, 0, 0, 0], physicsClientId=scene.client
+                )
+        out["sky_view_robots_ms"] = with_robots - mean_ms(lambda: image(scene.client, sky))
+        scene.apply_appearance(rig.appearance)
+        for body in scene.robot_ids:
+            for link, rgba in ((0, DARK_RGBA), (1, GREY_RGBA)):
+                p.changeVisualShape(body, link, rgbaColor=list(rgba), physicsClientId=scene.client)
+        views = _views(world, 100)
+        own = scene.robot_ids[1]
+        view_of = [cam.view_matrix(v[3]) for v in views]
+        k = iter(range(10**9))
+
+        def frame(by_alpha: bool) -> None:
+            i = next(k) % len(views)
+            scene.set_poses(views[i][[0, 3]])
+            scene._hide_by_alpha = by_alpha
+            scene.render(view_of[i], proj, cam.width, cam.height, rig.appearance, hide=(own,))
+
+        out["own_robot_moved_ms"] = mean_ms(lambda: frame(False))
+        out["own_robot_transparent_ms"] = mean_ms(lambda: frame(True))
+        rgb, zbuf, _ = scene.render(view_of[0], proj, cam.width, cam.height, rig.appearance)
+        depth = cam.linearize_depth(zbuf)
+        rng = np.random.default_rng(0)
+        cfg = rig.render_config
+        out["noise_ms"] = mean_ms(
+            lambda: (degrade_rgb(rgb, rng, cfg.image), degrade_depth(depth, rng, cfg.depth))
+        )
+    finally:
+        rig.close()
+    return out
+
+
 def _worker_loop(keep: bool, worlds: int, calls: int) -> dict:
     """A render worker's loop in this (fresh) process: ``calls`` frames of ``worlds``
     worlds, rendered and perceived as one batch each; ms per frame of each part."""
@@ -155,12 +263,15 @@ def _worker_frame_ms(worlds: int, calls: int) -> dict:
     import multiprocessing as mp
 
     out: dict = {}
+    runs = {}
     for name, keep in (("default", False), ("kept", True)):
         with mp.get_context("spawn").Pool(2, maxtasksperchild=1) as pool:
-            runs = pool.starmap(_worker_loop, [(keep, worlds, calls)] * 2)
+            runs[name] = pool.starmap(_worker_loop, [(keep, worlds, calls)] * 2)
         for part in ("render_ms", "perceive_ms"):
-            out[f"{part}.{name}"] = float(np.mean([r[part] for r in runs]))
+            out[f"{part}.{name}"] = float(np.mean([r[part] for r in runs[name]]))
     out["perceive_ratio"] = out["perceive_ms.kept"] / out["perceive_ms.default"]
+    # 0 where the setting could not be applied (not glibc): then the ratio measures nothing.
+    out["setting_applied"] = float(all(r["kept"] for r in runs["kept"]))
     return out
 
 
@@ -214,6 +325,7 @@ def run(quick: bool = False) -> dict:
         for d, p in pipes.items()
     }
 
+    out["tiny_renderer"] = _tiny_renderer_costs(100 if quick else 300)
     out["worker"] = _worker_frame_ms(worlds=128 if quick else 350, calls=2 if quick else 4)
 
     env = LeaderFollowerCameraEnv()

@@ -108,7 +108,7 @@ def run(
         "row_steps_per_s": row_steps / wall,
         "frames": frames,
         "frames_per_s": frames / wall,
-        "shared_frames": sum(r.get("shared_frames", 0) for r in rollouts),
+        "shared_frames": sum(r["shared_frames"] for r in rollouts),
         "cpu_s": cpu,
         "cores_busy": (cpu["user"] + cpu["system"]) / wall,
         "render_s": sum(r["render_s"] for r in rollouts),

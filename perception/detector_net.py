@@ -143,11 +143,13 @@ class DetectorNet(nn.Module):
         d1 = self.dec1(torch.cat([_up(d2, e1), e1], 1))
         return F.interpolate(self.head(d1), size=size, mode="bilinear", align_corners=False)
 
+    @torch.inference_mode()
     def infer(self, x: torch.Tensor) -> torch.Tensor:
-        """:meth:`forward` in eval mode, computed faster: each BatchNorm folded into its
-        convolution, and each decoder convolution of a concatenation split into the sum of
-        its two halves' (no concatenated copy). The same function; the floats may differ
-        in their last bits (``tests/test_detector_net.py`` checks the labels)."""
+        """:meth:`forward` in eval mode and without autograd, computed faster: each
+        BatchNorm folded into its convolution, and each decoder convolution of a
+        concatenation split into the sum of its two halves' (no concatenated copy). The
+        same function; the floats may differ in their last bits
+        (``tests/test_camera_world.py`` checks the labels)."""
         key = tuple((t.data_ptr(), t._version) for t in self.state_dict().values())
         if self._folded is None or self._folded[0] != key:
             self._folded = (key, [_fold(m) for m in self._folded_layers()])

@@ -1,16 +1,24 @@
-"""The defaults give the golden lf-bench numbers bit for bit (tests/golden/README.md)."""
+"""The defaults give the golden lf-bench numbers bit for bit (tests/golden/README.md).
+
+The closed loop amplifies a difference in the last bit of a state at a Lyapunov rate (about
+a factor of 10 every 20 control steps under the nominal collector: 1e-16 becomes 1e-3 within
+7 s of simulated time), so two machines whose numpy picks different SIMD kernels for
+``sin``, ``cos`` or ``arctan2`` (AVX-512 against AVX2, say) give different numbers from the
+same seed. The golden protocols therefore run in a subprocess with numpy's runtime dispatch
+turned off (``NPY_DISABLE_CPU_FEATURES`` set to every dispatch target), so that every x86-64
+machine computes them with numpy's baseline kernels.
+"""
 
 from __future__ import annotations
 
 import json
 import os
-import warnings
+import platform
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
-
-from lf_bench.protocol import ProtocolConfig
-from lf_bench.report import _calibration_json, run_reproduction
 
 GOLDEN = Path(__file__).parent / "golden"
 #: The methods lf-bench had when the golden files were made (newer methods are rows of
@@ -21,16 +29,45 @@ CASES = {
     "reproduce_chain": dict(trials=10, calibration_runs=40, seed=2, followers=2),
 }
 
+_SCRIPT = """
+import json, sys, warnings
+from lf_bench.protocol import ProtocolConfig
+from lf_bench.report import _calibration_json, run_reproduction
+protocol, methods = json.loads(sys.argv[1]), tuple(json.loads(sys.argv[2]))
+with warnings.catch_warnings():
+    warnings.simplefilter("ignore")
+    run = run_reproduction(ProtocolConfig(**protocol, methods=methods), progress=False)
+out = {"protocol": protocol, "methods": run.summary, "calibration": _calibration_json(run)}
+print(json.dumps(out, sort_keys=True, default=float))
+"""
+
+
+def _dispatch_targets() -> list[str]:
+    from numpy._core._multiarray_umath import __cpu_dispatch__
+
+    return list(__cpu_dispatch__)
+
 
 def _result(protocol: dict) -> dict:
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        run = run_reproduction(ProtocolConfig(**protocol, methods=METHODS), progress=False)
-    out = {"protocol": protocol, "methods": run.summary, "calibration": _calibration_json(run)}
+    """The golden record of a protocol, computed with numpy's baseline kernels."""
+    env = {**os.environ, "NPY_DISABLE_CPU_FEATURES": " ".join(_dispatch_targets())}
+    done = subprocess.run(
+        [sys.executable, "-c", _SCRIPT, json.dumps(protocol), json.dumps(METHODS)],
+        env=env,
+        capture_output=True,
+        text=True,
+        check=False,
+    )
+    if done.returncode:
+        raise RuntimeError(f"the golden protocol failed:\n{done.stderr}")
     # The JSON text of the golden file, so that a float compares to its last bit.
-    return json.loads(json.dumps(out, sort_keys=True, default=float))
+    return json.loads(done.stdout)
 
 
+@pytest.mark.skipif(
+    platform.machine() not in ("x86_64", "AMD64"),
+    reason="the golden numbers were computed with numpy's x86-64 baseline kernels",
+)
 @pytest.mark.parametrize("name", sorted(CASES))
 def test_defaults_reproduce_the_golden_summary(name):
     path = GOLDEN / f"{name}.json"
@@ -48,6 +85,20 @@ def test_defaults_reproduce_the_golden_summary(name):
         # A failure cause added since can only be one that never happened here.
         new = set(got["methods"][m]["failure_causes"]) - set(entry["failure_causes"])
         assert all(got["methods"][m]["failure_causes"][c] == 0 for c in new), m
+
+
+def test_the_dispatch_switch_reaches_the_subprocess():
+    """The subprocess's numpy really runs without its dispatch targets (else the golden test
+    would silently depend on the machine again)."""
+    env = {**os.environ, "NPY_DISABLE_CPU_FEATURES": " ".join(_dispatch_targets())}
+    code = (
+        "import numpy, json; from numpy._core._multiarray_umath import __cpu_features__ as f,"
+        " __cpu_dispatch__ as d; print(json.dumps([t for t in d if f.get(t)]))"
+    )
+    done = subprocess.run(
+        [sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True
+    )
+    assert json.loads(done.stdout) == []
 
 
 def _recorded(got, want):

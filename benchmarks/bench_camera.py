@@ -1,4 +1,4 @@
-"""Per-follower-step cost of the camera backend: render, perceive, and the whole step.
+"""Per-follower-step cost of the camera world: render, perceive, and the whole step.
 
 Run as ``python benchmarks/bench_camera.py [--quick]``; :func:`run` returns the numbers
 (milliseconds are medians; rates are steps per second of one follower; torch is limited to

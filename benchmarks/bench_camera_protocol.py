@@ -1,10 +1,10 @@
-"""The full-size camera protocol, timed: where the wall time of the pybullet backend goes.
+"""The full-size camera protocol, timed: where its wall time goes.
 
 ``python benchmarks/bench_camera_protocol.py --out results/camera_protocol``
 
 runs exactly what
 
-``lf-bench reproduce --backend pybullet --methods no_filter,nominal,global_low,global_high,
+``lf-bench reproduce --estimator camera --methods no_filter,nominal,global_low,global_high,
 mondrian,risk_aware,oracle --out OUT``
 
 runs (450 calibration runs, 7 methods x 100 trials, the paper's defaults; the same
@@ -41,7 +41,7 @@ def run(
     progress: bool = True,
 ) -> dict:
     """Run the protocol and return (and write) the timing record."""
-    from lf_bench.protocol import ProtocolConfig
+    from lf_bench.config import ProtocolConfig
     from lf_bench.report import format_table, run_reproduction, write_outputs
     from lf_env.estimation import register_estimator
     from perception.estimator import CameraEstimator
@@ -66,7 +66,7 @@ def run(
     # Registered names win over entry points: lf-bench's "camera" is this one here.
     register_estimator("camera", CountingCameraEstimator)
     config = ProtocolConfig(
-        backend="pybullet",
+        estimator="camera",
         calibration_runs=calibration_runs,
         trials=trials,
         followers=followers,
@@ -91,7 +91,7 @@ def run(
     row_steps = (calibration_runs + trials * len(METHODS)) * steps
     frames = sum(r["frames"] for r in rollouts)
     record = {
-        "command": "lf-bench reproduce --backend pybullet --methods " + ",".join(METHODS),
+        "command": "lf-bench reproduce --estimator camera --methods " + ",".join(METHODS),
         "calibration_runs": calibration_runs,
         "trials": trials,
         "followers": followers,

@@ -1,11 +1,11 @@
-"""Serial against Ray on the camera backend: the wall time of the same protocols.
+"""Local against Ray with the camera estimator: the wall time of the same protocols.
 
 Run as ``python benchmarks/bench_ray.py [--quick]``. Two protocols (seeds 0 and 1) on the
-pybullet backend at a small size, the paper's four methods, run four ways on this machine:
+camera estimator at a small size, the paper's four methods, run four ways on this machine:
 
-* ``serial_in_process``: the serial engine, one protocol after the other, rendering in the
+* ``serial_in_process``: the local engine, one protocol after the other, rendering in the
   caller's process (the baseline);
-* ``serial_2_processes``: the serial engine with 2 render worker processes (its default);
+* ``serial_2_processes``: the local engine with 2 render worker processes (its default);
 * ``ray_2x1_actors``: ``--engine ray`` on a local cluster of 2 CPUs, every task (a
   protocol's calibration, each method's trials) rendering through 1 Ray actor, so two
   tasks run at once;
@@ -27,8 +27,8 @@ import warnings
 def run(quick: bool = False) -> dict:
     from dataclasses import replace
 
+    from lf_bench.config import ProtocolConfig
     from lf_bench.engines import init_ray, ray_protocols
-    from lf_bench.protocol import ProtocolConfig
     from lf_bench.report import run_reproduction
     from lf_env.config import WorldConfig
 
@@ -36,7 +36,7 @@ def run(quick: bool = False) -> dict:
     methods = ("nominal", "global_low", "global_high", "risk_aware")
     world = WorldConfig(horizon_s=10.0 if quick else 30.0)
     configs = [
-        ProtocolConfig(**size, seed=s, methods=methods, world=world, backend="pybullet")
+        ProtocolConfig(**size, seed=s, methods=methods, world=world, estimator="camera")
         for s in (0, 1)
     ]
     out: dict = {"protocols": len(configs), "methods": len(methods), **size}

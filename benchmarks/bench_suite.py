@@ -1,4 +1,4 @@
-"""Wall time of the default ``lf-bench suite`` on the fast backend (goal: at most 90 s).
+"""Wall time of the default ``lf-bench suite`` with the surrogate estimator (goal: at most 90 s).
 
 Run as ``python benchmarks/bench_suite.py [--quick]``. The default suite is every built-in
 condition x every method, 1 seed, 450 calibration runs and 100 trials per method, in
@@ -17,8 +17,8 @@ import warnings
 
 def run(quick: bool = False) -> dict:
     from lf_bench.conditions import CONDITIONS
+    from lf_bench.config import ProtocolConfig
     from lf_bench.methods import CLOSED_LOOP
-    from lf_bench.protocol import ProtocolConfig
     from lf_bench.suite import run_suite
     from lf_env.core import World
 
@@ -50,7 +50,7 @@ def main() -> None:
     for key, value in res.items():
         print(f"{key:32s} {value:12.2f}")
     verdict = "met" if res["parallel_wall_s"] <= 90 else "NOT met"
-    print(f"\ndefault suite on the fast backend in <= 90 s: {verdict}")
+    print(f"\ndefault suite with the surrogate estimator in <= 90 s: {verdict}")
 
 
 if __name__ == "__main__":

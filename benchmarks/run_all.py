@@ -32,8 +32,6 @@ def main() -> int:
         "bench_qp",
         "bench_env",
         "bench_rl",
-        "bench_seam",
-        "bench_structure",
         "bench_suite",
         "bench_soak",
         "bench_camera",

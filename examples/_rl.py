@@ -216,7 +216,8 @@ def calibrate(method: str, runs: int, followers: int, horizon_s: float | None, q
         return None
     from tqdm.auto import tqdm
 
-    from lf_bench.protocol import ProtocolConfig, collect, fit_calibrations
+    from lf_bench.config import ProtocolConfig
+    from lf_bench.protocol import collect, fit_calibrations
     from lf_env.config import WorldConfig
 
     world = WorldConfig(horizon_s=horizon_s)

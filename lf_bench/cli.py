@@ -7,10 +7,10 @@
     lf-bench suite --conditions paper,latency_50ms --seeds 0 1 --out results/two
     lf-bench suite --conditions-file my_conditions.toml --out results/mine
     lf-bench conditions                                # the conditions, with reasons and sources
-    lf-bench reproduce --backend pybullet --calibration-runs 100 --trials 20 \\
-        --out results/pybullet
+    lf-bench reproduce --estimator camera --calibration-runs 100 --trials 20 \\
+        --out results/camera
 
-``--backend pybullet`` renders every follower's RGB-D camera and runs the real perception
+``--estimator camera`` renders every follower's RGB-D camera and runs the real perception
 pipeline (needs pybullet and torch).
 
 Bad options give a one-line error and exit code 2 (before any work: ``--out`` is checked
@@ -61,7 +61,8 @@ def _floats(text: str) -> tuple[float, ...]:
 
 def _parser() -> argparse.ArgumentParser:
     from lf_bench.conditions import DEFAULT_CONDITION
-    from lf_bench.protocol import ALL_METHODS, COLLECTORS, ProtocolConfig
+    from lf_bench.config import COLLECTORS, ProtocolConfig
+    from lf_bench.methods import ALL_METHODS
 
     d = ProtocolConfig()
     fmt = argparse.ArgumentDefaultsHelpFormatter
@@ -115,9 +116,9 @@ def _parser() -> argparse.ArgumentParser:
             "shield (risk_aware_closed_loop is always refined once)",
         )
         p.add_argument(
-            "--backend",
-            choices=("fast", "pybullet"),
-            default=d.backend,
+            "--estimator",
+            choices=("surrogate", "camera"),
+            default=d.estimator,
             help="where the estimates come from: the surrogate or the camera "
             "pipeline on rendered frames",
         )
@@ -125,7 +126,7 @@ def _parser() -> argparse.ArgumentParser:
             "--render-workers",
             type=_non_negative_int,
             default=None,
-            help="render workers of the pybullet backend: processes, or Ray actors per task with "
+            help="render workers of --estimator camera: processes, or Ray actors per task with "
             "--engine ray (default: one per core, at most one per world; 0: in process)",
         )
         p.add_argument(
@@ -147,7 +148,7 @@ def _parser() -> argparse.ArgumentParser:
             "--pipeline",
             default=None,
             metavar="NAME",
-            help="perception pipeline of --backend pybullet, replacing the condition's: a "
+            help="perception pipeline of --estimator camera, replacing the condition's: a "
             "perception.pipeline.PIPELINE_PRESETS name (default, improved_range, paper, "
             "edge_bias, hsv)",
         )
@@ -157,7 +158,7 @@ def _parser() -> argparse.ArgumentParser:
             action="append",
             default=[],
             metavar="PART.FIELD=VALUE",
-            help="override the RenderConfig of --backend pybullet after the condition's, e.g. "
+            help="override the RenderConfig of --estimator camera after the condition's, e.g. "
             "scene.style=primitive (repeatable)",
         )
         p.add_argument(
@@ -220,9 +221,9 @@ def _parser() -> argparse.ArgumentParser:
 
 def engine_options(p, jobs_help: str) -> None:
     """``--engine``, ``--address`` and ``--jobs`` of the commands that run many protocols."""
-    from lf_bench.engines import ENGINES
+    from perception.estimator import ENGINES
 
-    p.add_argument("--engine", choices=ENGINES, default="serial",
+    p.add_argument("--engine", choices=ENGINES, default="local",
                    help="where the protocols run: this machine, or a Ray cluster (one task "
                    "per calibration and per method's trials)")  # fmt: skip
     p.add_argument("--address", default=None,
@@ -269,7 +270,7 @@ def _extra_conditions(args) -> dict:
 def _config(args, seed: int, condition=None, sets: bool = True):
     """The protocol of the options: on ``condition``'s world when given, then the ``--set``
     overrides (unless ``sets`` is False)."""
-    from lf_bench.protocol import ProtocolConfig
+    from lf_bench.config import ProtocolConfig
 
     world = condition.world() if condition is not None else None
     if sets:
@@ -289,7 +290,7 @@ def _config(args, seed: int, condition=None, sets: bool = True):
         collector=args.collector,
         calibration_iterations=args.calibration_iterations,
         safety_tol=args.safety_tol,
-        backend=args.backend,
+        estimator=args.estimator,
         render_workers=args.render_workers,
         condition=None if condition is None else condition.name,
         pipeline=pipeline,
@@ -299,14 +300,14 @@ def _config(args, seed: int, condition=None, sets: bool = True):
 
 
 def _camera_options(args, condition) -> tuple[dict, Any]:
-    """The camera backend's render overrides and pipeline: the condition's, then
+    """The camera estimator's render overrides and pipeline: the condition's, then
     ``--render`` and ``--pipeline`` (checked here, so a bad one fails before any work)."""
     render = {} if condition is None else dict(condition.render)
     pipeline = None if condition is None else condition.pipeline_spec()
     if not (args.render or args.pipeline):
         return render, pipeline
-    if args.backend != "pybullet":
-        raise ValueError("--render and --pipeline apply to --backend pybullet only")
+    if args.estimator != "camera":
+        raise ValueError("--render and --pipeline apply to --estimator camera only")
     from lf_env.bullet import RenderConfig
     from lf_env.config import override
     from perception.pipeline import PIPELINE_PRESETS

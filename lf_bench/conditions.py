@@ -3,7 +3,7 @@ lf-bench compares the methods.
 
 A condition is a set of overrides of the world (:func:`lf_env.config.override`: the
 surrogate's error model, the estimate's timing, the robots' limits, the scenario), of the
-camera pipeline (:class:`perception.pipeline.PipelineConfig`, used by the pybullet backend)
+camera pipeline (:class:`perception.pipeline.PipelineConfig`, used by the camera estimator)
 and of the rendered scene (:class:`lf_env.bullet.RenderConfig`), with a one-line physical
 reason and its source. Nothing here is tuned to make a method win or lose: each setting is
 what its source says, and the suite reports whatever comes out.
@@ -47,11 +47,11 @@ class Condition:
         name: Identifier (letters, digits, ``_`` and ``-``).
         description: One line: what is physically different, and why it matters.
         source: Where the setting's values come from.
-        overrides: ``{"part.field": value}`` overrides of the world (both backends).
-        pipeline: The camera pipeline of the pybullet backend: a name of
+        overrides: ``{"part.field": value}`` overrides of the world (every estimator).
+        pipeline: The perception pipeline of the camera estimator: a name of
             ``perception.pipeline.PIPELINE_PRESETS``, or ``PipelineConfig`` fields (empty:
             the default pipeline).
-        render: ``{"part.field": value}`` overrides of the camera backend's ``RenderConfig``.
+        render: ``{"part.field": value}`` overrides of the camera estimator's ``RenderConfig``.
     """
 
     name: str
@@ -113,7 +113,7 @@ class Condition:
             )
 
     def pipeline_spec(self) -> str | dict | None:
-        """The pipeline as :class:`lf_bench.protocol.ProtocolConfig` takes it."""
+        """The pipeline as :class:`lf_bench.config.ProtocolConfig` takes it."""
         if isinstance(self.pipeline, str):
             return self.pipeline
         return dict(self.pipeline) or None
@@ -135,8 +135,8 @@ _BUILTIN = (
         "The paper's estimators: bearing = the network's bin centre, range = the mean z-depth "
         "of the whole bounding box (no cos(phi_hat) conversion, no surface offset), so the "
         "range is short by about L (1 - cos phi) toward the image edge.",
-        "The paper, Section V (perception pipeline); the fast backend's preset 'paper' is the "
-        "surrogate fitted to that pipeline on the camera backend (perception.analysis).",
+        "The paper, Section V (perception pipeline); the surrogate's preset 'paper' is the "
+        "error model fitted to that pipeline on the camera estimator (perception.analysis).",
         {"sensor": "paper"},
         "paper",
     ),
@@ -163,8 +163,8 @@ _BUILTIN = (
         "latency_50ms",
         "A 50 ms old estimate: exposure, USB transfer, inference and ROS transport of an "
         "onboard RGB-D + CNN stack; at the setpoint steps phi changes by about 3 rad/s.",
-        "The 50-150 ms camera-to-controller latencies of onboard RGB-D stacks (issue 8 of "
-        "this project); lf_env.config.TimingConfig.",
+        "The 50-150 ms camera-to-controller latencies of onboard RGB-D stacks "
+        "(docs/estimation.md); lf_env.config.TimingConfig.",
         {"timing.latency_s": 0.05},
     ),
     Condition(

@@ -1,15 +1,15 @@
 """Where lf-bench's protocols run: in this process, or as tasks on a Ray cluster.
 
-``--engine serial`` runs each protocol in this process (the suite may spread its cells over
+``--engine local`` runs each protocol in this process (the suite may spread its cells over
 ``--jobs`` local processes). ``--engine ray [--address ADDR]`` splits every protocol into Ray
 tasks: one task calibrates (the collector's runs, every margin method's fit, the closed-loop
 refinements), then one task per method runs that method's test trials, all of them at once
 across the cluster; the driver joins a protocol's pieces with
 :func:`lf_bench.report.assemble`. A trial's row does not depend on the other rows of its
 batch (counter-based noise per world, one QP per row), so the pieces give the numbers of the
-serial run, bit for bit on the fast backend (tested).
+local run, bit for bit with the surrogate estimator (tested).
 
-On the pybullet backend a task renders through Ray actors (the camera estimator's
+With the camera estimator a task renders through Ray actors (the camera estimator's
 ``engine="ray"``, :mod:`perception.ray_workers`): each task reserves ``--render-workers``
 render actors of one CPU as one placement group (packed on a node where it fits) and holds
 no CPU itself, since stepping the worlds and solving the QPs is light beside rendering. So
@@ -29,9 +29,7 @@ import warnings
 from collections.abc import Iterator, Sequence
 from typing import Any
 
-__all__ = ["ENGINES", "init_ray", "ray_protocols"]
-
-ENGINES = ("serial", "ray")
+__all__ = ["init_ray", "ray_protocols"]
 
 
 def init_ray(address: str | None, jobs: int):
@@ -40,7 +38,7 @@ def init_ray(address: str | None, jobs: int):
         import ray
     except ImportError:
         raise RuntimeError(
-            "--engine ray needs Ray: pip install 'lf-env[distributed]' (or choose --engine serial)"
+            "--engine ray needs Ray: pip install 'lf-env[distributed]' (or choose --engine local)"
         ) from None
     if not ray.is_initialized():
         kwargs: dict[str, Any] = {"include_dashboard": False, "log_to_driver": False}
@@ -63,7 +61,7 @@ def _calibrate_task(config):
 
 def _trials_task(config, by_method, method: str):
     """A Ray task: one method's test trials of one protocol."""
-    from lf_bench.protocol import rollout
+    from lf_bench.rollout import rollout
 
     seeds = config.trial_seeds()
     with warnings.catch_warnings():
@@ -82,14 +80,17 @@ def ray_protocols(
     from lf_bench.report import assemble
 
     ray = init_ray(address, jobs)
-    # A pybullet piece waits on its render actors, which hold the CPUs.
-    configs = [replace(c, render_engine="ray") if c.backend == "pybullet" else c for c in configs]
-    cpus = {c.backend: (0 if c.backend == "pybullet" else 1) for c in configs}
+    # A camera piece waits on its render actors, which hold the CPUs.
+    configs = [replace(c, render_engine="ray") if c.estimator == "camera" else c for c in configs]
+    cpus = {c.estimator: (0 if c.estimator == "camera" else 1) for c in configs}
     calibrate = ray.remote(num_returns=3)(_calibrate_task)
     trials = ray.remote(_trials_task)
-    cal_refs = [calibrate.options(num_cpus=cpus[cfg.backend]).remote(cfg) for cfg in configs]
+    cal_refs = [calibrate.options(num_cpus=cpus[cfg.estimator]).remote(cfg) for cfg in configs]
     trial_refs = [
-        [trials.options(num_cpus=cpus[cfg.backend]).remote(cfg, by_method, m) for m in cfg.methods]
+        [
+            trials.options(num_cpus=cpus[cfg.estimator]).remote(cfg, by_method, m)
+            for m in cfg.methods
+        ]
         for cfg, (by_method, _, _) in zip(configs, cal_refs, strict=True)
     ]
     total = sum(1 + len(t) for t in trial_refs)

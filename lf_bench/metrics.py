@@ -12,10 +12,7 @@ from lf_env.safe_set import barriers
 from safety_filters import GlobalCP, MarginSource, RiskAwareMondrianCP
 from safety_filters.shield import FALLBACKS
 
-__all__ = ["CAUSES", "PAPER_SUCCESS", "TrialTable", "summarise", "trial_table", "wilson_interval"]
-
-#: Success rates the paper reports (Section V, 100 trials each).
-PAPER_SUCCESS = {"risk_aware": 0.95, "nominal": 0.04, "global_low": 0.23, "global_high": 0.73}
+__all__ = ["CAUSES", "TrialTable", "summarise", "trial_table", "wilson_interval"]
 
 #: Why a trial failed (its first failure), in table order.
 CAUSES = (

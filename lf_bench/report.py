@@ -12,16 +12,12 @@ from pathlib import Path
 
 import numpy as np
 
-from lf_bench.metrics import PAPER_SUCCESS, TrialTable, summarise, trial_table
+from lf_bench.config import ProtocolConfig
+from lf_bench.metrics import TrialTable, summarise, trial_table
 from lf_bench.outputs import publish
-from lf_bench.protocol import (
-    Calibrations,
-    ProtocolConfig,
-    Rollout,
-    collect,
-    fit_calibrations,
-    rollout,
-)
+from lf_bench.protocol import Calibrations, collect, fit_calibrations
+from lf_bench.rollout import Rollout, rollout
+from lf_env import paper
 from lf_env.config import SafeSetConfig
 from safety_filters import GlobalCP
 
@@ -173,7 +169,7 @@ def format_table(summary: dict) -> str:
     )
     lines = [head]
     for m, s in summary.items():
-        paper = PAPER_SUCCESS.get(m)
+        reported = paper.PAPER_SUCCESS.get(m)
 
         def fmt(v, spec=".3f"):
             return "n/a" if v is None else format(v, spec)
@@ -181,7 +177,7 @@ def format_table(summary: dict) -> str:
         fails = ", ".join(f"{c} {n}" for c, n in s["failure_causes"].items() if n) or "-"
         lines.append(
             f"| {m} | {s['success_rate']:.2f} | [{s['success_ci95'][0]:.2f}, "
-            f"{s['success_ci95'][1]:.2f}] | {'' if paper is None else f'{paper:.2f}'} | "
+            f"{s['success_ci95'][1]:.2f}] | {'' if reported is None else f'{reported:.2f}'} | "
             f"{fails} | {fmt(s['e_L_mean'])} ± {fmt(s['e_L_std'])} | "
             f"{fmt(s['e_alpha_mean'])} ± {fmt(s['e_alpha_std'])} | {fmt(s['mean_margin'])} |"
         )
@@ -189,12 +185,12 @@ def format_table(summary: dict) -> str:
 
 
 def _camera_world(cfg: ProtocolConfig) -> str:
-    """The camera world of a pybullet run in words: scene, detector, bearing and range."""
-    from lf_bench.rollout import _camera_kwargs
+    """The camera world of a camera-estimator run in words: scene, detector, bearing, range."""
+    from lf_bench.rollout import camera_kwargs
     from lf_env.bullet import RenderConfig
     from perception.pipeline import PipelineConfig
 
-    kwargs = _camera_kwargs(cfg)
+    kwargs = camera_kwargs(cfg)
     pipe = kwargs["pipeline"] or PipelineConfig()
     scene = (kwargs["render_config"] or RenderConfig()).scene.style
     return (
@@ -208,12 +204,12 @@ def _markdown(run: Run) -> str:
     parts = [
         "# lf-bench reproduction",
         "",
-        f"Backend `{cfg.backend}`: "
+        f"Estimator `{cfg.estimator}`: "
         + (
             "the estimate comes from the real camera pipeline on pybullet RGB-D renders "
             f"({_camera_world(cfg)}, alpha from IMU/broadcast)."
-            if cfg.backend == "pybullet"
-            else "the estimate comes from the fast backend's perception surrogate."
+            if cfg.estimator == "camera"
+            else "the estimate comes from the surrogate perception error model."
         ),
         "",
         (f"Condition `{cfg.condition}`" if cfg.condition else "The default world")
@@ -318,7 +314,7 @@ def write_outputs(run: Run, out: str | os.PathLike, figures: bool = True) -> lis
             "version": FORMAT_VERSION,
             "complete": True,
             "methods": run.summary,
-            "paper_success": PAPER_SUCCESS,
+            "paper_success": paper.PAPER_SUCCESS,
             "calibration": _calibration_json(run),
             "config": run.config.to_dict(),
             "seeds": {

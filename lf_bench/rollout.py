@@ -9,10 +9,10 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
 import numpy as np
 
+from lf_bench.config import ProtocolConfig
 from lf_bench.policy import nominal_controller
 from lf_env.config import SafeSetConfig
 from lf_env.core import World
@@ -22,10 +22,7 @@ from safety_filters import ConformalCBFShield, MarginSource, ZeroMargin
 from safety_filters.methods import METHODS as REGISTRY
 from safety_filters.shield import RowMargins
 
-if TYPE_CHECKING:
-    from lf_bench.protocol import ProtocolConfig
-
-__all__ = ["Rollout", "rollout"]
+__all__ = ["Rollout", "camera_kwargs", "rollout"]
 
 
 @dataclass
@@ -104,7 +101,7 @@ def rollout(
         margins: Method -> one margin source per follower, for the margin methods.
         progress: Called with the number of steps done since the last call.
 
-    The estimates come from the world's estimator, chosen by ``config.backend``. Rows that
+    The estimates come from the world's estimator, ``config.estimator``. Rows that
     are frozen and whose every follower's trajectory is already cut (h(x) < 0 once) are
     not needed: the camera estimator does not render them.
 
@@ -114,18 +111,15 @@ def rollout(
     wcfg = config.world_config()
     model = LeaderFollowerModel.from_config(wcfg)
     margins = margins or {}
-    if config.backend == "pybullet":
-        estimator, kwargs = "camera", _camera_kwargs(config)
-    else:
-        estimator, kwargs = "surrogate", {}
-    world = World(wcfg, len(seeds), estimator=estimator, estimator_kwargs=kwargs)
+    kwargs = camera_kwargs(config) if config.estimator == "camera" else {}
+    world = World(wcfg, len(seeds), estimator=config.estimator, estimator_kwargs=kwargs)
     try:
         return _rollout(config, wcfg, model, world, seeds, row_methods, margins, progress)
     finally:
         world.close()
 
 
-def _camera_kwargs(config: ProtocolConfig) -> dict:
+def camera_kwargs(config: ProtocolConfig) -> dict:
     """The camera estimator's arguments: workers, pipeline and render configuration."""
     from dataclasses import replace as dc_replace
 

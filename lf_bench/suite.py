@@ -39,8 +39,8 @@ from typing import Any
 import numpy as np
 
 from lf_bench.conditions import Condition
+from lf_bench.config import ProtocolConfig
 from lf_bench.metrics import CAUSES, wilson_interval
-from lf_bench.protocol import ProtocolConfig
 
 __all__ = ["FORMAT_VERSION", "cell_config", "run_cell", "run_suite", "write_suite"]
 
@@ -54,8 +54,8 @@ def cell_config(
     base: ProtocolConfig, condition: Condition, seed: int, overrides: dict | None = None
 ) -> ProtocolConfig:
     """The protocol of one cell: ``base``'s sizes and methods on ``condition``'s world, with
-    ``overrides`` (``{"part.field": value}``) applied after the condition's. On the camera
-    backend, ``base.pipeline`` (when set) replaces the condition's pipeline and
+    ``overrides`` (``{"part.field": value}``) applied after the condition's. With the camera
+    estimator, ``base.pipeline`` (when set) replaces the condition's pipeline and
     ``base.render`` is applied after the condition's render overrides (lf-bench's
     ``--pipeline`` and ``--render``)."""
     from lf_env.config import override
@@ -133,7 +133,7 @@ def run_suite(
     jobs: int = 1,
     progress: bool = True,
     overrides: dict | None = None,
-    engine: str = "serial",
+    engine: str = "local",
     address: str | None = None,
 ) -> dict[str, Any]:
     """Run every cell and assemble the suite's result (the content of ``suite.json``).
@@ -141,19 +141,20 @@ def run_suite(
     Args:
         conditions: The conditions, in table order.
         seeds: The seeds (each cell a whole protocol with that seed).
-        base: Sizes, methods and backend of every cell (its ``world`` is the base world the
+        base: Sizes, methods and estimator of every cell (its ``world`` is the base world the
             conditions override, normally the default).
         jobs: Processes running cells at once (1: in this process).
         progress: Show a progress bar over the simulated steps.
         overrides: World overrides applied after each condition's (``{"part.field": v}``).
-        engine: ``"serial"`` (cells in this process, or in ``jobs`` local processes) or
+        engine: ``"local"`` (cells in this process, or in ``jobs`` local processes) or
             ``"ray"`` (calibration and per-method trial tasks on a Ray cluster,
             :mod:`lf_bench.engines`); the numbers are the same.
         address: The Ray cluster to join (``"auto"``, ``"ray://host:10001"``); None starts
             a local one with ``jobs`` CPUs.
     """
-    from lf_bench.engines import ENGINES, ray_protocols
+    from lf_bench.engines import ray_protocols
     from lf_bench.report import protocol_steps
+    from perception.estimator import ENGINES
 
     if engine not in ENGINES:
         raise ValueError(f"engine must be one of {ENGINES}, got {engine!r}")
@@ -362,7 +363,7 @@ def _markdown(result: dict) -> str:
     parts = [
         "# lf-bench suite",
         "",
-        f"Backend `{cfg['backend']}`, {cfg['calibration_runs']} calibration runs (collector "
+        f"Estimator `{cfg['estimator']}`, {cfg['calibration_runs']} calibration runs (collector "
         f"`{cfg['collector']}`) and {cfg['trials']} trials per method and seed, seeds "
         f"{cfg['seeds']}, {cfg['followers']} follower(s). A cell is the success rate (true "
         "state in the safe set for the whole horizon and a feasible QP at every step); in "

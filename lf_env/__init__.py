@@ -6,21 +6,24 @@
 
 from __future__ import annotations
 
-from lf_env._views import ResetNeeded
+from lf_env import paper
 from lf_env.config import (
     CameraConfig,
     ControllerGains,
+    FaultConfig,
     RobotLimits,
     SafeSetConfig,
     ScenarioConfig,
     Segment,
     SensorConfig,
+    TimingConfig,
     WorldConfig,
 )
 from lf_env.controllers import FormationController, formation_control
 from lf_env.core import OBS_DIM, OBS_FIELDS, OBS_INDEX, Snapshot, World
 from lf_env.model import LeaderFollowerModel
 from lf_env.registration import ENV_IDS, register_envs
+from lf_env.views import ResetNeeded
 
 register_envs()
 
@@ -32,6 +35,7 @@ __all__ = [
     "CameraConfig",
     "ControllerGains",
     "ENV_IDS",
+    "FaultConfig",
     "FormationController",
     "LeaderFollowerModel",
     "OBS_DIM",
@@ -44,8 +48,10 @@ __all__ = [
     "Segment",
     "SensorConfig",
     "Snapshot",
+    "TimingConfig",
     "World",
     "WorldConfig",
     "formation_control",
     "leader_follower_v0",
+    "paper",
 ]

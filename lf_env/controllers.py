@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from lf_env import _validate as check
+from lf_env import checks as check
 from lf_env import paper
 from lf_env.config import ControllerGains, WorldConfig
 from lf_env.geometry import wrap_angle

@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from lf_env import _validate as check
+from lf_env import checks as check
 from lf_env.geometry import wrap_angle
 
 __all__ = ["f", "g", "integrate_unicycle", "relative_dynamics", "unicycle_velocity"]

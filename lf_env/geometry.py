@@ -34,7 +34,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from lf_env import _validate as check
+from lf_env import checks as check
 
 __all__ = ["follower_pose_from_relative", "relative_state", "wrap_angle"]
 

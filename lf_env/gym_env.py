@@ -16,8 +16,11 @@ import numpy as np
 from gymnasium import spaces
 from gymnasium.vector.utils import batch_space
 
-from lf_env import _validate as check
-from lf_env._views import (
+from lf_env import checks as check
+from lf_env.config import WorldConfig
+from lf_env.core import OBS_DIM, OBS_INDEX, Snapshot
+from lf_env.core.actions import check_action
+from lf_env.views import (
     WorldView,
     action_box,
     agent_in_world,
@@ -25,10 +28,13 @@ from lf_env._views import (
     require_reset,
     require_running,
 )
-from lf_env.config import WorldConfig
-from lf_env.core import OBS_DIM, OBS_INDEX, Snapshot, _check_action
 
-__all__ = ["LeaderFollowerEnv", "LeaderFollowerVectorEnv", "follower_observation_space"]
+__all__ = [
+    "LeaderFollowerEnv",
+    "LeaderFollowerVectorEnv",
+    "follower_info",
+    "follower_observation_space",
+]
 
 
 def follower_observation_space(config: WorldConfig) -> spaces.Box:
@@ -45,7 +51,7 @@ def follower_observation_space(config: WorldConfig) -> spaces.Box:
     return spaces.Box(low, high, dtype=np.float32)
 
 
-def _follower_info(snap: Snapshot, b: int, i: int) -> dict[str, Any]:
+def follower_info(snap: Snapshot, b: int, i: int) -> dict[str, Any]:
     """Ground truth and diagnostics of follower ``i`` in world ``b`` (see the env docstring)."""
     return {
         "x_true": snap.x_true[b, i].copy(),
@@ -177,7 +183,7 @@ class LeaderFollowerEnv(WorldView, gym.Env):
         super().reset(seed=seed)
         self._snap = self.world.reset(seeds=None if seed is None else [seed])
         self._ended = False
-        return self._obs(), _follower_info(self._snap, 0, 0)
+        return self._obs(), follower_info(self._snap, 0, 0)
 
     def check_action(self, action) -> np.ndarray:
         """``action`` as a float ``[2]`` array, or the ValueError :meth:`step` raises for it
@@ -185,7 +191,7 @@ class LeaderFollowerEnv(WorldView, gym.Env):
 
         A documented hook for safety-filter wrappers, so that they reject a wrong action
         with the env's own message instead of reshaping it."""
-        return _check_action(action, (2,), "action", agent_in_world("follower_1"), values=False)
+        return check_action(action, (2,), "action", agent_in_world("follower_1"), values=False)
 
     def step(self, action):
         require_reset(self._snap, "step")
@@ -194,7 +200,7 @@ class LeaderFollowerEnv(WorldView, gym.Env):
         self._snap = s = self.world.step(self.check_action(action)[None, None])
         terminated, truncated = bool(s.terminated[0]), bool(s.truncated[0])
         self._ended = terminated or truncated
-        return self._obs(), float(s.reward[0, 0]), terminated, truncated, _follower_info(s, 0, 0)
+        return self._obs(), float(s.reward[0, 0]), terminated, truncated, follower_info(s, 0, 0)
 
     def _obs(self) -> np.ndarray:
         return self._snap.obs[0, 0].astype(np.float32)
@@ -277,7 +283,7 @@ class LeaderFollowerVectorEnv(WorldView, gym.vector.VectorEnv):
     def check_action(self, actions) -> np.ndarray:
         """``actions`` as a float ``[B, 2]`` array, or the ValueError :meth:`step` raises
         for them (NaN and inf pass: a safety filter answers them with its fallback)."""
-        return _check_action(actions, (self.num_envs, 2), "actions", self._names, values=False)
+        return check_action(actions, (self.num_envs, 2), "actions", self._names, values=False)
 
     def step(self, actions):
         require_reset(self._snap, "step")

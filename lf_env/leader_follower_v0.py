@@ -3,7 +3,7 @@
 >>> from lf_env import leader_follower_v0
 >>> penv = leader_follower_v0.parallel_env(num_followers=2)   # parallel API
 >>> aec = leader_follower_v0.env(num_followers=2)             # AEC API (PettingZoo converter)
->>> cam = leader_follower_v0.parallel_env(backend="pybullet")  # rendered RGB-D cameras
+>>> cam = leader_follower_v0.parallel_env(estimator="none")   # raw rendered RGB-D images
 
 See :class:`lf_env.parallel_env.LeaderFollowerParallelEnv` for spaces, rewards and info.
 """
@@ -14,30 +14,28 @@ from pettingzoo.utils.conversions import parallel_to_aec, parallel_to_aec_wrappe
 
 from lf_env.parallel_env import LeaderFollowerParallelEnv
 
-__all__ = ["BACKENDS", "env", "parallel_env", "raw_env"]
+__all__ = ["env", "parallel_env", "raw_env"]
 
 
-BACKENDS = ("fast", "pybullet")
-
-
-def parallel_env(backend: str = "fast", **kwargs):
+def parallel_env(estimator: str = "surrogate", **kwargs):
     """The parallel env.
 
     Args:
-        backend: ``"fast"`` (the batched core with the surrogate perception,
-            :class:`LeaderFollowerParallelEnv`) or ``"pybullet"`` (each follower's rendered
-            RGB-D camera, :class:`lf_env.bullet.CameraParallelEnv`; imports pybullet).
+        estimator: Where the followers' estimates come from
+            (:func:`lf_env.estimation.available_estimators`): ``"surrogate"``, ``"camera"``
+            or another registered name gives the estimate-vector env
+            :class:`LeaderFollowerParallelEnv`; ``"none"`` gives each follower its rendered
+            RGB-D images instead (:class:`lf_env.bullet.CameraParallelEnv`; imports
+            pybullet), as ``LeaderFollowerCamera-v0`` does for Gymnasium.
         **kwargs: Passed to the env class (``num_followers``, ``leader_mode``, ``config``,
-            ``render_mode``, world overrides; the camera env also takes ``render_config``
-            and ``with_mask``).
+            ``render_mode``, world overrides; the estimate-vector env also takes
+            ``estimator_kwargs``, the image env ``render_config`` and ``with_mask``).
     """
-    if backend == "fast":
-        return LeaderFollowerParallelEnv(**kwargs)
-    if backend == "pybullet":
+    if estimator == "none":
         from lf_env.bullet import CameraParallelEnv
 
         return CameraParallelEnv(**kwargs)
-    raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+    return LeaderFollowerParallelEnv(estimator=estimator, **kwargs)
 
 
 def raw_env(**kwargs):

@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from lf_env import _validate as check
+from lf_env import checks as check
 from lf_env import paper, safe_set
 from lf_env.config import RobotLimits, SafeSetConfig, WorldConfig
 from lf_env.dynamics import _f, _g

@@ -8,7 +8,10 @@ import numpy as np
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
-from lf_env._views import (
+from lf_env.config import WorldConfig
+from lf_env.core.actions import check_action
+from lf_env.gym_env import follower_info, follower_observation_space
+from lf_env.views import (
     WorldView,
     action_box,
     agent_in_world,
@@ -16,9 +19,6 @@ from lf_env._views import (
     require_reset,
     require_running,
 )
-from lf_env.config import WorldConfig
-from lf_env.core import _check_action
-from lf_env.gym_env import _follower_info, follower_observation_space
 
 __all__ = ["LEADER", "LeaderFollowerParallelEnv"]
 
@@ -174,7 +174,7 @@ class LeaderFollowerParallelEnv(WorldView, ParallelEnv):
                     f"action space is Discrete(1)), got {action!r}"
                 )
             return 0
-        return _check_action(action, (2,), "action", agent_in_world(agent), values=False)
+        return check_action(action, (2,), "action", agent_in_world(agent), values=False)
 
     def reset(self, seed: int | None = None, options: dict | None = None):
         self._snap = self.world.reset(seeds=None if seed is None else [seed])
@@ -214,7 +214,7 @@ class LeaderFollowerParallelEnv(WorldView, ParallelEnv):
 
     def _infos(self) -> dict[str, dict[str, Any]]:
         s = self._snap
-        infos = {name: _follower_info(s, 0, i) for i, name in enumerate(self.followers)}
+        infos = {name: follower_info(s, 0, i) for i, name in enumerate(self.followers)}
         infos[LEADER] = {
             "pose": s.poses[0, 0].copy(),
             "applied_action": s.applied[0, 0].copy(),

@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from lf_env import _validate as check
+from lf_env import checks as check
 from lf_env.config import SafeSetConfig
 from lf_env.geometry import wrap_angle
 
@@ -32,6 +32,7 @@ __all__ = [
     "is_safe",
     "lipschitz_constants",
     "min_barrier",
+    "risk_group",
 ]
 
 BARRIER_NAMES = ("range_min", "range_max", "fov_right", "fov_left")
@@ -129,3 +130,33 @@ def is_safe(x: np.ndarray, safe_set: SafeSetConfig) -> np.ndarray:
         ValueError: see the module docstring.
     """
     return np.all(barriers(x, safe_set) >= 0.0, axis=-1)
+
+
+def risk_group(h: np.ndarray, thresholds) -> np.ndarray:
+    """The Mondrian risk group of the scalar risk h (docs/conventions.md §4).
+
+    Group 0 is ``h < tau_1`` (highest risk; an estimate outside the safe set included),
+    group r is ``tau_r <= h < tau_{r+1}`` and group R-1 is ``h >= tau_{R-1}``: a value at a
+    threshold belongs to the upper (lower-risk) group.
+
+    Args:
+        h: Risk values of any shape (a scalar included), as from :func:`min_barrier`.
+        thresholds: ``[R-1]`` strictly increasing finite thresholds tau.
+
+    Returns:
+        Integer groups in ``0 .. R-1``, the shape of ``h``.
+
+    Raises:
+        ValueError: thresholds that are not a non-empty, strictly increasing sequence of
+            finite numbers, or an ``h`` that is not real and finite.
+    """
+    tau = np.asarray(thresholds, dtype=float)
+    if tau.ndim != 1 or tau.size == 0 or not np.all(np.isfinite(tau)) or np.any(np.diff(tau) <= 0):
+        raise ValueError(
+            f"thresholds must be a non-empty, strictly increasing sequence of finite numbers, "
+            f"got {thresholds!r}"
+        )
+    h = np.asarray(h)
+    if h.dtype.kind not in "iuf" or not np.isfinite(h.sum()):
+        raise ValueError(f"h must be real and finite, got dtype {h.dtype} with values {h!r}")
+    return np.searchsorted(tau, h, side="right")

@@ -1,4 +1,4 @@
-"""Measurement models of the fast backend: surrogate camera perception, IMU, broadcast.
+"""Measurement models of the surrogate estimator: surrogate camera perception, IMU, broadcast.
 
 The surrogate reproduces the *mechanisms* that make a camera pipeline's error
 heteroscedastic (docs/conventions.md §9) instead of painting a formula on |phi|:

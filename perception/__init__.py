@@ -14,7 +14,7 @@
 * :mod:`perception.evaluate`, :mod:`perception.metrics`: the pipeline's accuracy and the
   detectors' quality by band on held-out renders;
 * :mod:`perception.analysis`, :mod:`perception.fit`: closed-loop error analysis and the fit
-  of the fast backend's surrogate.
+  of the surrogate.
 
 This is the only package that imports torch, and only in its networks' modules (and the
 training scripts): ``import perception``, the colour detector, the range estimator and a

@@ -226,7 +226,7 @@ def render_samples(
         world: World configuration (camera, track; its follower count is ignored).
         sampling: Pose distribution.
         with_depth: Also return the measured depth images (float16).
-        render_config: Camera backend configuration (default :class:`RenderConfig`).
+        render_config: Camera world configuration (default :class:`RenderConfig`).
         with_seg: Also return the per-pixel labels (``seg``, see the module docstring).
 
     Returns:

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import ndimage
 
-from lf_env import _validate as check
+from lf_env import checks as check
 
 __all__ = [
     "JACKAL_YELLOW",
@@ -69,7 +69,7 @@ class ColourTarget:
         check.probability("min_value", self.min_value)
 
 
-#: The leader's default colour window (the camera backend's saturated-red ROSbot).
+#: The leader's default colour window (the camera world's saturated-red ROSbot).
 LEADER_RED = ColourTarget()
 #: The followers' colour window (the Jackal's yellow fenders, or the primitive scene's body).
 JACKAL_YELLOW = ColourTarget(hue_deg=48.0, hue_tol_deg=14.0, min_saturation=0.6, min_value=0.25)

@@ -58,7 +58,7 @@ from lf_env.estimation import FrameEstimator, GroundTruth
 __all__ = ["CameraEstimator", "ENGINES", "default_workers"]
 
 #: Where the render workers run: local processes, or Ray actors.
-ENGINES = ("process", "ray")
+ENGINES = ("local", "ray")
 
 
 def default_workers(num_worlds: int) -> int:
@@ -278,7 +278,7 @@ class CameraEstimator(FrameEstimator):
         num_worlds: B.
         workers: Render workers (None: :func:`default_workers`, one per core; 0: in this
             process).
-        engine: What a worker is: ``"process"`` (a local process) or ``"ray"`` (a Ray
+        engine: What a worker is: ``"local"`` (a local process) or ``"ray"`` (a Ray
             actor, one CPU each, reserved together; needs ``lf-env[distributed]``).
         render_config: A :class:`lf_env.bullet.RenderConfig` (appearance, RGB-D noise).
         pipeline: A :class:`perception.pipeline.PipelineConfig` (choices of the pipeline,
@@ -311,7 +311,7 @@ class CameraEstimator(FrameEstimator):
         render_config=None,
         pipeline=None,
         torch_threads: int | None = 1,
-        engine: str = "process",
+        engine: str = "local",
     ) -> None:
         super().__init__(config, num_worlds)
         from perception.pipeline import PipelineConfig

@@ -1,4 +1,4 @@
-"""Fit the fast backend's surrogate perception model (lf_env.sensors) to measured errors.
+"""Fit the surrogate perception model (lf_env.sensors) to measured errors.
 
 Pure numpy/scipy, no torch, no pybullet. The surrogate (see :mod:`lf_env.sensors`) models
 
@@ -21,12 +21,12 @@ autocorrelation of the errors matches the measured one is kept.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from scipy import optimize, special
 
-from lf_env.config import SafeSetConfig, SensorConfig, replace
+from lf_env.config import SafeSetConfig, SensorConfig
 from lf_env.geometry import wrap_angle
 from lf_env.sensors import NoiseState, perceive, visibility
 

@@ -19,7 +19,7 @@ follower 1 sees the leader, follower k >= 2 a Jackal):
 
 In the world, the pipeline runs behind lf_env's estimation seam as the ``"camera"``
 estimator (:class:`perception.estimator.CameraEstimator`): ``gym.make(
-"lf_env:LeaderFollower-v0", estimator="camera")`` gives the fast backend's observation
+"lf_env:LeaderFollower-v0", estimator="camera")`` gives the surrogate estimator's observation
 vector and info keys with the real pipeline's estimate (the seam adds timing and
 hold-last-valid), so shields and nominal policies run on it unchanged.
 """
@@ -33,7 +33,7 @@ from typing import Any
 
 import numpy as np
 
-from lf_env import _validate as check
+from lf_env import checks as check
 from lf_env.config import CameraConfig
 from lf_env.sensors import leader_bearing
 from perception.detector import JACKAL_YELLOW, LEADER_RED, ColourTarget, detect_types

@@ -34,7 +34,7 @@ def import_ray():
     except ImportError:
         raise RuntimeError(
             "render workers as Ray actors need Ray: pip install 'lf-env[distributed]' (or use "
-            "engine='process')"
+            "engine='local')"
         ) from None
     return ray
 

@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 
 from lf_bench import cli
+from lf_bench.config import ProtocolConfig
 from lf_bench.metrics import wilson_interval
-from lf_bench.protocol import ProtocolConfig
 from lf_bench.report import run_reproduction, write_outputs
 
 SMALL = dict(trials=6, calibration_runs=30, seed=1)
@@ -131,10 +131,10 @@ def test_wilson_interval_against_known_values():
         (["reproduce", "--set", "timing.latency_s=-0.1"], "latency_s must be a finite number"),
         (["reproduce", "--set", "timing.frame_rate_hz=0"], "frame_rate_hz must be None or"),
         (["reproduce", "--set", "follower_limits.accel_max_mps2=0"], "accel_max_mps2 must be"),
-        (["reproduce", "--render", "scene.style=primitive"], "apply to --backend pybullet only"),
-        (["reproduce", "--backend", "pybullet", "--pipeline", "yolo"], "--pipeline 'yolo'"),
-        (["reproduce", "--backend", "pybullet", "--render", "scene.colour=1"], "--render: "),
-        (["suite", "--backend", "pybullet", "--render", "scene"], "--render expects PART.FIELD"),
+        (["reproduce", "--render", "scene.style=primitive"], "apply to --estimator camera only"),
+        (["reproduce", "--estimator", "camera", "--pipeline", "yolo"], "--pipeline 'yolo'"),
+        (["reproduce", "--estimator", "camera", "--render", "scene.colour=1"], "--render: "),
+        (["suite", "--estimator", "camera", "--render", "scene"], "--render expects PART.FIELD"),
     ],
 )
 def test_cli_errors_exit_2_with_one_line(argv, message, capsys):
@@ -313,6 +313,6 @@ def test_cli_help_shows_every_default(capsys):
         with pytest.raises(SystemExit):
             cli.main([command, "--help"])
         out = capsys.readouterr().out
-        for option in ("--trials", "--calibration-runs", "--methods", "--backend", "--out"):
+        for option in ("--trials", "--calibration-runs", "--methods", "--estimator", "--out"):
             assert option in out
         assert out.count("(default:") >= 15, command

@@ -15,8 +15,9 @@ from stable_baselines3 import PPO, SAC  # noqa: E402
 
 import lf_env  # noqa: E402, F401  (registers LeaderFollower-v0)
 from lf_bench import cli  # noqa: E402
+from lf_bench.config import ProtocolConfig  # noqa: E402
 from lf_bench.policy import PolicyController, load_policy, nominal_controller  # noqa: E402
-from lf_bench.protocol import ProtocolConfig, rollout  # noqa: E402
+from lf_bench.rollout import rollout  # noqa: E402
 from lf_env import FormationController, World, WorldConfig  # noqa: E402
 
 

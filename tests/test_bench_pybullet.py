@@ -1,4 +1,4 @@
-"""lf-bench on the pybullet backend: the real camera pipeline in the protocol's loop."""
+"""lf-bench with the camera estimator: the real camera pipeline in the protocol's loop."""
 
 from __future__ import annotations
 
@@ -14,7 +14,8 @@ pytest.importorskip("pybullet")
 pytest.importorskip("torch")
 
 from lf_bench import cli  # noqa: E402
-from lf_bench.protocol import ProtocolConfig, rollout  # noqa: E402
+from lf_bench.config import ProtocolConfig  # noqa: E402
+from lf_bench.rollout import rollout  # noqa: E402
 from lf_env.config import WorldConfig  # noqa: E402
 from lf_env.core import World  # noqa: E402
 
@@ -27,11 +28,13 @@ TINY = dict(
 )
 
 
-def test_backend_is_validated():
-    assert ProtocolConfig().backend == "fast"
-    assert ProtocolConfig(backend="pybullet").to_dict()["backend"] == "pybullet"
-    with pytest.raises(ValueError, match="backend"):
-        ProtocolConfig(backend="gazebo")
+def test_estimator_is_validated():
+    assert ProtocolConfig().estimator == "surrogate"
+    assert ProtocolConfig(estimator="camera").to_dict()["estimator"] == "camera"
+    with pytest.raises(ValueError, match=r"estimator must be one of \('surrogate', .*'gazebo'"):
+        ProtocolConfig(estimator="gazebo")
+    with pytest.raises(ValueError, match="estimator must be one of"):
+        ProtocolConfig(estimator="none")
 
 
 def test_protocol_import_stays_free_of_torch_and_pybullet():
@@ -43,9 +46,9 @@ def test_protocol_import_stays_free_of_torch_and_pybullet():
     assert out.stdout.split() == ["False", "False"]
 
 
-def test_cli_pybullet_end_to_end_and_deterministic(tmp_path, capsys):
+def test_cli_camera_end_to_end_and_deterministic(tmp_path, capsys):
     args = [
-        "reproduce", "--backend", "pybullet", "--calibration-runs", "3", "--trials", "2",
+        "reproduce", "--estimator", "camera", "--calibration-runs", "3", "--trials", "2",
         "--methods", "nominal,risk_aware", "--seed", "2", "--set", "horizon_s=5.0", "--quiet",
     ]  # fmt: skip
     with warnings.catch_warnings():
@@ -56,12 +59,12 @@ def test_cli_pybullet_end_to_end_and_deterministic(tmp_path, capsys):
     assert "| risk_aware |" in printed
     a = json.loads((tmp_path / "a" / "summary.json").read_text())
     b = json.loads((tmp_path / "b" / "summary.json").read_text())
-    assert a["complete"] and a["config"]["backend"] == "pybullet"
+    assert a["complete"] and a["config"]["estimator"] == "camera"
     assert set(a["methods"]) == {"nominal", "risk_aware"}
     assert a["methods"] == b["methods"] and a["calibration"] == b["calibration"]
     for name in ("trials.csv", "summary.md", "fig_sim1_success.png"):
         assert (tmp_path / "a" / name).exists()
-    assert "Backend `pybullet`" in (tmp_path / "a" / "summary.md").read_text()
+    assert "Estimator `camera`" in (tmp_path / "a" / "summary.md").read_text()
     assert (tmp_path / "a" / "trials.csv").read_text() == (
         tmp_path / "b" / "trials.csv"
     ).read_text()
@@ -70,8 +73,8 @@ def test_cli_pybullet_end_to_end_and_deterministic(tmp_path, capsys):
 def test_camera_estimates_differ_from_the_surrogate():
     seeds = [5, 6, 7]
     fast = rollout(ProtocolConfig(**TINY), seeds, ["oracle"] * 3)
-    cam = rollout(ProtocolConfig(**TINY, backend="pybullet"), seeds, ["oracle"] * 3)
-    # Same seeds: same initial states (the controls then follow each backend's estimate).
+    cam = rollout(ProtocolConfig(**TINY, estimator="camera"), seeds, ["oracle"] * 3)
+    # Same seeds: same initial states (the controls then follow each estimator's estimate).
     np.testing.assert_array_equal(fast.x_true[0], cam.x_true[0])
     assert np.all(np.isfinite(cam.x_hat))
     assert not np.allclose(fast.x_hat, cam.x_hat)
@@ -101,9 +104,9 @@ def test_camera_estimator_skips_worlds_not_needed():
 def test_worker_processes_give_the_in_process_estimates():
     seeds = [5, 6, 7]
     one = rollout(
-        ProtocolConfig(**TINY, backend="pybullet", render_workers=0), seeds, ["nominal"] * 3
+        ProtocolConfig(**TINY, estimator="camera", render_workers=0), seeds, ["nominal"] * 3
     )
     two = rollout(
-        ProtocolConfig(**TINY, backend="pybullet", render_workers=2), seeds, ["nominal"] * 3
+        ProtocolConfig(**TINY, estimator="camera", render_workers=2), seeds, ["nominal"] * 3
     )
     np.testing.assert_allclose(two.x_hat, one.x_hat, rtol=0, atol=1e-9)

@@ -205,7 +205,7 @@ def test_realistic_scene_has_a_sky_and_the_primitive_one_does_not():
 
 # ---------------------------------------------------------------- chains
 def test_two_follower_camera_env_passes_the_api_test_and_sees_two_images():
-    env = leader_follower_v0.parallel_env(backend="pybullet", num_followers=2, with_mask=True)
+    env = leader_follower_v0.parallel_env(estimator="none", num_followers=2, with_mask=True)
     parallel_api_test(env, num_cycles=30)
     obs, _ = env.reset(seed=0)
     a, b = obs["follower_1"], obs["follower_2"]
@@ -218,7 +218,7 @@ def test_two_follower_camera_env_passes_the_api_test_and_sees_two_images():
 
 @pytest.mark.parametrize("followers", [3, 4])
 def test_longer_camera_chains_render_every_follower(followers):
-    env = leader_follower_v0.parallel_env(backend="pybullet", num_followers=followers)
+    env = leader_follower_v0.parallel_env(estimator="none", num_followers=followers)
     obs, _ = env.reset(seed=1)
     images = [obs[f"follower_{i + 1}"]["rgb"] for i in range(followers)]
     assert len({im.tobytes() for im in images}) == followers
@@ -429,7 +429,7 @@ def test_tiny_camera_chain_protocol_end_to_end(tmp_path):
     from lf_bench import cli
 
     args = [
-        "reproduce", "--backend", "pybullet", "--followers", "2", "--calibration-runs", "2",
+        "reproduce", "--estimator", "camera", "--followers", "2", "--calibration-runs", "2",
         "--trials", "1", "--methods", "nominal,risk_aware", "--seed", "1",
         "--set", "horizon_s=3.0", "--render-workers", "0", "--quiet", "--no-figures",
         "--out", str(tmp_path),
@@ -439,4 +439,4 @@ def test_tiny_camera_chain_protocol_end_to_end(tmp_path):
         assert cli.main(args) == 0
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["complete"] and summary["config"]["followers"] == 2
-    assert summary["config"]["backend"] == "pybullet"
+    assert summary["config"]["estimator"] == "camera"

@@ -1,4 +1,4 @@
-"""The Ray engine gives the serial engine's numbers (a local Ray on this machine)."""
+"""The Ray engine gives the local engine's numbers (a local Ray on this machine)."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import warnings
 import pytest
 
 from lf_bench.conditions import CONDITIONS
-from lf_bench.protocol import ProtocolConfig
+from lf_bench.config import ProtocolConfig
 from lf_bench.report import assemble, calibrate, run_reproduction, run_trials
 from lf_bench.suite import run_suite
 from lf_env.config import WorldConfig
@@ -43,13 +43,13 @@ def ray():
     ray.shutdown()
 
 
-def test_ray_suite_equals_the_serial_suite(ray):
+def test_ray_suite_equals_the_local_suite(ray):
     conds = [CONDITIONS["paper"], CONDITIONS["latency_50ms"]]
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        serial = run_suite(conds, [1, 2], ProtocolConfig(**TINY), jobs=1, progress=False)
+        local = run_suite(conds, [1, 2], ProtocolConfig(**TINY), jobs=1, progress=False)
         remote = run_suite(conds, [1, 2], ProtocolConfig(**TINY), progress=False, engine="ray")
-    assert _same(remote["conditions"], serial["conditions"])
+    assert _same(remote["conditions"], local["conditions"])
 
 
 def test_without_ray_the_engine_names_the_extra(tmp_path):
@@ -64,7 +64,7 @@ def test_without_ray_the_engine_names_the_extra(tmp_path):
     assert len(err) == 1 and "pip install 'lf-env[distributed]'" in err[0]
 
 
-def test_cli_sweep_on_ray_writes_the_serial_sweeps_files(ray, tmp_path):
+def test_cli_sweep_on_ray_writes_the_local_sweeps_files(ray, tmp_path):
     from lf_bench import cli
 
     argv = ["sweep", "--seeds", "0", "1", "--trials", "2", "--calibration-runs", "6",

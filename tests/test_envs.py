@@ -229,11 +229,11 @@ def test_formation_controller_tracks_in_low_risk_segment():
     assert np.mean(errs[-60:]) < 0.1
 
 
-def test_pettingzoo_pybullet_backend_through_the_factory():
-    penv = leader_follower_v0.parallel_env(backend="pybullet", num_followers=1)
+def test_pettingzoo_image_env_through_the_factory():
+    penv = leader_follower_v0.parallel_env(estimator="none", num_followers=1)
     obs, infos = penv.reset(seed=0)
     assert obs["follower_1"]["rgb"].dtype == np.uint8
     assert "x_true" in infos["follower_1"]
     penv.close()
-    with pytest.raises(ValueError, match="backend must be one of"):
-        leader_follower_v0.parallel_env(backend="gazebo")
+    with pytest.raises(ValueError, match="unknown estimator 'gazebo'"):
+        leader_follower_v0.parallel_env(estimator="gazebo")

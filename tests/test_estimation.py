@@ -4,6 +4,7 @@ the estimator registry, determinism and bad input."""
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import gymnasium as gym
 import numpy as np
@@ -11,7 +12,7 @@ import pytest
 
 import lf_env  # noqa: F401  (registers the envs)
 from lf_env import FormationController, leader_follower_v0
-from lf_env.config import RobotLimits, SensorConfig, TimingConfig, WorldConfig, replace
+from lf_env.config import RobotLimits, SensorConfig, TimingConfig, WorldConfig
 from lf_env.core import World
 from lf_env.estimation import (
     Estimate,
@@ -22,6 +23,7 @@ from lf_env.estimation import (
     register_estimator,
 )
 from lf_env.gym_env import LeaderFollowerVectorEnv
+from lf_env.parallel_env import LeaderFollowerParallelEnv
 
 #: A noise-free surrogate: no noise, a tiny leader (never cut), very fine bearing bins.
 EXACT = SensorConfig(
@@ -303,11 +305,12 @@ def test_registered_factory_is_used_by_every_face():
 
 
 def test_parallel_env_takes_the_estimator():
-    penv = leader_follower_v0.parallel_env(num_followers=2, estimator="none")
+    penv = LeaderFollowerParallelEnv(num_followers=2, estimator="none")
     _, infos = penv.reset(seed=1)
     assert not infos["follower_1"]["estimate_valid"] and not infos["follower_2"]["estimate_valid"]
-    fast = leader_follower_v0.parallel_env(num_followers=2)
-    _, infos = fast.reset(seed=1)
+    surrogate = leader_follower_v0.parallel_env(num_followers=2, estimator="surrogate")
+    assert isinstance(surrogate, LeaderFollowerParallelEnv)
+    _, infos = surrogate.reset(seed=1)
     assert infos["follower_2"]["estimate_valid"] and "estimate_age_s" in infos["follower_2"]
 
 

@@ -31,7 +31,7 @@ CASES = {
 
 _SCRIPT = """
 import json, sys, warnings
-from lf_bench.protocol import ProtocolConfig
+from lf_bench.config import ProtocolConfig
 from lf_bench.report import _calibration_json, run_reproduction
 protocol, methods = json.loads(sys.argv[1]), tuple(json.loads(sys.argv[2]))
 with warnings.catch_warnings():

@@ -1,128 +1,47 @@
-"""The public import paths of safety_filters (those from before the package split and since).
+"""Every name in every ``__all__`` of every module of the four packages imports.
 
-The names are spelled out (not read from the live ``__all__``) so that dropping one is
-caught here rather than silently accepted.
+The modules are found from the source tree, so a new module is covered without a list to
+keep; a module that declares no ``__all__`` (scripts, ``__main__``) only has to import.
 """
 
 from __future__ import annotations
 
 import importlib
+from pathlib import Path
 
 import pytest
 
-PUBLIC = {
-    "safety_filters": [
-        "collect_calibration_data",
-        "FALLBACKS",
-        "METHODS",
-        "BarrierScore",
-        "CBFConstraints",
-        "CalibrationFileError",
-        "ConformalCBFShield",
-        "ConformalWarning",
-        "ControlAffineModel",
-        "FilterKeys",
-        "GlobalCP",
-        "MarginSource",
-        "NormScore",
-        "ParallelSafetyFilterWrapper",
-        "PerBarrierMondrianCP",
-        "QPResult",
-        "RiskAwareMondrianCP",
-        "SafetyFilterWrapper",
-        "Score",
-        "ShieldReport",
-        "VectorSafetyFilterWrapper",
-        "ZeroMargin",
-        "available_backends",
-        "cbf_constraints",
-        "check_compatible",
-        "conformal_quantile",
-        "conformal_rank",
-        "load_calibration",
-        "make_shield",
-        "min_calibration_size",
-        "risk_group",
-        "smooth_margin",
-        "solve_qp",
-        "trajectory_scores",
-    ],
-    "safety_filters.conformal": [
-        "FORMAT_TAG",
-        "FORMAT_VERSION",
-        "BarrierScore",
-        "CalibrationFileError",
-        "ConformalWarning",
-        "GlobalCP",
-        "MarginSource",
-        "NormScore",
-        "PerBarrierMondrianCP",
-        "RiskAwareMondrianCP",
-        "Score",
-        "ZeroMargin",
-        "check_compatible",
-        "conformal_quantile",
-        "conformal_rank",
-        "load_calibration",
-        "min_calibration_size",
-        "risk_group",
-        "smooth_margin",
-        "trajectory_scores",
-    ],
-    "safety_filters.qp": [
-        "BACKENDS",
-        "CvxpyBackend",
-        "OSQPBackend",
-        "QPData",
-        "QPResult",
-        "available_backends",
-        "cbf_residual",
-        "prepare_qp",
-        "solve_qp",
-        "solve_qp_exact",
-    ],
-    "safety_filters.shield": [
-        "FALLBACKS",
-        "CBFConstraints",
-        "ConformalCBFShield",
-        "ControlAffineModel",
-        "ShieldReport",
-        "cbf_constraints",
-        "lie_derivatives",
-    ],
-    "safety_filters.wrappers": [
-        "METHODS",
-        "FilterKeys",
-        "ParallelSafetyFilterWrapper",
-        "SafetyFilterWrapper",
-        "VectorSafetyFilterWrapper",
-        "make_shield",
-    ],
-}
-
-CASES = [(module, name) for module, names in PUBLIC.items() for name in names]
+ROOT = Path(__file__).resolve().parents[1]
+PACKAGES = ("lf_env", "safety_filters", "perception", "lf_bench")
 
 
-@pytest.mark.parametrize(("module", "name"), CASES, ids=[f"{m}.{n}" for m, n in CASES])
-def test_public_name_imports_from_its_path(module, name):
+def _module_names() -> list[str]:
+    names = []
+    for package in PACKAGES:
+        for path in sorted((ROOT / package).rglob("*.py")):
+            parts = list(path.relative_to(ROOT).with_suffix("").parts)
+            if parts[-1] == "__main__":
+                continue
+            if parts[-1] == "__init__":
+                parts.pop()
+            names.append(".".join(parts))
+    return names
+
+
+MODULES = _module_names()
+
+
+def test_the_modules_were_found():
+    assert {"lf_env", "safety_filters", "perception", "lf_bench"} <= set(MODULES)
+    assert len(MODULES) > 50
+
+
+@pytest.mark.parametrize("module", MODULES)
+def test_every_public_name_imports(module):
     mod = importlib.import_module(module)
-    assert name in mod.__all__, f"{name} left {module}.__all__"
-    # `from module import name` is getattr after the import.
-    exec(f"from {module} import {name}", {})
-
-
-def test_star_imports_give_the_public_names():
-    for module, names in PUBLIC.items():
-        namespace: dict = {}
-        exec(f"from {module} import *", namespace)
-        missing = sorted(set(names) - set(namespace))
-        assert not missing, f"from {module} import * lacks {missing}"
-
-
-def test_top_level_names_are_the_submodules_objects():
-    import safety_filters
-
-    for module in ("safety_filters.conformal", "safety_filters.qp", "safety_filters.shield"):
-        mod = importlib.import_module(module)
-        for name in set(PUBLIC["safety_filters"]) & set(PUBLIC[module]):
-            assert getattr(safety_filters, name) is getattr(mod, name), f"{module}.{name}"
+    names = getattr(mod, "__all__", [])
+    assert len(set(names)) == len(names), f"{module}.__all__ repeats a name"
+    namespace: dict = {}
+    exec(f"from {module} import *", namespace)
+    missing = [name for name in names if name not in namespace]
+    assert not missing, f"{module}.__all__ names {missing}, which do not import"

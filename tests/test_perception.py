@@ -518,6 +518,8 @@ def test_analysis_end_to_end(tmp_path):
         "records.npz",
     ):
         assert (tmp_path / name).is_file()
-    from lf_env.config import SensorConfig, replace
+    from dataclasses import replace
+
+    from lf_env.config import SensorConfig
 
     replace(SensorConfig(), **res["result"]["sensor_config"])  # valid values

@@ -10,7 +10,8 @@ pytest.importorskip("pybullet")
 pytest.importorskip("torch")
 ray = pytest.importorskip("ray")
 
-from lf_bench.protocol import ProtocolConfig, rollout  # noqa: E402
+from lf_bench.config import ProtocolConfig  # noqa: E402
+from lf_bench.rollout import rollout  # noqa: E402
 from lf_env.config import WorldConfig  # noqa: E402
 from perception.estimator import CameraEstimator  # noqa: E402
 
@@ -28,14 +29,14 @@ def test_ray_actors_give_the_worker_processes_estimates(local_ray):
     seeds = [5, 6, 7]
     runs = {
         engine: rollout(
-            ProtocolConfig(**TINY, backend="pybullet", render_workers=2, render_engine=engine),
+            ProtocolConfig(**TINY, estimator="camera", render_workers=2, render_engine=engine),
             seeds,
             ["nominal"] * 3,
         )
-        for engine in ("process", "ray")
+        for engine in ("local", "ray")
     }
-    np.testing.assert_array_equal(runs["ray"].x_hat, runs["process"].x_hat)
-    np.testing.assert_array_equal(runs["ray"].x_true, runs["process"].x_true)
+    np.testing.assert_array_equal(runs["ray"].x_hat, runs["local"].x_hat)
+    np.testing.assert_array_equal(runs["ray"].x_true, runs["local"].x_true)
     assert np.isfinite(runs["ray"].x_hat).any()
 
 
@@ -45,27 +46,29 @@ def test_more_actors_than_cluster_cpus_is_a_clear_error(local_ray):
 
 
 def test_an_unknown_engine_names_the_choices():
-    with pytest.raises(ValueError, match=r"engine must be one of \('process', 'ray'\), got 'mpi'"):
+    with pytest.raises(ValueError, match=r"engine must be one of \('local', 'ray'\), got 'mpi'"):
         CameraEstimator(WorldConfig(), 2, workers=1, engine="mpi")
-    with pytest.raises(ValueError, match="render_engine must be 'process' or 'ray', got 'mpi'"):
-        ProtocolConfig(backend="pybullet", render_engine="mpi")
+    with pytest.raises(
+        ValueError, match=r"render_engine must be one of \('local', 'ray'\), got 'mpi'"
+    ):
+        ProtocolConfig(estimator="camera", render_engine="mpi")
 
 
 @pytest.mark.slow  # about 90 s here: every task starts its actors (torch, pybullet, weights)
-def test_a_pybullet_protocol_on_the_ray_engine_equals_the_serial_one(local_ray):
-    """lf-bench's --engine ray on the camera backend: tasks rendering through actors give the
-    serial run's trajectories."""
+def test_a_camera_protocol_on_the_ray_engine_equals_the_local_one(local_ray):
+    """lf-bench's --engine ray with the camera estimator: tasks rendering through actors give the
+    local run's trajectories."""
     from lf_bench.engines import ray_protocols
     from lf_bench.report import run_reproduction
 
     config = ProtocolConfig(
-        **TINY, backend="pybullet", render_workers=1, methods=("nominal", "oracle")
+        **TINY, estimator="camera", render_workers=1, methods=("nominal", "oracle")
     )
-    serial = run_reproduction(config, progress=False)
+    local = run_reproduction(config, progress=False)
     ((cfg, remote, _),) = ray_protocols([config], None, 2, progress=False)
     assert cfg.render_engine == "ray"
-    np.testing.assert_array_equal(remote.trials.x_hat, serial.trials.x_hat)
-    np.testing.assert_array_equal(remote.trials.x_true, serial.trials.x_true)
+    np.testing.assert_array_equal(remote.trials.x_hat, local.trials.x_hat)
+    np.testing.assert_array_equal(remote.trials.x_true, local.trials.x_true)
 
 
 @pytest.mark.parametrize(

@@ -10,8 +10,8 @@ import pytest
 
 from lf_bench import cli
 from lf_bench.conditions import CONDITIONS, DEFAULT_CONDITION, Condition, load_conditions
+from lf_bench.config import ProtocolConfig
 from lf_bench.metrics import CAUSES
-from lf_bench.protocol import ProtocolConfig
 from lf_bench.report import run_reproduction
 from lf_bench.suite import cell_config, run_suite, write_suite
 from lf_env.config import SENSOR_PRESETS, WorldConfig
@@ -196,7 +196,7 @@ def test_a_cells_pipeline_and_render_take_the_command_lines_after_the_conditions
     from dataclasses import replace
 
     edge = Condition("edge_cam", "d", "s", {}, pipeline="edge_bias", render={"scene.props": False})
-    base = ProtocolConfig(**TINY, backend="pybullet")
+    base = ProtocolConfig(**TINY, estimator="camera")
     cell = cell_config(base, edge, 0)
     assert cell.pipeline == "edge_bias" and cell.render == {"scene.props": False}
     mine = replace(base, pipeline="hsv", render={"scene.style": "primitive"})

@@ -1,12 +1,12 @@
-"""The one validation helper module (lf_env._validate) and the configs that use it: the
-world's, the camera backend's and the perception pipeline's."""
+"""The one validation helper module (lf_env.checks) and the configs that use it: the
+world's, the camera world's and the perception pipeline's."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from lf_env import _validate as check
+from lf_env import checks as check
 from lf_env.bullet.config import DepthNoiseConfig, ImageNoiseConfig, SceneConfig
 from perception.detector import ColourTarget
 from perception.pipeline import PipelineConfig

@@ -259,7 +259,7 @@ def test_former_name_cbf_still_works_with_a_deprecation_warning():
 
 
 def test_lf_bench_prints_only_registry_names():
-    from lf_bench.protocol import ALL_METHODS
+    from lf_bench.methods import ALL_METHODS
     from safety_filters.methods import METHODS
 
     assert set(ALL_METHODS) <= set(METHODS)

@@ -1,7 +1,7 @@
-"""The camera backend: a pybullet scene rendered from each follower's RGB-D camera.
+"""The camera world: a pybullet scene rendered from each follower's RGB-D camera.
 
 This subpackage is the only place in lf_env that imports pybullet. Its bodies follow the
-batched core's poses (kinematic), so the camera backend shares the fast backend's dynamics,
+batched core's poses (kinematic), so the camera world shares the batched core's dynamics,
 scenarios and seeds; it adds the rendered images and nothing else.
 
 * :class:`LeaderFollowerCameraEnv` (Gymnasium, ``LeaderFollowerCamera-v0``);

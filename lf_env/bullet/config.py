@@ -1,4 +1,4 @@
-"""Configuration of the camera backend: scene appearance, RGB-D noise and randomisation.
+"""Configuration of the camera world: scene appearance, RGB-D noise and randomisation.
 
 The world itself (robots' dynamics, scenario, camera mount and field of view) is configured
 by :class:`lf_env.config.WorldConfig`; these classes only say how it looks and how the
@@ -17,7 +17,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from lf_env import _validate as check
+from lf_env import checks as check
 
 __all__ = [
     "ROBOT_TYPES",
@@ -54,7 +54,7 @@ class SceneConfig:
       sensor mast), textured grass, asphalt, lines and concrete walls, a sky, and with
       ``props`` crates, bollards, trees and buildings;
     * ``"primitive"``: a coloured box per robot (``leader_size_m``, ``follower_size_m``) on a
-      flat-coloured track, about 1.5x cheaper to render; the scene the fast backend's
+      flat-coloured track, about 1.5x cheaper to render; the scene the surrogate estimator's
       surrogate presets (:data:`lf_env.config.SENSOR_PRESETS`) were fitted on.
 
     Attributes:
@@ -250,7 +250,7 @@ class ImageNoiseConfig:
 
 @dataclass(frozen=True)
 class RenderConfig:
-    """Everything the camera backend adds to a :class:`~lf_env.config.WorldConfig`.
+    """Everything the camera world adds to a :class:`~lf_env.config.WorldConfig`.
 
     Attributes:
         scene: Geometry and colours.

@@ -1,6 +1,6 @@
 """Gymnasium camera environment: the follower sees the leader through a rendered RGB-D camera.
 
-The dynamics, scenario, seeds, IMU and broadcast come from the fast backend's batched core
+The dynamics, scenario, seeds, IMU and broadcast come from the batched core
 (through :class:`lf_env.gym_env.LeaderFollowerEnv` with the ``"none"`` estimator); this
 module only adds the rendered images. Perception is not part of this environment: it is
 for users who bring their own. For the package's camera pipeline behind the usual
@@ -16,7 +16,6 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from lf_env._views import require_reset
 from lf_env.bullet import scene
 from lf_env.bullet.config import RenderConfig, check_camera_arguments
 from lf_env.bullet.rig import CameraRig
@@ -25,11 +24,13 @@ from lf_env.config import WorldConfig
 from lf_env.core import OBS_INDEX
 from lf_env.gym_env import LeaderFollowerEnv, follower_observation_space
 from lf_env.model import ProvidesControlAffineModel
+from lf_env.views import require_reset
 
 __all__ = [
     "CAMERA_OBS_KEYS",
     "CameraView",
     "LeaderFollowerCameraEnv",
+    "RenderModesMetadata",
     "camera_observation_space",
     "render_modes",
 ]
@@ -41,14 +42,7 @@ def render_modes() -> list[str]:
     return ["rgb_array", "human"] if scene.display_available() else ["rgb_array"]
 
 
-def __getattr__(name: str) -> Any:
-    # RENDER_MODES was a constant computed at import; it is now computed when read.
-    if name == "RENDER_MODES":
-        return render_modes()
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
-
-class _RenderModes:
+class RenderModesMetadata:
     """A camera env class's ``metadata``, made when it is read (by ``gym.make`` or a checker
     before the env exists) rather than at import: ``"human"`` is declared only where a window
     can open, so that checkers that try every declared mode pass on headless machines. Each
@@ -73,7 +67,7 @@ def camera_observation_space(
 
     Args:
         config: World configuration (resolution, bounds of the vector fields).
-        render: Camera backend configuration (depth range).
+        render: Camera world configuration (depth range).
         with_mask: Include ``leader_mask``.
 
     Returns:
@@ -94,7 +88,7 @@ def camera_observation_space(
 
 
 def camera_observation(vector: np.ndarray, frame: Frame, with_mask: bool) -> dict[str, np.ndarray]:
-    """A follower's camera observation from its fast-backend vector and its frame."""
+    """A follower's camera observation from its estimate-vector observation and its frame."""
     obs = {"rgb": frame.rgb, "depth": frame.depth}
     vector = np.asarray(vector, dtype=np.float32)
     for key in _VECTOR_KEYS:
@@ -252,7 +246,7 @@ class LeaderFollowerCameraEnv(CameraView, gym.Env):
     * v0: initial version.
     """
 
-    metadata = _RenderModes(render_fps=20)
+    metadata = RenderModesMetadata(render_fps=20)
 
     def __init__(
         self,

@@ -11,7 +11,7 @@ from pettingzoo import ParallelEnv
 from lf_env.bullet.config import RenderConfig
 from lf_env.bullet.env import (
     CameraView,
-    _RenderModes,
+    RenderModesMetadata,
     camera_info,
     camera_observation,
     camera_observation_space,
@@ -39,11 +39,11 @@ class CameraParallelEnv(CameraView, ParallelEnv):
     * followers: the ``Dict`` of :class:`lf_env.bullet.env.LeaderFollowerCameraEnv`
       (``rgb``, ``depth``, ``heading_imu``, ``heading_pred``, ``u_pred``, ``setpoint``, and
       ``leader_mask`` = the predecessor's segmentation with ``with_mask=True``);
-    * leader: ``Box(6,)`` as in the fast backend.
+    * leader: ``Box(6,)`` as in the estimate-vector env.
 
     ## Info
 
-    Followers: the fast backend's keys with the camera changes of
+    Followers: the estimate-vector env's keys with the camera changes of
     :class:`~lf_env.bullet.env.LeaderFollowerCameraEnv` (no estimate keys: perception is
     the user's; ``camera_intrinsics``, ``camera_extrinsics``, ...). Leader: as the fast
     backend.
@@ -63,7 +63,7 @@ class CameraParallelEnv(CameraView, ParallelEnv):
     * v0: initial version.
     """
 
-    metadata = _RenderModes(name="leader_follower_camera_v0", is_parallelizable=True)
+    metadata = RenderModesMetadata(name="leader_follower_camera_v0", is_parallelizable=True)
 
     def __init__(
         self,

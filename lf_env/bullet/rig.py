@@ -21,7 +21,7 @@ class CameraRig:
 
     Args:
         world: World configuration.
-        render: Appearance and noise of the camera backend.
+        render: Appearance and noise of the camera world.
         gui: Show the scene in a pybullet GUI window.
     """
 

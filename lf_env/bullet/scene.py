@@ -2,7 +2,7 @@
 
 Bodies are kinematic: they carry no collision shapes and no mass, and they are placed with
 ``resetBasePositionAndOrientation`` from the batched core's poses each step, so the camera
-backend shares the fast backend's dynamics, scenarios and seeds exactly. Everything is
+world shares the batched core's dynamics, scenarios and seeds exactly. Everything is
 built from primitives and small meshes (:mod:`lf_env.bullet.robots`,
 :mod:`lf_env.bullet.surroundings`) so that pybullet's CPU tiny renderer draws a frame in a
 few milliseconds at 96 x 72, in one of two styles (:attr:`SceneConfig.style

@@ -17,8 +17,6 @@ world and :func:`override`).
 
 from __future__ import annotations
 
-from dataclasses import replace
-
 from lf_env.config.camera import CameraConfig, SafeSetConfig
 from lf_env.config.faults import FaultConfig
 from lf_env.config.robot import ControllerGains, RobotLimits
@@ -40,5 +38,4 @@ __all__ = [
     "TimingConfig",
     "WorldConfig",
     "override",
-    "replace",
 ]

@@ -6,8 +6,8 @@ import math
 from dataclasses import dataclass
 
 from lf_env import paper
-from lf_env._validate import finite as _finite
-from lf_env._validate import positive as _positive
+from lf_env.checks import finite as _finite
+from lf_env.checks import positive as _positive
 
 __all__ = ["CameraConfig", "SafeSetConfig"]
 
@@ -46,9 +46,9 @@ class CameraConfig:
         offset_m: Distance d of the camera ahead of the follower's centre, metres (> 0, the
             feedback-linearising controller needs d > 0).
         fov_rad: Horizontal field of view 2 psi_max in rad, in (0, pi).
-        width_px: Image width in pixels (camera backend).
-        height_px: Image height in pixels (camera backend).
-        height_m: Mounting height above the ground, metres (camera backend).
+        width_px: Image width in pixels (camera world).
+        height_px: Image height in pixels (camera world).
+        height_m: Mounting height above the ground, metres (camera world).
     """
 
     offset_m: float = paper.CAMERA_OFFSET_M

@@ -5,8 +5,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from lf_env._validate import finite as _finite
-from lf_env._validate import non_negative as _non_negative
+from lf_env.checks import finite as _finite
+from lf_env.checks import non_negative as _non_negative
 
 __all__ = ["FaultConfig"]
 

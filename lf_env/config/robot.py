@@ -6,9 +6,9 @@ import math
 from dataclasses import dataclass
 
 from lf_env import paper
-from lf_env._validate import finite as _finite
-from lf_env._validate import positive as _positive
-from lf_env._validate import positive_or_none as _positive_or_none
+from lf_env.checks import finite as _finite
+from lf_env.checks import positive as _positive
+from lf_env.checks import positive_or_none as _positive_or_none
 
 __all__ = ["ControllerGains", "RobotLimits"]
 

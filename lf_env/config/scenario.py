@@ -4,10 +4,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from lf_env._validate import finite as _finite
-from lf_env._validate import non_negative as _non_negative
-from lf_env._validate import pair as _pair
-from lf_env._validate import positive as _positive
+from lf_env.checks import finite as _finite
+from lf_env.checks import non_negative as _non_negative
+from lf_env.checks import pair as _pair
+from lf_env.checks import positive as _positive
 
 __all__ = ["ScenarioConfig", "Segment"]
 

@@ -5,16 +5,16 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from lf_env import paper
-from lf_env._validate import finite as _finite
-from lf_env._validate import non_negative as _non_negative
-from lf_env._validate import positive as _positive
+from lf_env.checks import finite as _finite
+from lf_env.checks import non_negative as _non_negative
+from lf_env.checks import positive as _positive
 
 __all__ = ["SENSOR_PRESETS", "SensorConfig"]
 
 
 @dataclass(frozen=True)
 class SensorConfig:
-    """Surrogate camera-perception error model of the fast backend (see lf_env.sensors).
+    """Camera-perception error model of the surrogate estimator (see lf_env.sensors).
 
     The error structure follows docs/conventions.md §9: the leader's image is cut by the FOV edge,
     which biases the bounding-box bearing toward the image centre and widens its spread;
@@ -22,7 +22,7 @@ class SensorConfig:
     quantised into ``num_bearing_bins`` classes over the FOV; errors are AR(1)-correlated.
 
     The defaults are fitted (maximum likelihood per step, see ``perception.fit``) to the
-    real camera pipeline of the pybullet backend (HSV detector, central-box range, the
+    real camera pipeline of the camera estimator (HSV detector, central-box range, the
     shipped ConvNeXt-style bearing net) in closed loop under the nominal controller:
     ``python -m perception.analysis --out results/perception_analysis --episodes 30
     --static 4000``. Notable findings of that fit: range noise grows with L^2 but slowly

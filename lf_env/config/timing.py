@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from lf_env._validate import positive_or_none as _positive_or_none
+from lf_env.checks import positive_or_none as _positive_or_none
 
 __all__ = ["TimingConfig"]
 

@@ -6,8 +6,8 @@ import math
 from dataclasses import dataclass, field, replace
 
 from lf_env import paper
-from lf_env._validate import int_at_least as _int_at_least
-from lf_env._validate import positive as _positive
+from lf_env.checks import int_at_least as _int_at_least
+from lf_env.checks import positive as _positive
 from lf_env.config.camera import CameraConfig, SafeSetConfig
 from lf_env.config.faults import FaultConfig
 from lf_env.config.robot import ControllerGains, RobotLimits
@@ -89,7 +89,7 @@ class WorldConfig:
 def override(config, overrides: dict):
     """A configuration with ``{"part.field": value}`` (or ``{"field": value}``) overrides.
 
-    Works for any configuration dataclass (``WorldConfig``, the camera backend's
+    Works for any configuration dataclass (``WorldConfig``, the camera world's
     ``RenderConfig``, ...). On a ``WorldConfig``, a ``sensor`` given a string names a
     preset: ``{"sensor": "paper"}`` is ``SENSOR_PRESETS["paper"]``. Overrides apply in order,
     so a preset can be refined by later field overrides (``{"sensor": "paper",

@@ -31,7 +31,6 @@ observation layout and :class:`Snapshot`), :mod:`~lf_env.core.actions` (the acti
 
 from __future__ import annotations
 
-from lf_env.core.actions import _check_action as _check_action
 from lf_env.core.observation import OBS_DIM, OBS_FIELDS, OBS_INDEX, Snapshot
 from lf_env.core.world import World
 

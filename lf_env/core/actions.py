@@ -4,13 +4,15 @@ from __future__ import annotations
 
 import numpy as np
 
+__all__ = ["check_action", "follower_name"]
 
-def _follower_name(idx: tuple[int, ...]) -> str:
+
+def follower_name(idx: tuple[int, ...]) -> str:
     """The agent at index ``(world, follower)`` of ``[B, N, 2]`` actions, with its world."""
     return f"follower_{idx[1] + 1} in world {idx[0]}"
 
 
-def _check_action(action, shape, what, name_of, ignore=None, values=True) -> np.ndarray:
+def check_action(action, shape, what, name_of, ignore=None, values=True) -> np.ndarray:
     """``action`` as a float array of ``shape``, or a ValueError naming the agent and world.
 
     The one action check of the package: :meth:`World.step` runs it, and the envs' views

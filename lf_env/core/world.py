@@ -8,12 +8,12 @@ import numpy as np
 
 from lf_env import rng
 from lf_env.config import RobotLimits, WorldConfig
-from lf_env.core.actions import _check_action, _follower_name
+from lf_env.core.actions import check_action, follower_name
 from lf_env.core.observation import OBS_DIM, OBS_INDEX, Snapshot
 from lf_env.dynamics import _integrate_unicycle
 from lf_env.estimation import Estimate, Estimator, GroundTruth, make_estimator
 from lf_env.geometry import _follower_pose_from_relative, _relative_state, wrap_angle
-from lf_env.safe_set import _barriers
+from lf_env.safe_set import _barriers, risk_group
 from lf_env.scenarios import Script
 
 # The world's own states are finite by construction (validated actions, exact arcs), so the
@@ -216,8 +216,8 @@ class World:
         """
         b, n, cfg = self.num_worlds, self.num_followers, self.config
         reset = np.zeros(b, dtype=bool) if reset_mask is None else np.asarray(reset_mask, bool)
-        act = _check_action(
-            follower_actions, (b, n, 2), "follower_actions", _follower_name, ignore=reset
+        act = check_action(
+            follower_actions, (b, n, 2), "follower_actions", follower_name, ignore=reset
         )
         any_reset = bool(reset.any())
         if any_reset:
@@ -238,7 +238,7 @@ class World:
         else:
             if leader_action is None:
                 raise ValueError("leader_mode is 'controlled': step() needs leader_action [B, 2]")
-            la = _check_action(
+            la = check_action(
                 leader_action, (b, 2), "leader_action", lambda i: f"leader_0 in world {i[0]}", reset
             )
             la = np.where(reset[:, None], 0.0, la)
@@ -374,7 +374,7 @@ class World:
             barriers=hb,
             h=h,
             safe=safe,
-            risk_group=np.searchsorted(self._thresholds, h, side="right"),
+            risk_group=risk_group(h, self._thresholds),
             cost=(~safe).astype(float),
             reward=-(e_l * e_l + e_a * e_a),
             action_clipped=f_flag,

@@ -6,7 +6,7 @@ every control step and hands it to ONE :class:`Estimator`, which returns each fo
 PettingZoo env and lf-bench) reads the estimate from there, so all of them see the same
 numbers for the same seed, whichever estimator is plugged in:
 
-* ``"surrogate"`` (:class:`SurrogateEstimator`): the fast backend's measurement model
+* ``"surrogate"`` (:class:`SurrogateEstimator`): the perception error model
   (:mod:`lf_env.sensors`), numpy only;
 * ``"camera"``: the real perception pipeline on rendered RGB-D frames
   (``perception.estimator.CameraEstimator``; pybullet and torch). lf_env never imports it:

@@ -1,4 +1,4 @@
-"""The built-in estimators: the fast backend's surrogate camera pipeline and the one that
+"""The built-in estimators: the surrogate camera pipeline and the one that
 measures nothing.
 """
 
@@ -14,7 +14,7 @@ __all__ = ["NullEstimator", "SurrogateEstimator"]
 
 
 class SurrogateEstimator(FrameEstimator):
-    """The fast backend's surrogate camera pipeline (:func:`lf_env.sensors.measure_camera`).
+    """The surrogate camera pipeline (:func:`lf_env.sensors.measure_camera`).
 
     The error model is ``config.sensor`` (:class:`lf_env.config.SensorConfig`): the
     visible part of the leader's box, bearing classes, range noise growing with L^2,

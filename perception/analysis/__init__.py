@@ -13,14 +13,14 @@
    the paper's Mondrian taxonomy), plots their distributions (``heteroscedastic.png``, the
    paper's Fig. heteroscedastic), the bearing and range errors against the true state
    (``errors.png``);
-4. fits the fast backend's surrogate (:class:`lf_env.config.SensorConfig`: leader half width,
+4. fits the surrogate (:class:`lf_env.config.SensorConfig`: leader half width,
    bearing noise, cut noise, misclassification probabilities, range noise and its L^2
    growth, range bias when cut, detection limit, AR(1) correlation) to the measured errors
    (:mod:`perception.fit`) and writes them to ``fitted_sensor_config.json``;
 5. compares real and surrogate per group (``comparison.json``, ``comparison.md``,
    ``real_vs_surrogate.png``): the surrogate with the default and with the fitted
    parameters replayed on the real true trajectories, and the fitted surrogate in its own
-   closed loop (the fast backend, same controller and scenario).
+   closed loop (with the surrogate estimator, same controller and scenario).
 
 Modules: :mod:`~perception.analysis.runs` (the records), :mod:`~perception.analysis.tables`
 (per-group statistics and diagnostics), :mod:`~perception.analysis.surrogate_fit` (the fit),
@@ -30,18 +30,16 @@ and :mod:`~perception.analysis.cli` (the command line).
 
 from __future__ import annotations
 
-# The names that are not in __all__ stay importable from here, as before the split.
-from perception.analysis.analyse import analyse as analyse
+from perception.analysis.analyse import analyse
 from perception.analysis.cli import main
-from perception.analysis.runs import range_study as range_study
 from perception.analysis.runs import run_closed_loop, run_static, surrogate_closed_loop
-from perception.analysis.surrogate_fit import fit_surrogate as fit_surrogate
 from perception.analysis.tables import GROUP_NAMES
-from perception.analysis.tables import TAU as TAU
-from perception.analysis.tables import diagnostics as diagnostics
-from perception.analysis.tables import group_table as group_table
-from perception.analysis.tables import risk_group as risk_group
 
-__all__ = ["GROUP_NAMES", "main", "run_closed_loop", "run_static", "surrogate_closed_loop"]
-
-F_table = group_table  # the old alias
+__all__ = [
+    "GROUP_NAMES",
+    "analyse",
+    "main",
+    "run_closed_loop",
+    "run_static",
+    "surrogate_closed_loop",
+]

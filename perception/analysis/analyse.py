@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from lf_env.config import WorldConfig, replace
+from lf_env.config import WorldConfig
+from lf_env.safe_set import min_barrier, risk_group
 from perception import fit as F
 from perception.analysis.figures import plot_all
 from perception.analysis.runs import (
@@ -18,7 +20,13 @@ from perception.analysis.runs import (
     surrogate_closed_loop,
 )
 from perception.analysis.surrogate_fit import fit_surrogate
-from perception.analysis.tables import _clean, _markdown, diagnostics, group_table, risk_group
+from perception.analysis.tables import (
+    TAU,
+    comparison_markdown,
+    diagnostics,
+    group_table,
+    json_ready,
+)
 
 __all__ = ["analyse"]
 
@@ -100,7 +108,7 @@ def analyse(
 
     # --- per-group comparison
     score_real = F.scores(real["x_true"], real["x_hat"])
-    group_real = risk_group(real["x_hat"], world)
+    group_real = risk_group(min_barrier(real["x_hat"], world.safe_set)[0], TAU)
     compare = {"real pipeline": (score_real, group_real)}
     tables = {"real pipeline": group_table(score_real, group_real, ep)}
     for name, sens in (("surrogate default (replay)", base), ("surrogate fitted (replay)", fitted)):
@@ -113,11 +121,14 @@ def analyse(
             world.safe_set,
             seed=2,
         )
-        s, g = F.scores(real["x_true"], held), risk_group(held, world)
+        s, g = F.scores(real["x_true"], held), risk_group(min_barrier(held, world.safe_set)[0], TAU)
         compare[name] = (s, g)
         tables[name] = group_table(s, g, ep)
     cl = surrogate_closed_loop(surrogate_episodes, seed, world, fitted)
-    s, g = F.scores(cl["x_true"], cl["x_hat"]), risk_group(cl["x_hat"], world)
+    s, g = (
+        F.scores(cl["x_true"], cl["x_hat"]),
+        risk_group(min_barrier(cl["x_hat"], world.safe_set)[0], TAU),
+    )
     compare["surrogate fitted (own closed loop)"] = (s, g)
     tables["surrogate fitted (own closed loop)"] = group_table(s, g, cl["episode"])
     plot_all(out, real, group_real, score_real, stat, compare, world)
@@ -161,7 +172,7 @@ def analyse(
             "steps_per_second": float(real["steps_per_second"]),
         },
     }
-    (out / "fitted_sensor_config.json").write_text(json.dumps(_clean(result), indent=2) + "\n")
-    (out / "comparison.json").write_text(json.dumps(_clean(tables), indent=2) + "\n")
-    (out / "comparison.md").write_text(_markdown(tables))
+    (out / "fitted_sensor_config.json").write_text(json.dumps(json_ready(result), indent=2) + "\n")
+    (out / "comparison.json").write_text(json.dumps(json_ready(tables), indent=2) + "\n")
+    (out / "comparison.md").write_text(comparison_markdown(tables))
     return {"result": result, "tables": tables}

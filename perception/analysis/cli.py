@@ -7,7 +7,7 @@ import json
 from pathlib import Path
 
 from perception.analysis.analyse import analyse
-from perception.analysis.tables import _clean
+from perception.analysis.tables import json_ready
 
 __all__ = ["main"]
 
@@ -107,5 +107,5 @@ def main(argv: list[str] | None = None) -> int:
     print("fitted SensorConfig fields:")
     for key, val in res["result"]["sensor_config"].items():
         print(f"  {key} = {val}   (default {res['result']['default_sensor_config'][key]})")
-    print("diagnostics:", json.dumps(_clean(res["result"]["diagnostics"]), indent=1))
+    print("diagnostics:", json.dumps(json_ready(res["result"]["diagnostics"]), indent=1))
     return 0

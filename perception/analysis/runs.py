@@ -1,14 +1,15 @@
 """The records the analysis works on: the camera closed loop, static renders, the range
-study, and the fast backend's own closed loop."""
+study, and the closed loop with the surrogate estimator."""
 
 from __future__ import annotations
 
 import time
+from dataclasses import replace
 from typing import Any
 
 import numpy as np
 
-from lf_env.config import SensorConfig, WorldConfig, replace
+from lf_env.config import SensorConfig, WorldConfig
 
 __all__ = ["range_study", "run_closed_loop", "run_static", "surrogate_closed_loop"]
 
@@ -220,7 +221,7 @@ def _static_sampling():
 def surrogate_closed_loop(
     episodes: int, seed: int, world: WorldConfig, sensor: SensorConfig
 ) -> dict[str, np.ndarray]:
-    """The fast backend's closed loop (same controller) with surrogate parameters ``sensor``.
+    """The closed loop with the surrogate estimator of parameters ``sensor`` (same controller).
 
     All episodes run batched in one :class:`lf_env.core.World`; a world's steps are
     recorded until its episode ends.

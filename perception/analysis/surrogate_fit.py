@@ -1,4 +1,4 @@
-"""The fit of the fast backend's surrogate (:class:`lf_env.config.SensorConfig`) to the
+"""The fit of the surrogate (:class:`lf_env.config.SensorConfig`) to the
 real pipeline's errors, the half width chosen by how well a replay reproduces the scores."""
 
 from __future__ import annotations
@@ -9,9 +9,10 @@ from typing import Any
 import numpy as np
 
 from lf_env.config import SensorConfig, WorldConfig
+from lf_env.safe_set import min_barrier, risk_group
 from lf_env.sensors import visibility
 from perception import fit as F
-from perception.analysis.tables import TAU, risk_group
+from perception.analysis.tables import TAU
 
 __all__ = ["fit_surrogate"]
 
@@ -26,8 +27,11 @@ def _discrepancy(real: dict[str, np.ndarray], held: np.ndarray, world: WorldConf
     from scipy.stats import ks_2samp
 
     ep = real["episode"]
-    s_r, g_r = F.scores(real["x_true"], real["x_hat"]), risk_group(real["x_hat"], world)
-    s_s, g_s = F.scores(real["x_true"], held), risk_group(held, world)
+    s_r, g_r = (
+        F.scores(real["x_true"], real["x_hat"]),
+        risk_group(min_barrier(real["x_hat"], world.safe_set)[0], TAU),
+    )
+    s_s, g_s = F.scores(real["x_true"], held), risk_group(min_barrier(held, world.safe_set)[0], TAU)
     total = 0.0
     for g in range(len(TAU) + 1):
         a, b = s_r[g_r == g], s_s[g_s == g]

@@ -12,19 +12,12 @@ import numpy as np
 
 from lf_env import paper
 from lf_env.config import WorldConfig
-from lf_env.safe_set import min_barrier
 from lf_env.sensors import visibility
 
-__all__ = ["GROUP_NAMES", "TAU", "diagnostics", "group_table", "risk_group"]
+__all__ = ["GROUP_NAMES", "TAU", "comparison_markdown", "diagnostics", "group_table", "json_ready"]
 
 TAU = paper.RISK_THRESHOLDS
 GROUP_NAMES = ("B1 high risk (h<0.1)", "B2 medium (0.1<=h<0.45)", "B3 low risk (h>=0.45)")
-
-
-def risk_group(x_hat: np.ndarray, world: WorldConfig, tau=TAU) -> np.ndarray:
-    """Mondrian group ``[T]`` of h(x_hat) (0 = highest risk; h at tau goes up)."""
-    h, _ = min_barrier(x_hat, world.safe_set)
-    return np.searchsorted(np.asarray(tau), h, side="right")
 
 
 def group_table(score: np.ndarray, group: np.ndarray, episode: np.ndarray) -> list[dict[str, Any]]:
@@ -52,7 +45,7 @@ def group_table(score: np.ndarray, group: np.ndarray, episode: np.ndarray) -> li
     return rows
 
 
-def _markdown(tables: dict[str, list[dict]]) -> str:
+def comparison_markdown(tables: dict[str, list[dict]]) -> str:
     lines = [
         f"Per-step scores ||x - x_hat|| by risk group of h(x_hat), tau = {TAU}; "
         "traj max = per-trajectory maximum in the group (the conformal score).",
@@ -113,11 +106,11 @@ def diagnostics(
     return out
 
 
-def _clean(obj):
+def json_ready(obj):
     if isinstance(obj, dict):
-        return {k: _clean(v) for k, v in obj.items()}
+        return {k: json_ready(v) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
-        return [_clean(v) for v in obj]
+        return [json_ready(v) for v in obj]
     if isinstance(obj, (np.floating, float)):
         return None if not math.isfinite(float(obj)) else float(obj)
     if isinstance(obj, np.integer):

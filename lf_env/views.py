@@ -3,7 +3,7 @@
 One copy each of: the configuration from ``config`` or keyword overrides, the constructor
 opening (configuration, render mode, world), the follower's action box, the top-view
 render, and the episode-order errors (:class:`ResetNeeded`). Actions are checked by the
-world's one check (:func:`lf_env.core._check_action`); a view only arranges its caller's
+world's one check (:func:`lf_env.core.check_action`); a view only arranges its caller's
 actions in the world's layout.
 
 Episode order, the same in every env of the package: ``step()``, ``render()`` and
@@ -23,7 +23,7 @@ import gymnasium
 import numpy as np
 from gymnasium import spaces
 
-from lf_env import _validate as check
+from lf_env import checks as check
 from lf_env.config import RobotLimits, WorldConfig
 from lf_env.core import Snapshot, World
 from lf_env.model import ProvidesControlAffineModel
@@ -85,7 +85,7 @@ def action_box(limits: RobotLimits) -> spaces.Box:
 
 
 def agent_in_world(agent: str) -> Callable[[tuple[int, ...]], str]:
-    """``name_of`` for :func:`lf_env.core._check_action`: ``agent`` in the indexed world (0
+    """``name_of`` for :func:`lf_env.core.check_action`: ``agent`` in the indexed world (0
     when the actions have no world axis)."""
     return lambda idx: f"{agent} in world {idx[0] if idx else 0}"
 

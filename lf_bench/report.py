@@ -21,7 +21,7 @@ from lf_env import paper
 from lf_env.config import SafeSetConfig
 from safety_filters import GlobalCP
 
-__all__ = ["Run", "format_table", "run_reproduction", "write_outputs"]
+__all__ = ["Run", "calibration_json", "format_table", "run_reproduction", "write_outputs"]
 
 FORMAT_VERSION = 1
 
@@ -134,7 +134,7 @@ def assemble(
     return Run(config, cal, trials, row_methods, all_seeds, table, summary, timings)
 
 
-def _calibration_json(run: Run) -> list[dict]:
+def calibration_json(run: Run) -> list[dict]:
     """Per follower, each margin method's quantiles (high to low risk; +inf as "inf"), and
     the risk-aware calibration's group counts."""
     out = []
@@ -264,7 +264,7 @@ def _markdown(run: Run) -> str:
         "## Calibration",
         "",
     ]
-    for c in _calibration_json(run):
+    for c in calibration_json(run):
         items = "; ".join(
             f"{k.removesuffix('_quantiles').removesuffix('_quantile')} {v}"
             for k, v in c.items()
@@ -315,7 +315,7 @@ def write_outputs(run: Run, out: str | os.PathLike, figures: bool = True) -> lis
             "complete": True,
             "methods": run.summary,
             "paper_success": paper.PAPER_SUCCESS,
-            "calibration": _calibration_json(run),
+            "calibration": calibration_json(run),
             "config": run.config.to_dict(),
             "seeds": {
                 "calibration": run.config.calibration_seeds(),

@@ -113,13 +113,13 @@ def run_cell(config: ProtocolConfig, progress_queue=None) -> dict[str, Any]:
 
 def _cell(run, config: ProtocolConfig, notes: list[str]) -> dict[str, Any]:
     """What the suite keeps of one finished protocol."""
-    from lf_bench.report import _calibration_json
+    from lf_bench.report import calibration_json
 
     return {
         "condition": config.condition,
         "seed": config.seed,
         "summary": run.summary,
-        "calibration": _calibration_json(run),
+        "calibration": calibration_json(run),
         "scores": _score_data(run),
         "warnings": sorted({f"{config.condition}, seed {config.seed}: {m}" for m in notes}),
         "timings_s": run.timings_s,
@@ -440,7 +440,7 @@ def write_suite(result: dict, out: str | os.PathLike, figures: bool = True) -> l
     def write(tmp: Path) -> list[Path]:
         written = []
         if figures:
-            from lf_bench.suite_figures import write_suite_figures
+            from lf_bench.figures import write_suite_figures
 
             written += write_suite_figures(result, tmp)
         (tmp / "suite.md").write_text(_markdown(result))

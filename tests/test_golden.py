@@ -32,12 +32,12 @@ CASES = {
 _SCRIPT = """
 import json, sys, warnings
 from lf_bench.config import ProtocolConfig
-from lf_bench.report import _calibration_json, run_reproduction
+from lf_bench.report import calibration_json, run_reproduction
 protocol, methods = json.loads(sys.argv[1]), tuple(json.loads(sys.argv[2]))
 with warnings.catch_warnings():
     warnings.simplefilter("ignore")
     run = run_reproduction(ProtocolConfig(**protocol, methods=methods), progress=False)
-out = {"protocol": protocol, "methods": run.summary, "calibration": _calibration_json(run)}
+out = {"protocol": protocol, "methods": run.summary, "calibration": calibration_json(run)}
 print(json.dumps(out, sort_keys=True, default=float))
 """
 

@@ -5,14 +5,11 @@ rows of g and f (docs/conventions.md §2). det g_z = -d / L, so g_z is invertibl
 The angle error is wrapped.
 
 :func:`formation_control` follows the argument policy of the pure math modules
-(:mod:`lf_env.geometry` states it): zero or more broadcasting leading axes, lists, ints and
-any float precision accepted; a wrong last axis, leading axes that do not broadcast, NaN or
-inf, L <= 0 (in the state or the setpoint) and a camera offset that is not a finite number
-> 0 raise ValueError. Its twin ``_formation_control`` is the same math without checks.
+(:mod:`lf_env.geometry` states it; L <= 0 is an error in the setpoint too).
 :class:`FormationController` is a policy in the loop: it checks its offset and gains once,
-in ``__init__``, and the observation's shape at each call, then calls the twin, so that NaN
-in an observation gives NaN actions (which the env rejects and a safety filter answers
-with its ``"stop_bad_input"`` fallback) instead of an exception inside a rollout.
+in ``__init__``, and the observation's shape at each call, and skips the value checks, so
+that NaN in an observation gives NaN actions (which the env rejects and a safety filter
+answers with its ``"stop_bad_input"`` fallback) instead of an exception inside a rollout.
 """
 
 from __future__ import annotations
@@ -22,14 +19,15 @@ import numpy as np
 from lf_env import checks as check
 from lf_env import paper
 from lf_env.config import ControllerGains, WorldConfig
+from lf_env.dynamics import f, g
 from lf_env.geometry import wrap_angle
 
 __all__ = ["formation_control", "FormationController"]
 
 
 def _setpoint(name: str, value: np.ndarray, values: bool = True) -> np.ndarray:
-    """A checked formation setpoint ``[..., 2]`` = [L_d, alpha_d], L_d > 0."""
-    setpoint = check.control(name, value, values, "[L_d, alpha_d] (m, rad)")
+    """A checked formation setpoint ``[..., 2]`` = [L_d, alpha_d], L_d > 0 if ``values``."""
+    setpoint = check.array(name, value, 2, "[L_d, alpha_d] (m, rad)", values)
     if values:
         check.positive_entries(name, setpoint, 0, "L_d, m")
     return setpoint
@@ -41,6 +39,8 @@ def formation_control(
     setpoint: np.ndarray,
     camera_offset_m: float,
     gains: ControllerGains,
+    *,
+    check_values: bool = True,
 ) -> np.ndarray:
     """Nominal formation control.
 
@@ -50,6 +50,7 @@ def formation_control(
         setpoint: ``[..., 2]`` [L_d, alpha_d].
         camera_offset_m: Camera offset d > 0.
         gains: K_L and K_alpha.
+        check_values: False: check dtypes and shapes only (L <= 0 then gives inf or NaN).
 
     Returns:
         ``[..., 2]`` follower control [v, omega] (not clipped to the robot's box).
@@ -58,36 +59,23 @@ def formation_control(
         ValueError: see the module docstring.
     """
     x, u_pred, setpoint = check.batch(
-        ("x", x, check.state), ("u_pred", u_pred, check.control), ("setpoint", setpoint, _setpoint)
+        ("x", x, check.state),
+        ("u_pred", u_pred, check.control),
+        ("setpoint", setpoint, _setpoint),
+        values=check_values,
     )
-    d = check.positive_real("camera_offset_m", camera_offset_m)
     check.instance_of("gains", gains, ControllerGains)
-    return _formation_control(x, u_pred, setpoint, d, gains)
-
-
-def _formation_control(
-    x: np.ndarray, u_pred: np.ndarray, setpoint: np.ndarray, d: float, gains: ControllerGains
-) -> np.ndarray:
-    """:func:`formation_control` without checks (float arrays; L <= 0 gives inf or NaN)."""
-    dist, alpha, phi = x[..., 0], x[..., 1], x[..., 2]
-    # The first two rows of g and f (lf_env.dynamics) written out for z = [L, alpha], with the
-    # same operations in the same order, so the numbers equal the matrix form's.
-    sp, cp = np.sin(phi), np.cos(phi)
-    a = -cp
-    b = -d * sp
-    c = -(sp / dist)
-    dd = d * cp / dist
-    f0 = np.cos(alpha) * u_pred[..., 0]
-    f1 = u_pred[..., 1] - (np.sin(alpha) / dist) * u_pred[..., 0]
-    rhs0 = gains.k_l * (setpoint[..., 0] - dist) - f0
-    rhs1 = gains.k_alpha * wrap_angle(setpoint[..., 1] - alpha) - f1
-    # Closed-form 2x2 inverse: [[a, b], [c, d]]^-1 = [[d, -b], [-c, a]] / det.
-    det = a * dd - b * c
-    v = (dd * rhs0 - b * rhs1) / det
-    w = (-c * rhs0 + a * rhs1) / det
-    out = np.empty(np.broadcast_shapes(v.shape, w.shape) + (2,))
-    out[..., 0] = v
-    out[..., 1] = w
+    # z = [L, alpha]: g_z and f_z are the first two rows of g and f.
+    g_z = g(x, camera_offset_m, check_values=False)[..., :2, :]
+    f_z = f(x, u_pred, check_values=False)[..., :2]
+    rhs_l = gains.k_l * (setpoint[..., 0] - x[..., 0]) - f_z[..., 0]
+    rhs_a = gains.k_alpha * wrap_angle(setpoint[..., 1] - x[..., 1]) - f_z[..., 1]
+    # Closed-form 2x2 inverse: [[a, b], [c, e]]^-1 = [[e, -b], [-c, a]] / det.
+    a, b, c, e = g_z[..., 0, 0], g_z[..., 0, 1], g_z[..., 1, 0], g_z[..., 1, 1]
+    det = a * e - b * c
+    out = np.empty(rhs_l.shape + (2,))
+    out[..., 0] = (e * rhs_l - b * rhs_a) / det
+    out[..., 1] = (a * rhs_a - c * rhs_l) / det
     return out
 
 
@@ -125,11 +113,13 @@ class FormationController:
         """Action ``[..., 2]`` for observations ``[..., OBS_DIM]`` (values not checked)."""
         from lf_env.core import OBS_DIM, OBS_INDEX
 
-        obs = check.shaped_array("obs", obs, OBS_DIM, "(layout lf_env.core.OBS_FIELDS)")
+        obs = check.array("obs", obs, OBS_DIM, "(layout lf_env.core.OBS_FIELDS)", values=False)
         x_hat = obs[..., OBS_INDEX["x_hat"]]
         u_pred = obs[..., OBS_INDEX["u_pred"]]
         setpoint = obs[..., OBS_INDEX["setpoint"]]
-        return _formation_control(x_hat, u_pred, setpoint, self.camera_offset_m, self.gains)
+        return formation_control(
+            x_hat, u_pred, setpoint, self.camera_offset_m, self.gains, check_values=False
+        )
 
     def predict(self, obs, state=None, episode_start=None, deterministic=True):
         """stable-baselines3-style ``predict``: ``(action, state)``."""

@@ -19,15 +19,12 @@ NaN or infinite entry, a state with L <= 0, and a camera offset that is not a fi
 > 0 raise ValueError naming the argument, what was expected and what was received.
 :func:`relative_state` also raises when the leader's centre is exactly at the camera
 (L = 0: the bearings are undefined). Input angles may be any real number; output angles
-are wrapped to [-pi, pi).
+are wrapped to [-pi, pi). With ``check_values=False`` (the batched world's hot path, whose
+states are valid by construction) only dtypes and shapes are checked, in O(1).
 
 :func:`wrap_angle` is the one exception: an elementwise map on angles of any shape, used on
 estimates in which NaN marks a missing value, it passes NaN through (and maps +-inf to NaN)
 as numpy's own trigonometric functions do.
-
-The private twins :func:`_relative_state` and :func:`_follower_pose_from_relative` do the
-same math without any check, for callers that guarantee float arrays of the right shapes
-with valid values (the batched world's hot path).
 """
 
 from __future__ import annotations
@@ -59,7 +56,11 @@ def wrap_angle(angle: np.ndarray | float) -> np.ndarray:
 
 
 def relative_state(
-    leader_pose: np.ndarray, follower_pose: np.ndarray, camera_offset_m: float
+    leader_pose: np.ndarray,
+    follower_pose: np.ndarray,
+    camera_offset_m: float,
+    *,
+    check_values: bool = True,
 ) -> np.ndarray:
     """Relative state of a follower with respect to its predecessor.
 
@@ -68,6 +69,7 @@ def relative_state(
         follower_pose: ``[..., 3]`` follower pose, leading axes broadcastable against
             ``leader_pose``'s.
         camera_offset_m: Camera offset d > 0 ahead of the follower's centre, m.
+        check_values: False: check dtypes and shapes only (see the module docstring).
 
     Returns:
         ``[..., 3]`` array ``[L, alpha, phi]`` (m, rad, rad), angles in [-pi, pi).
@@ -77,36 +79,28 @@ def relative_state(
             camera (L = 0).
     """
     d = check.positive_real("camera_offset_m", camera_offset_m)
-    # Every pose entry reaches x: NaN/inf are found through it (see check.through_result).
-    named = [("leader_pose", leader_pose, check.pose), ("follower_pose", follower_pose, check.pose)]
-    x, _ = check.through_result(_relative_state, named, d)
-    if x.size and not x[..., 0].min() > 0.0:
-        where = tuple(int(i) for i in np.argwhere(~(x[..., 0] > 0.0))[0])
+    leader_pose, follower_pose = check.batch(
+        ("leader_pose", leader_pose, check.pose),
+        ("follower_pose", follower_pose, check.pose),
+        values=check_values,
+    )
+    theta_f = follower_pose[..., 2]
+    dx = leader_pose[..., 0] - (follower_pose[..., 0] + d * np.cos(theta_f))
+    dy = leader_pose[..., 1] - (follower_pose[..., 1] + d * np.sin(theta_f))
+    beta = np.arctan2(dy, dx)
+    dist = np.hypot(dx, dy)
+    if check_values and dist.size and not dist.min() > 0.0:
+        where = tuple(int(i) for i in np.argwhere(~(dist > 0.0))[0])
         raise ValueError(
             f"the leader's centre is at the follower's camera at index {where} (L = 0): the "
             "bearings alpha and phi are undefined there"
         )
-    return x
-
-
-def _relative_state(leader_pose: np.ndarray, follower_pose: np.ndarray, d: float) -> np.ndarray:
-    """:func:`relative_state` without checks (float arrays ``[..., 3]``, d > 0)."""
-    theta_f = follower_pose[..., 2]
-    cx = follower_pose[..., 0] + d * np.cos(theta_f)
-    cy = follower_pose[..., 1] + d * np.sin(theta_f)
-    dx = leader_pose[..., 0] - cx
-    dy = leader_pose[..., 1] - cy
-    beta = np.arctan2(dy, dx)
-    dist = np.hypot(dx, dy)
-    out = np.empty(dist.shape + (3,))
-    out[..., 0] = dist
-    out[..., 1] = wrap_angle(leader_pose[..., 2] - beta)
-    out[..., 2] = wrap_angle(beta - theta_f)
-    return out
+    alpha = wrap_angle(leader_pose[..., 2] - beta)
+    return np.stack([dist, alpha, wrap_angle(beta - theta_f)], axis=-1)
 
 
 def follower_pose_from_relative(
-    leader_pose: np.ndarray, x: np.ndarray, camera_offset_m: float
+    leader_pose: np.ndarray, x: np.ndarray, camera_offset_m: float, *, check_values: bool = True
 ) -> np.ndarray:
     """Place a follower so that its relative state to ``leader_pose`` is ``x``.
 
@@ -118,6 +112,7 @@ def follower_pose_from_relative(
         x: ``[..., 3]`` relative state ``[L, alpha, phi]`` (m, rad, rad) with L > 0, leading
             axes broadcastable against ``leader_pose``'s.
         camera_offset_m: Camera offset d > 0, m.
+        check_values: False: check dtypes and shapes only (see the module docstring).
 
     Returns:
         ``[..., 3]`` follower pose with theta wrapped to [-pi, pi).
@@ -126,19 +121,11 @@ def follower_pose_from_relative(
         ValueError: see the module docstring.
     """
     d = check.positive_real("camera_offset_m", camera_offset_m)
-    # Every argument entry reaches the pose: NaN/inf are found through it.
-    named = [("leader_pose", leader_pose, check.pose), ("x", x, check.state)]
-    pose, (_, x) = check.through_result(_follower_pose_from_relative, named, d)
-    check.positive_entries("x", x, 0, "L, m")
-    return pose
-
-
-def _follower_pose_from_relative(leader_pose: np.ndarray, x: np.ndarray, d: float) -> np.ndarray:
-    """:func:`follower_pose_from_relative` without checks (float arrays ``[..., 3]``)."""
+    leader_pose, x = check.batch(
+        ("leader_pose", leader_pose, check.pose), ("x", x, check.state), values=check_values
+    )
     beta = leader_pose[..., 2] - x[..., 1]
-    cx = leader_pose[..., 0] - x[..., 0] * np.cos(beta)
-    cy = leader_pose[..., 1] - x[..., 0] * np.sin(beta)
     theta_f = beta - x[..., 2]
-    px = cx - d * np.cos(theta_f)
-    py = cy - d * np.sin(theta_f)
+    px = leader_pose[..., 0] - x[..., 0] * np.cos(beta) - d * np.cos(theta_f)
+    py = leader_pose[..., 1] - x[..., 0] * np.sin(beta) - d * np.sin(theta_f)
     return np.stack([px, py, wrap_angle(theta_f)], axis=-1)

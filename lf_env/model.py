@@ -26,10 +26,8 @@ from __future__ import annotations
 import numpy as np
 
 from lf_env import checks as check
-from lf_env import paper, safe_set
+from lf_env import dynamics, paper, safe_set
 from lf_env.config import RobotLimits, SafeSetConfig, WorldConfig
-from lf_env.dynamics import _f, _g
-from lf_env.safe_set import _barrier_gradients, _barriers
 
 __all__ = ["LeaderFollowerModel", "ProvidesControlAffineModel"]
 
@@ -96,20 +94,21 @@ class LeaderFollowerModel:
         x, u_lead = check.batch(
             ("x", x, check.state), ("u_lead", u_lead, check.control), values=False
         )
-        return _nan_where_not_states(x, _f(x, u_lead), 1)
+        return _nan_where_not_states(x, dynamics.f(x, u_lead, check_values=False), 1)
 
     def g(self, x: np.ndarray) -> np.ndarray:
         """Input matrix ``[..., 3, 2]`` for states ``[..., 3]`` (NaN where L <= 0)."""
         x = check.state("x", x, values=False)
-        return _nan_where_not_states(x, _g(x, self.camera_offset_m, self.paper_phi_row), 2)
+        gx = dynamics.g(x, self.camera_offset_m, self.paper_phi_row, check_values=False)
+        return _nan_where_not_states(x, gx, 2)
 
     def barriers(self, x: np.ndarray) -> np.ndarray:
         """Barrier values ``[..., 4]`` for states ``[..., 3]`` (phi wrapped)."""
-        return _barriers(check.state("x", x, values=False), self.safe_set)
+        return safe_set.barriers(x, self.safe_set, check_values=False)
 
     def barrier_jacobian(self, x: np.ndarray) -> np.ndarray:
         """Barrier gradients ``[..., 4, 3]`` (read-only view) for states ``[..., 3]``."""
-        return _barrier_gradients(check.state("x", x, values=False))
+        return safe_set.barrier_gradients(x, check_values=False)
 
     def lie_derivatives(self, x: np.ndarray, u_lead: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Analytic L_f h ``[..., 4]`` and L_g h ``[..., 4, 2]`` (the shield's fast path).
@@ -120,18 +119,14 @@ class LeaderFollowerModel:
         x, u_lead = check.batch(
             ("x", x, check.state), ("u_lead", u_lead, check.control), values=False
         )
-        fx = _f(x, u_lead)
-        gx = _g(x, self.camera_offset_m, self.paper_phi_row)
+        fx = dynamics.f(x, u_lead, check_values=False)
+        gx = dynamics.g(x, self.camera_offset_m, self.paper_phi_row, check_values=False)
         lf = np.empty(fx.shape[:-1] + (4,))
-        lf[..., 0] = fx[..., 0]
-        np.negative(fx[..., 0], out=lf[..., 1])
-        lf[..., 2] = fx[..., 2]
-        np.negative(fx[..., 2], out=lf[..., 3])
-        lg = np.empty(fx.shape[:-1] + (4, gx.shape[-1]))  # broadcast like lf
-        lg[..., 0, :] = gx[..., 0, :]
-        np.negative(gx[..., 0, :], out=lg[..., 1, :])
-        lg[..., 2, :] = gx[..., 2, :]
-        np.negative(gx[..., 2, :], out=lg[..., 3, :])
+        lf[..., 0::2] = fx[..., 0::2]  # [L_dot, phi_dot]
+        np.negative(fx[..., 0::2], out=lf[..., 1::2])
+        lg = np.empty(fx.shape[:-1] + (4, 2))  # batched like fx
+        lg[..., 0::2, :] = gx[..., 0::2, :]
+        np.negative(lg[..., 0::2, :], out=lg[..., 1::2, :])
         return _nan_where_not_states(x, lf, 1), _nan_where_not_states(x, lg, 2)
 
 

@@ -7,14 +7,10 @@ same bearing and give the same barriers. Each barrier is affine in x (in wrapped
 its gradient is constant and its Lipschitz constant in the Euclidean norm of x is exactly 1
 (L_h = 1). h_3 and h_4 jump at phi = +-pi, far outside C; their minimum does not.
 
-Argument policy (:mod:`lf_env.geometry` states it in full): a state ``[..., 3]`` may be an
-array or a list of ints or floats of any precision with zero or more leading axes; results
-are float64. A wrong last-axis size, NaN or inf and L <= 0 raise ValueError naming the
-argument, as does a ``safe_set`` that is not a :class:`~lf_env.config.SafeSetConfig`.
-
-The private twins ``_barriers`` and ``_barrier_gradients`` do the same math (wrapping
-included) without checks, for callers that guarantee float arrays ``[..., 3]`` (the batched
-world, the model the safety filter uses).
+Arguments follow the policy :mod:`lf_env.geometry` states (a state ``[..., 3]`` with zero or
+more leading axes, lists, ints and any float precision; ValueError naming the argument for
+a wrong shape, NaN or inf, L <= 0 or a ``safe_set`` that is not a
+:class:`~lf_env.config.SafeSetConfig`; ``check_values=False`` checks dtypes and shapes only).
 """
 
 from __future__ import annotations
@@ -44,12 +40,13 @@ _GRADIENTS = np.array(
 _GRADIENTS.setflags(write=False)
 
 
-def barriers(x: np.ndarray, safe_set: SafeSetConfig) -> np.ndarray:
+def barriers(x: np.ndarray, safe_set: SafeSetConfig, *, check_values: bool = True) -> np.ndarray:
     """Barrier values h(x).
 
     Args:
         x: ``[..., 3]`` relative state [L (m), alpha (rad), phi (rad)], L > 0.
         safe_set: Limits of the safe set.
+        check_values: False: check dtypes and shapes only.
 
     Returns:
         ``[..., 4]`` values [h_1, h_2, h_3, h_4] (m, m, rad, rad); all >= 0 iff x is in C.
@@ -57,13 +54,8 @@ def barriers(x: np.ndarray, safe_set: SafeSetConfig) -> np.ndarray:
     Raises:
         ValueError: see the module docstring.
     """
-    x = check.state("x", x)
+    x = check.state("x", x, check_values)
     check.instance_of("safe_set", safe_set, SafeSetConfig)
-    return _barriers(x, safe_set)
-
-
-def _barriers(x: np.ndarray, safe_set: SafeSetConfig) -> np.ndarray:
-    """:func:`barriers` without checks (phi is still wrapped)."""
     dist, phi = x[..., 0], x[..., 2]
     # Already wrapped (the world's states are): no pass over the array beyond the test.
     if phi.size and not (phi.min() >= -np.pi and phi.max() < np.pi):
@@ -79,12 +71,13 @@ def _barriers(x: np.ndarray, safe_set: SafeSetConfig) -> np.ndarray:
     )
 
 
-def barrier_gradients(x: np.ndarray) -> np.ndarray:
+def barrier_gradients(x: np.ndarray, *, check_values: bool = True) -> np.ndarray:
     """Gradients of the barriers with respect to x.
 
     Args:
         x: ``[..., 3]`` relative state (checked like :func:`barriers`'s; the gradients are
             constant, only its leading shape matters).
+        check_values: False: check the dtype and shape only.
 
     Returns:
         ``[..., 4, 3]`` Jacobian d h / d x (a read-only broadcast view).
@@ -92,11 +85,7 @@ def barrier_gradients(x: np.ndarray) -> np.ndarray:
     Raises:
         ValueError: see the module docstring.
     """
-    return _barrier_gradients(check.state("x", x))
-
-
-def _barrier_gradients(x: np.ndarray) -> np.ndarray:
-    """:func:`barrier_gradients` without checks."""
+    x = check.state("x", x, check_values)
     return np.broadcast_to(_GRADIENTS, x.shape[:-1] + _GRADIENTS.shape)
 
 

@@ -22,36 +22,27 @@ from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
 from lf_env.config import ControllerGains, RobotLimits, SafeSetConfig, WorldConfig
-from lf_env.controllers import FormationController, _formation_control, formation_control
-from lf_env.dynamics import (
-    _f,
-    _g,
-    _integrate_unicycle,
-    _relative_dynamics,
-    _unicycle_velocity,
-    f,
-    g,
-    integrate_unicycle,
-    relative_dynamics,
-    unicycle_velocity,
-)
-from lf_env.geometry import (
-    _follower_pose_from_relative,
-    _relative_state,
-    follower_pose_from_relative,
-    relative_state,
-    wrap_angle,
-)
+from lf_env.controllers import FormationController, formation_control
+from lf_env.controllers import formation_control as _formation_control
+from lf_env.dynamics import f, g, integrate_unicycle, relative_dynamics, unicycle_velocity
+from lf_env.dynamics import f as _f
+from lf_env.dynamics import g as _g
+from lf_env.dynamics import integrate_unicycle as _integrate_unicycle
+from lf_env.dynamics import relative_dynamics as _relative_dynamics
+from lf_env.dynamics import unicycle_velocity as _unicycle_velocity
+from lf_env.geometry import follower_pose_from_relative, relative_state, wrap_angle
+from lf_env.geometry import follower_pose_from_relative as _follower_pose_from_relative
+from lf_env.geometry import relative_state as _relative_state
 from lf_env.model import LeaderFollowerModel
 from lf_env.safe_set import (
-    _barrier_gradients,
-    _barriers,
     barrier_gradients,
     barriers,
     is_safe,
     lipschitz_constants,
     min_barrier,
 )
+from lf_env.safe_set import barrier_gradients as _barrier_gradients
+from lf_env.safe_set import barriers as _barriers
 
 D = 0.254
 DT = 0.05

@@ -10,14 +10,14 @@ from lf_env import rng
 from lf_env.config import RobotLimits, WorldConfig
 from lf_env.core.actions import check_action, follower_name
 from lf_env.core.observation import OBS_DIM, OBS_INDEX, Snapshot
-from lf_env.dynamics import _integrate_unicycle
+from lf_env.dynamics import integrate_unicycle
 from lf_env.estimation import Estimate, Estimator, GroundTruth, make_estimator
-from lf_env.geometry import _follower_pose_from_relative, _relative_state, wrap_angle
-from lf_env.safe_set import _barriers, risk_group
+from lf_env.geometry import follower_pose_from_relative, relative_state, wrap_angle
+from lf_env.safe_set import barriers, risk_group
 from lf_env.scenarios import Script
 
 # The world's own states are finite by construction (validated actions, exact arcs), so the
-# hot path calls the unchecked twins of the public math functions.
+# hot path skips the math functions' value checks (check_values=False).
 
 __all__ = ["World"]
 
@@ -178,8 +178,8 @@ class World:
         )
         poses = np.zeros((m, n + 1, 3))
         for i in range(n):
-            poses[:, i + 1] = _follower_pose_from_relative(
-                poses[:, i], x0[:, i], cfg.camera.offset_m
+            poses[:, i + 1] = follower_pose_from_relative(
+                poses[:, i], x0[:, i], cfg.camera.offset_m, check_values=False
             )
         self._poses[mask] = poses
         self._speed[mask] = 1.0 + sc.speed_jitter * (2.0 * u[:, 3 * n] - 1.0)
@@ -247,7 +247,7 @@ class World:
             if self._l_rate is not None:
                 u_lead = _ramp(self._applied[:, 0], u_lead, self._l_rate, self._l_lo, self._l_hi)
         u_all = np.concatenate([u_lead[:, None, :], clipped], axis=1)
-        self._poses = _integrate_unicycle(self._poses, u_all, cfg.dt_s)
+        self._poses = integrate_unicycle(self._poses, u_all, cfg.dt_s, check_values=False)
         self._applied = u_all
         self._step = self._step + 1
         if any_reset:
@@ -268,7 +268,9 @@ class World:
             plan = _ramp(self._applied[:, 0], plan, self._l_rate, self._l_lo, self._l_hi)
         self._plan, self._setpoint, self._regime = plan, setpoint, regime
         poses = self._poses
-        self._x = _relative_state(poses[:, :-1], poses[:, 1:], self.config.camera.offset_m)
+        self._x = relative_state(
+            poses[:, :-1], poses[:, 1:], self.config.camera.offset_m, check_values=False
+        )
         heading = self._broadcast(reset_mask, advance)
         return GroundTruth(
             poses, self._x, self._step, t_s, setpoint, self._ep_key, self.config.dt_s, heading
@@ -333,7 +335,7 @@ class World:
         x, setpoint = truth.x_true, truth.setpoint
         leader_cmd = self._plan if self.leader_mode == "scripted" else self._applied[:, 0].copy()
         u_pred = self._u_pred
-        hb = _barriers(x, cfg.safe_set)
+        hb = barriers(x, cfg.safe_set, check_values=False)
         # min over the 4 barriers as a fold of np.minimum (what the reduction computes, but
         # a reduction over a short last axis is several times slower).
         h = np.minimum(hb[..., 0], hb[..., 1])

@@ -1,4 +1,4 @@
-"""Soak and fuzz (issue 10): a long shielded run with every fault on, and the QP backends
+"""Soak and fuzz: a long shielded run with every fault on, and the QP backends
 against each other on random and adversarial instances.
 
 Run as ``python benchmarks/bench_soak.py [--quick]``.

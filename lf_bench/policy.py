@@ -14,9 +14,7 @@ one it would have been trained on with ``LeaderFollower-v0`` or
 In a chain every follower's observation goes through the same policy (parameter sharing).
 Actions are deterministic (``predict(..., deterministic=True)``) and clipped to the
 policy's action box, as SB3 does. Loading a policy sets torch to one thread: the policy is
-a small MLP on one batch per step, and a second thread only contends with the numpy world
-(on this project's 2-core machine, 2 ms per 1,000-row step on one thread, 110 ms on two
-while another process runs).
+a small MLP on one batch per step, and a second thread only contends with the numpy world.
 """
 
 from __future__ import annotations

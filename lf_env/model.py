@@ -1,24 +1,13 @@
 """The leader-follower model as the control-affine system a safety filter works with.
 
-:class:`LeaderFollowerModel` satisfies the small protocol of
+:class:`LeaderFollowerModel` satisfies the protocol of
 :class:`safety_filters.shield.ControlAffineModel` (``f``, ``g``, ``barriers``,
-``barrier_jacobian``, ``lipschitz``, ``u_min``, ``u_max``) without importing
-safety_filters: the filter knows nothing of this environment beyond that protocol.
-
-Checks: the constructor validates its arguments (ValueError). The methods are the safety
-filter's hot path, called every step on whole batches, so they check only what is O(1):
-the arguments must be real arrays with the right last axis (3 for states, 2 for
-controls) and leading axes that broadcast (ValueError otherwise; zero or more leading axes
-work, lists and ints and float32 are accepted, results are float64). They do NOT raise on
-values, because a filter must answer a bad estimate with a reported fallback rather than
-raise inside a step: NaN in gives NaN out, and a state with L <= 0 (none of this model: a
-1/L term is infinite at 0 and meaningless below) gives NaN rows in ``f``, ``g`` and the Lie
-derivatives, so that :class:`safety_filters.shield.ConformalCBFShield`, which screens NaN
-and inf in its inputs and its constraint data, stops there with ``"stop_bad_input"``. The
-barriers are plain functions of L and stay finite for L <= 0 (negative h_1: unsafe). This
-is the one deliberate difference from the pure functions of :mod:`lf_env.dynamics` and
-:mod:`lf_env.safe_set`, which raise ValueError on NaN and L <= 0; use those to check
-values. phi is wrapped in the barriers here too.
+``barrier_jacobian``, ``lipschitz``, ``u_min``, ``u_max``) without importing safety_filters.
+Its methods are the filter's hot path: they check dtypes and shapes (ValueError) but not
+values, so that a bad estimate reaches the filter, which answers it with a reported fallback
+rather than an exception inside a step: NaN in gives NaN out, and a state with L <= 0 gives
+NaN rows in ``f``, ``g`` and the Lie derivatives (the barriers stay finite: negative h_1).
+Use :mod:`lf_env.dynamics` and :mod:`lf_env.safe_set` to check values.
 """
 
 from __future__ import annotations

@@ -1,53 +1,12 @@
-"""stable-baselines3's ``VecEnv`` over a native Gymnasium vector env: N worlds, one call.
+"""stable-baselines3's ``VecEnv`` over a native Gymnasium vector env: B worlds, one call.
 
-SB3 steps its vectorised envs through its own :class:`~stable_baselines3.common.vec_env.
-VecEnv` API (``step_async``/``step_wait``, ``reset`` returning observations only, infos as
-a list of dicts, same-step autoreset with ``terminal_observation``). :class:`SB3VecEnv`
-gives that API to a Gymnasium :class:`~gymnasium.vector.VectorEnv` that batches its worlds
-itself, such as :class:`lf_env.gym_env.LeaderFollowerVectorEnv` or the same env under
-``safety_filters.VectorSafetyFilterWrapper``, so PPO collects B worlds per batched step
-instead of looping over B ``gym.make`` envs in :class:`~stable_baselines3.common.vec_env.
-DummyVecEnv`::
-
-    from stable_baselines3 import PPO
-    from stable_baselines3.common.vec_env import VecMonitor
-    from lf_env.gym_env import LeaderFollowerVectorEnv
-    from lf_env.sb3 import SB3VecEnv
-
-    venv = VecMonitor(SB3VecEnv(LeaderFollowerVectorEnv(num_envs=64)))
-    PPO("MlpPolicy", venv).learn(100_000)
-
-What SB3 sees is what :class:`DummyVecEnv` of ``gym.make("lf_env:LeaderFollower-v0")``
-envs gives for the same seeds, observation for observation (``tests/test_sb3.py``):
-
-* ``seed(s)`` then ``reset()`` seeds world b with ``s + b`` (SB3's convention and the
-  vector env's); later episodes continue each world's own seed, as a lone env's do.
-* An episode's end is answered in the same step (SB3's autoreset): the returned
-  observation of that world is its next episode's first one, ``infos[b]`` holds
-  ``terminal_observation`` and ``TimeLimit.truncated`` (True on a truncation that is not
-  also a termination), and ``reset_infos[b]`` the new episode's info. The wrapped env
-  must reset a subset of its worlds with ``reset(options={"reset_mask": mask})``
-  (Gymnasium's partial reset, which lf_env's vector env and every vector wrapper that
-  passes ``options`` on support) and be in next-step or disabled autoreset mode.
-* ``infos[b]`` holds world b's entries of the vector env's info dict (1-d arrays become
-  Python scalars, others row copies; nested dicts such as the shield's
-  ``info["safety_filter"]`` are split the same way; Gymnasium's ``"_key"`` masks are
-  used, not copied). ``info_keys`` restricts the copied keys, for speed.
-
-Episode statistics (``info["episode"]``, ``ep_rew_mean`` in SB3's logs) come from SB3's
-:class:`~stable_baselines3.common.vec_env.VecMonitor` around the adapter, as for any
-``VecEnv``. The worlds are one object: ``get_attr`` returns its attribute once per index,
-``set_attr`` and ``env_method`` act on all worlds at once (a strict subset of indices is
-refused).
-
-Multi-agent: :func:`pettingzoo_vec_env` turns a PettingZoo parallel env whose agents share
-their spaces (the chain's followers, :class:`lf_env.marl.FollowersOnly`, each possibly
-shielded with its own calibration by ``safety_filters.ParallelSafetyFilterWrapper``) into
-an SB3 ``VecEnv`` of worlds x agents through SuperSuit's conversion, so that one PPO
-learns one policy shared by every follower.
-
-Needs stable-baselines3 (``pip install 'lf-env[rl]'``, which also brings SuperSuit);
-``import lf_env`` does not import this module.
+:class:`SB3VecEnv` gives SB3's ``VecEnv`` API (``step_async``/``step_wait``, same-step
+autoreset with ``terminal_observation``, infos as a list of dicts) to a vector env that
+batches its worlds itself, such as :class:`lf_env.gym_env.LeaderFollowerVectorEnv` (shielded
+or not), so PPO collects every world in one batched step; what SB3 sees equals a
+``DummyVecEnv`` of ``gym.make`` envs with the same seeds (``tests/test_sb3.py``).
+:func:`pettingzoo_vec_env` does the same for a PettingZoo chain whose followers share a
+policy. Needs stable-baselines3 (``pip install 'lf-env[rl]'``); the README shows PPO on it.
 """
 
 from __future__ import annotations

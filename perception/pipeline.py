@@ -61,8 +61,8 @@ class PipelineConfig:
     Attributes:
         bearing: ``"net"`` (bearing classifier, the paper) or ``"box"`` (box centre).
         detector: ``"net"`` (the learned detector, :mod:`perception.detector_net`) or
-            ``"hsv"`` (the colour baseline, :mod:`perception.detector`; about 1 ms per
-            image faster).
+            ``"hsv"`` (the colour baseline, :mod:`perception.detector`; faster, see
+            ``benchmarks/bench_camera.py``).
         range_box: Where the range's depth comes from: ``"mask"`` (the median depth of the
             detection's own pixels: no background, the default), ``"central"`` (the mean
             over the box's central half: less background than the box) or ``"full"`` (the

@@ -36,7 +36,16 @@ from perception.bearing_net import BearingNet, NetConfig, bin_of, preprocess, sa
 from perception.dataset import load_dataset
 from perception.detector import PREDECESSOR_TYPES
 
-__all__ = ["PHI_BANDS", "evaluate", "fit_loop", "main", "split_indices", "train"]
+__all__ = [
+    "PHI_BANDS",
+    "evaluate",
+    "fit_loop",
+    "main",
+    "split_indices",
+    "train",
+    "training_arguments",
+    "training_kwargs",
+]
 
 #: |phi| bands (rad) of the error report; the last one is beyond the FOV edge.
 PHI_BANDS = (0.0, 0.2, 0.4, 0.6, 0.76, math.inf)
@@ -383,6 +392,33 @@ def format_report(test: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def training_arguments(parser, epochs: int, out: str, batch_size: int, lr: float) -> None:
+    """The command-line options of both training scripts, with their defaults."""
+    parser.add_argument("--epochs", type=int, default=epochs)
+    parser.add_argument("--out", default=out)
+    parser.add_argument("--batch-size", type=int, default=batch_size)
+    parser.add_argument("--lr", type=float, default=lr)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--max-images", type=int, default=None)
+    parser.add_argument("--quiet", action="store_true", help="no progress bars")
+
+
+def training_kwargs(args, module: str, argv: list[str] | None) -> dict[str, Any]:
+    """The training function's keyword arguments from :func:`training_arguments`' options,
+    with the command line that ran (recorded in the weights' metadata)."""
+    words = sys.argv[1:] if argv is None else argv
+    return {
+        "batch_size": args.batch_size,
+        "lr": args.lr,
+        "seed": args.seed,
+        "threads": args.threads,
+        "progress": not args.quiet,
+        "command": f"python -m {module} " + " ".join(shlex.quote(w) for w in words),
+        "max_images": args.max_images,
+    }
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog="python -m perception.train", description=__doc__.split("\n\n")[0]
@@ -390,13 +426,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--data", required=True, action="append", help="dataset directory (repeatable)"
     )
-    parser.add_argument("--epochs", type=int, default=6)
-    parser.add_argument("--out", default="perception/weights/bearing_net.pt")
-    parser.add_argument("--batch-size", type=int, default=128)
-    parser.add_argument("--lr", type=float, default=3e-3)
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--threads", type=int, default=2)
-    parser.add_argument("--max-images", type=int, default=None)
+    training_arguments(parser, 6, "perception/weights/bearing_net.pt", 128, 3e-3)
     parser.add_argument(
         "--min-visible", type=int, default=4, help="use images whose target shows >= N pixels"
     )
@@ -407,11 +437,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--stem-stride", type=int, default=None, help="patchify stem stride (default 4)"
     )
-    parser.add_argument("--quiet", action="store_true", help="no progress bars")
     args = parser.parse_args(argv)
-    command = "python -m perception.train " + " ".join(
-        shlex.quote(a) for a in (sys.argv[1:] if argv is None else argv)
-    )
     net = None
     if args.dims is not None or args.depths is not None or args.stem_stride is not None:
         base = NetConfig()
@@ -423,13 +449,7 @@ def main(argv: list[str] | None = None) -> int:
         args.data,
         args.epochs,
         args.out,
-        batch_size=args.batch_size,
-        lr=args.lr,
-        seed=args.seed,
-        threads=args.threads,
-        progress=not args.quiet,
-        command=command,
-        max_images=args.max_images,
+        **training_kwargs(args, "perception.train", argv),
         net=net,
         min_visible_px=args.min_visible,
     )

@@ -22,8 +22,6 @@
 from __future__ import annotations
 
 import argparse
-import shlex
-import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -34,7 +32,7 @@ from perception.dataset import load_dataset
 from perception.detector import PREDECESSOR_TYPES, detect_types
 from perception.detector_net import DetectorConfig, DetectorNet, preprocess, save_model
 from perception.metrics import detection_report, format_detection
-from perception.train import fit_loop, split_indices
+from perception.train import fit_loop, split_indices, training_arguments, training_kwargs
 
 __all__ = ["main", "report", "same_type_px", "train_detector"]
 
@@ -202,31 +200,15 @@ def main(argv: list[str] | None = None) -> int:
         prog="python -m perception.train_detector", description=__doc__.split("\n\n")[0]
     )
     parser.add_argument("--data", required=True, help="dataset directory (with seg.npy)")
-    parser.add_argument("--epochs", type=int, default=8)
-    parser.add_argument("--out", default="perception/weights/detector_net.pt")
-    parser.add_argument("--batch-size", type=int, default=64)
-    parser.add_argument("--lr", type=float, default=4e-3)
+    training_arguments(parser, 8, "perception/weights/detector_net.pt", 64, 4e-3)
     parser.add_argument("--fg-weight", type=float, default=4.0)
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--threads", type=int, default=2)
-    parser.add_argument("--max-images", type=int, default=None)
-    parser.add_argument("--quiet", action="store_true", help="no progress bars")
     args = parser.parse_args(argv)
-    command = "python -m perception.train_detector " + " ".join(
-        shlex.quote(a) for a in (sys.argv[1:] if argv is None else argv)
-    )
     _, info = train_detector(
         args.data,
         args.epochs,
         args.out,
-        batch_size=args.batch_size,
-        lr=args.lr,
+        **training_kwargs(args, "perception.train_detector", argv),
         fg_weight=args.fg_weight,
-        seed=args.seed,
-        threads=args.threads,
-        progress=not args.quiet,
-        command=command,
-        max_images=args.max_images,
     )
     for detector, per_type in info["test"].items():
         for kind, rep in per_type.items():

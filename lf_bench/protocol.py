@@ -12,9 +12,6 @@
    freezes) at its first failure: a true safety violation (``h(x) < -safety_tol``) or a
    step where the QP was not feasible.
 3. Metrics and figures come from the recorded arrays (lf_bench.metrics, figures).
-
-lf_bench is the application layer on top of all three packages; nothing in lf_env's
-core imports it, so ``import lf_env`` stays free of cvxpy and torch.
 """
 
 from __future__ import annotations

@@ -19,8 +19,8 @@ from lf_env.config import (
     TimingConfig,
     WorldConfig,
 )
-from lf_env.controllers import FormationController, formation_control
-from lf_env.core import OBS_DIM, OBS_FIELDS, OBS_INDEX, Snapshot, World
+from lf_env.controllers import FormationController
+from lf_env.core import World
 from lf_env.model import LeaderFollowerModel
 from lf_env.registration import ENV_IDS, register_envs
 from lf_env.views import ResetNeeded
@@ -38,20 +38,15 @@ __all__ = [
     "FaultConfig",
     "FormationController",
     "LeaderFollowerModel",
-    "OBS_DIM",
-    "OBS_FIELDS",
-    "OBS_INDEX",
     "ResetNeeded",
     "RobotLimits",
     "SafeSetConfig",
     "ScenarioConfig",
     "Segment",
     "SensorConfig",
-    "Snapshot",
     "TimingConfig",
     "World",
     "WorldConfig",
-    "formation_control",
     "leader_follower_v0",
     "paper",
 ]

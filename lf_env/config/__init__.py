@@ -5,14 +5,8 @@ saying what was received and what is allowed. Defaults are the paper's where it 
 (:mod:`lf_env.paper`: camera offset d = 0.254 m, D_min = 0.3 m, D_max = 3.0 m,
 2 psi_max = 1.52 rad, K_L = 3.0, K_alpha = 1.85, 21 bearing classes, tau = (0.1, 0.45));
 control at 20 Hz is lf-env's. :func:`override` applies ``"part.field"`` overrides, and
-:data:`SENSOR_PRESETS` names the surrogate's fitted error models.
-
-Modules, one part each: :mod:`~lf_env.config.camera` (the camera and the safe set),
-:mod:`~lf_env.config.robot` (control box, acceleration limits, controller gains),
-:mod:`~lf_env.config.scenario` (the leader's script), :mod:`~lf_env.config.sensor` (the
-surrogate's error model and presets), :mod:`~lf_env.config.timing` (frame rate, latency),
-:mod:`~lf_env.config.faults` (injected faults), :mod:`~lf_env.config.world` (the whole
-world and :func:`override`).
+:data:`SENSOR_PRESETS` names the surrogate's fitted error models. One module per part of
+the world (camera and safe set, robot, scenario, sensor, timing, faults, the whole world).
 """
 
 from __future__ import annotations

@@ -22,11 +22,13 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import copy
 import math
 import shlex
 import sys
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -44,6 +46,7 @@ __all__ = [
     "split_indices",
     "train",
     "training_arguments",
+    "training_torch",
     "training_kwargs",
 ]
 
@@ -185,6 +188,26 @@ def fit_loop(
     return history, best
 
 
+@contextlib.contextmanager
+def training_torch(threads: int, seed: int) -> Iterator[None]:
+    """torch set up for CPU training: ``threads`` threads, seeded, denormals flushed.
+
+    Denormal gradients make CPU training crawl; the flag is process-wide (it changes numpy's
+    arithmetic too), so it and the thread count are restored on exit.
+    """
+    import torch
+
+    previous_threads = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    torch.set_flush_denormal(True)
+    try:
+        torch.manual_seed(seed)
+        yield
+    finally:
+        torch.set_flush_denormal(False)
+        torch.set_num_threads(previous_threads)
+
+
 def train(
     data_dir: str | Path | list[str | Path],
     epochs: int,
@@ -229,13 +252,7 @@ def train(
 
     if epochs < 1:
         raise ValueError(f"epochs must be >= 1, got {epochs!r}")
-    previous_threads = torch.get_num_threads()
-    torch.set_num_threads(threads)
-    # Denormal gradients make CPU training crawl; the flag is process-wide (it changes
-    # numpy's arithmetic too), so it is switched back off on return.
-    torch.set_flush_denormal(True)
-    try:
-        torch.manual_seed(seed)
+    with training_torch(threads, seed):
         rgb, labels, meta, datasets = _load_visible(data_dir, min_visible_px, max_images)
         keep = np.arange(len(rgb))
         phi = labels["x"][:, 2].astype(float)
@@ -313,9 +330,6 @@ def train(
         if out is not None:
             save_model(out, model, info)
         return model, info
-    finally:
-        torch.set_flush_denormal(False)
-        torch.set_num_threads(previous_threads)
 
 
 def _load_visible(data_dirs, min_visible_px: int, max_images: int | None):

@@ -32,7 +32,13 @@ from perception.dataset import load_dataset
 from perception.detector import PREDECESSOR_TYPES, detect_types
 from perception.detector_net import DetectorConfig, DetectorNet, preprocess, save_model
 from perception.metrics import detection_report, format_detection
-from perception.train import fit_loop, split_indices, training_arguments, training_kwargs
+from perception.train import (
+    fit_loop,
+    split_indices,
+    training_arguments,
+    training_kwargs,
+    training_torch,
+)
 
 __all__ = ["main", "report", "same_type_px", "train_detector"]
 
@@ -114,11 +120,7 @@ def train_detector(
             f"render the dataset with `python -m perception.dataset --out {data_dir} --n "
             "48000 --scene mixed --with-seg`"
         )
-    previous_threads = torch.get_num_threads()
-    torch.set_num_threads(threads)
-    torch.set_flush_denormal(True)
-    try:
-        torch.manual_seed(seed)
+    with training_torch(threads, seed):
         rgb_all, labels, meta = load_dataset(data_dir)
         n = len(labels["x"]) if max_images is None else min(max_images, len(labels["x"]))
         rgb = np.array(rgb_all[:n])
@@ -190,9 +192,6 @@ def train_detector(
         if out is not None:
             save_model(out, model, info)
         return model, info
-    finally:
-        torch.set_flush_denormal(False)
-        torch.set_num_threads(previous_threads)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -19,7 +19,7 @@ follower 1 sees the leader, follower k >= 2 a Jackal):
 
 In the world, the pipeline runs behind lf_env's estimation seam as the ``"camera"``
 estimator (:class:`perception.estimator.CameraEstimator`): ``gym.make(
-"lf_env:LeaderFollower-v0", estimator="camera")`` gives the fast backend's observation
+"lf_env:LeaderFollower-v0", estimator="camera")`` gives the surrogate estimator's observation
 vector and info keys with the real pipeline's estimate (the seam adds timing and
 hold-last-valid), so shields and nominal policies run on it unchanged.
 """
@@ -33,7 +33,7 @@ from typing import Any
 
 import numpy as np
 
-from lf_env import _validate as check
+from lf_env import checks as check
 from lf_env.config import CameraConfig
 from lf_env.sensors import leader_bearing
 from perception.detector import JACKAL_YELLOW, LEADER_RED, ColourTarget, detect_types
@@ -61,8 +61,8 @@ class PipelineConfig:
     Attributes:
         bearing: ``"net"`` (bearing classifier, the paper) or ``"box"`` (box centre).
         detector: ``"net"`` (the learned detector, :mod:`perception.detector_net`) or
-            ``"hsv"`` (the colour baseline, :mod:`perception.detector`; about 1 ms per
-            image faster).
+            ``"hsv"`` (the colour baseline, :mod:`perception.detector`; faster, see
+            ``benchmarks/bench_camera.py``).
         range_box: Where the range's depth comes from: ``"mask"`` (the median depth of the
             detection's own pixels: no background, the default), ``"central"`` (the mean
             over the box's central half: less background than the box) or ``"full"`` (the

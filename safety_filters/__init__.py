@@ -6,6 +6,10 @@ Generic: it knows control-affine models and barriers through a small protocol
 
 from __future__ import annotations
 
+from safety_filters.binomial import clopper_pearson_lower, clopper_pearson_upper, pac_conformal_rank
+from safety_filters.certificate import Certificate, CertificateFileError
+from safety_filters.certify import certify, certify_trajectories
+from safety_filters.closed_loop import Trajectory, run_closed_loop
 from safety_filters.collect import collect_calibration_data
 from safety_filters.conformal import (
     BarrierScore,
@@ -27,6 +31,7 @@ from safety_filters.conformal import (
     smooth_margin,
     trajectory_scores,
 )
+from safety_filters.in_loop import certified_calibration, certify_inflations, find_calibration
 from safety_filters.qp import QPResult, available_backends, solve_qp
 from safety_filters.shield import (
     FALLBACKS,
@@ -46,6 +51,18 @@ from safety_filters.wrappers import (
 )
 
 __all__ = [
+    "Certificate",
+    "CertificateFileError",
+    "Trajectory",
+    "certified_calibration",
+    "certify",
+    "certify_inflations",
+    "certify_trajectories",
+    "clopper_pearson_lower",
+    "clopper_pearson_upper",
+    "find_calibration",
+    "pac_conformal_rank",
+    "run_closed_loop",
     "collect_calibration_data",
     "FALLBACKS",
     "METHODS",

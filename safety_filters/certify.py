@@ -177,29 +177,33 @@ def certify(
     loop, the same shield, calibration, controller, estimator and scenario distribution as
     the runs the guarantee is about (the caller keeps the seeds disjoint from the ones the
     calibration was fitted on and from the test trials). For group r let
-    ``p_r = P(a run exceeds in r | it visits r)``. Given which runs visit r (conditioning
-    on the number of visits n_r), the exceedances among them are Binomial(n_r, p_r), so:
+    ``pi_r = P(a run visits r)`` and ``p_r = P(it exceeds in r | it visits r)``. The
+    visits among N runs are Binomial(N, pi_r); given which runs visit r (conditioning on
+    their number n_r) the exceedances among them are Binomial(n_r, p_r). So, with
+    alpha = 1 - confidence:
 
-    * each group's ``upper_bound`` is at least p_r with probability >= ``confidence``;
-    * a group is certified when the exact one-sided binomial test rejects
-      ``H0_r: p_r > delta_r`` at level alpha = 1 - confidence; the whole certificate is
-      ``certified`` when every group is, which under ``H0: some p_r > delta_r`` happens with
-      probability <= alpha (an intersection-union test: all tests must reject, so the one
-      of a false H0_r alone bounds it). A certified shield therefore has
-      ``P(exceed in r | visit r) <= delta_r`` for every r at confidence 1 - alpha, and so
-      Theorem 1's ``1 - sum over visited groups of delta_r``;
-    * ``union_bound`` bounds ``P(no exceedance in a fresh run) >= 1 - sum_r P(visit r) p_r``
-      with the data: delta_bar_r for a visited group and the upper bound on the visit
-      probability (0 visits in N runs) for an unvisited one; it holds at confidence
-      ``1 - R alpha`` (a union over its R bounds: Bonferroni, since the group bounds hold
-      separately);
-    * ``safety_lower_bound`` is the direct Monte-Carlo bound on the safety rate.
+    * a group is certified when an exact one-sided binomial test at level alpha / 2 shows
+      ``p_r <= delta_r`` (coverage) or ``pi_r <= delta_r`` (rarity), so a wrong verdict
+      for a group with ``p_r > delta_r`` and ``pi_r > delta_r`` has probability
+      <= alpha / 2 + alpha / 2;
+    * the certificate is ``certified`` when every group is: an intersection-union test,
+      wrong with probability <= alpha (a group whose claim is false passes on its own with
+      at most that). At confidence 1 - alpha every group is then covered at 1 - delta_r
+      among the runs visiting it, or visited by at most a delta_r fraction of runs; either
+      way ``P(visit r and exceed in r) <= delta_r``, so the margins cover the errors at
+      every step of a fresh run with probability >= ``1 - sum_r delta_r`` (Theorem 1's
+      union bound, now for the loop that uses the shield);
+    * ``union_bound = 1 - sum_r min(delta_bar_r, pi_bar_r)`` is that probability's bound
+      from the data (the Clopper–Pearson bounds at 1 - alpha / 2), at confidence
+      ``1 - R alpha`` (a union over its 2R bounds);
+    * ``safety_lower_bound`` is the direct Monte-Carlo bound on the safety rate at
+      ``confidence``.
 
     Why a data-dependent accept/reject keeps validity: the verdict is a binomial test on
     runs that played no part in choosing the calibration, a PAC statement about the shield
     (its exceedance rate is below delta_r, at confidence 1 - alpha), not a conformal
     quantile read after the fact. Choosing among several shields by their certificates
-    needs the error spent over the candidates (:func:`safety_filters.in_loop.certify_inflations`).
+    needs the error spent over the candidates (:func:`safety_filters.certify_inflations`).
 
     Args:
         env: The unshielded Gymnasium vector env (see :func:`run_closed_loop`).

@@ -7,7 +7,7 @@ two callables so that any batched runner plugs in:
   calibration, one run per seed (e.g. ``functools.partial(run_closed_loop, env, policy,
   method)``);
 * ``fit(trajectories) -> calibration``: a calibration fitted on runs (e.g. a
-  ``RiskAwareMondrianCP`` on :func:`~safety_filters.certify.calibration_data`).
+  ``RiskAwareMondrianCP`` on :func:`~safety_filters.closed_loop.calibration_data`).
 
 :func:`find_calibration` iterates run-and-refit with a monotone update until the margins stop
 moving; :func:`certify_inflations` certifies the result on fresh runs along a fixed sequence
@@ -345,8 +345,8 @@ def certified_calibration(
     find_seeds: Sequence[Sequence[int]],
     certify_seeds: Sequence[Sequence[int]],
     *,
-    rank: str = "marginal",
-    pac_confidence: float = 0.9,
+    rank: str = "pac",
+    pac_confidence: float = 0.95,
     update: str = "monotone",
     rtol: float = 0.02,
     inflations: Sequence[float] = DEFAULT_INFLATIONS,
@@ -366,8 +366,11 @@ def certified_calibration(
         run, fit, initial, update, rtol: As for :func:`find_calibration`.
         find_seeds: One block of seeds per find iteration (K, the most iterations).
         certify_seeds: One block per inflation step.
-        rank: ``"marginal"`` (the fits' own rank) or ``"pac"``.
-        pac_confidence: The PAC rank's confidence.
+        rank: ``"pac"`` (the default) or ``"marginal"`` (the fits' own rank). At a fixed
+            point the marginal rank leaves the exceedance rate at delta_r, so its
+            certificate fails about half the time; the PAC rank reached certification in
+            fewer inflation steps at no larger certified margins (docs/conventions.md §11).
+        pac_confidence: The PAC rank's confidence 1 - alpha'.
         inflations, confidence, spending, score, method: As for :func:`certify_inflations`.
 
     Returns:

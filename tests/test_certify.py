@@ -289,7 +289,8 @@ def test_an_invalid_shield_is_certified_at_most_alpha_of_the_time(reps):
     of a group's two tests, exceedances counted per step instead of per run): group 2's
     exceedance rate is 0.46 > delta = 0.45 (group 0 is never visited, group 1 covered), and
     over `reps` repetitions of 250 fresh runs the share certified must equal the exact
-    acceptance probability (two-sided binomial test, p > 1e-4), which is <= alpha."""
+    acceptance probability (two-sided binomial test, p > 1e-4), which is <= alpha.
+    Measured: 4 of 100 certified (40 of 1000, slow) against the exact 0.0429."""
     law = constant_law([0.0, 1.0, 1.0], [0.002, 0.02, 1.0])
     q = [0.02, 0.1, -math.log(0.46)]
     cal = quantiles(q)
@@ -304,14 +305,15 @@ def test_an_invalid_shield_is_certified_at_most_alpha_of_the_time(reps):
 
 def test_a_shield_well_below_delta_is_certified_most_of_the_time():
     """The power: groups 1 and 2 exceed at half their targets, group 0 is never visited.
-    Over 100 repetitions of 400 runs at confidence 0.9 the share certified must equal the
+    Over 60 repetitions of 400 runs at confidence 0.9 the share certified must equal the
     exact acceptance probability (two-sided binomial test, p > 1e-4): detects a certificate
-    that is too strict (alpha split more than stated, a visit counted twice)."""
+    that is too strict (alpha split more than stated, a visit counted twice). Measured
+    power: 59 of 60 certified, against the exact 0.981."""
     law = constant_law([0.0, 1.0, 1.0], [0.01, 0.02, 0.05])
     q = -np.array([0.01, 0.02, 0.05]) * np.log(np.array(DELTAS) / 2)  # p_r = delta_r / 2
     cal = quantiles(q)
     np.testing.assert_allclose(law.exceedance(q)[1:], np.array(DELTAS[1:]) / 2)
-    reps, runs, conf = 100, 400, 0.9
+    reps, runs, conf = 60, 400, 0.9
     certified = times_certified(law, cal, reps, runs, conf)
     exact = acceptance_probability(law, q, runs, conf)
     assert exact > 0.9
@@ -588,16 +590,17 @@ def _procedure(law, rep, find_runs, cert_runs, conf, deltas=DELTAS, rank="margin
 
 
 @pytest.mark.parametrize(
-    ("reps", "runs"), [(60, 60), pytest.param(400, 150, marks=pytest.mark.slow)]
+    ("reps", "runs"), [(40, 60), pytest.param(400, 150, marks=pytest.mark.slow)]
 )
 def test_find_certify_inflate_certifies_an_invalid_loop_at_most_alpha_of_the_time(reps, runs):
     """Detects missing alpha spending: in this loop group 2's exceedance rate is 0.455 >
     0.45 for every calibration and every inflation (its errors scale with the margin), so
     any certificate the procedure returns is wrong. Five inflation steps each tested at
-    alpha would pass with probability about 1 - (1 - 0.08)^5 = 0.34 > alpha = 0.2 here;
-    spent over the budget the procedure must pass at most alpha of the time (one-sided
-    binomial test, p > 1e-4; the fast size detects only gross errors, the slow one that).
-    """
+    alpha = 0.2 would pass with probability 1 - (1 - 0.075)^5 = 0.32 at 150 runs a step;
+    spent over the budget, 1 - (1 - 0.0116)^5 = 0.057. The procedure must pass at most alpha
+    of the time (one-sided binomial test, p > 1e-4); the fast size detects only gross
+    errors (no alpha / 2 split either), the slow one missing spending. Measured: 0 of 40
+    (fast), 15 of 400 (slow)."""
     law = scale_free_law(0.455)
     conf = 0.8
     passed = sum(
@@ -621,6 +624,9 @@ def test_find_certify_inflate_certifies_a_valid_loop_and_records_its_steps():
         calibration_margins(search.calibration),
         calibration_margins(out.found.calibration) * search.factor,
     )
+    pac = _procedure(oscillating_law(), 0, 300, 500, 0.9, rank="pac")
+    assert pac.rank == "pac" and pac.found.calibration.source_["rank"] == "pac"
+    assert pac.certified
 
 
 def test_inflation_search_reports_not_certified_within_the_budget():

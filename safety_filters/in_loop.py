@@ -368,7 +368,7 @@ def certified_calibration(
         certify_seeds: One block per inflation step.
         rank: ``"pac"`` (the default) or ``"marginal"`` (the fits' own rank). At a fixed
             point the marginal rank leaves the exceedance rate at delta_r, so its
-            certificate fails about half the time; the PAC rank reached certification in
+            certificate almost always fails until inflated; the PAC rank reached it in
             fewer inflation steps at no larger certified margins (docs/conventions.md §11).
         pac_confidence: The PAC rank's confidence 1 - alpha'.
         inflations, confidence, spending, score, method: As for :func:`certify_inflations`.

@@ -14,7 +14,10 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
+import gymnasium as gym
 import numpy as np
+
+from safety_filters.wrappers import VectorSafetyFilterWrapper
 
 __all__ = ["Trajectory", "calibration_data", "check_seed_blocks", "run_closed_loop"]
 
@@ -201,8 +204,8 @@ def run_closed_loop(
         margin, group = np.stack(margins, axis=1), np.stack(groups, axis=1)  # [B, T, ...]
         for w, seed in enumerate(chunk):
             t = int(ends[w])
-            states = (x[w, : t + 1], x_hat[w, : t + 1], safe[w, : t + 1])
-            out.append(Trajectory(*states, margin[w, :t], group[w, :t].astype(int), seed))
+            run = (x[w, : t + 1], x_hat[w, : t + 1], safe[w, : t + 1], margin[w, :t])
+            out.append(Trajectory(*run, group[w, :t].astype(int), seed))
     return out
 
 
@@ -219,10 +222,6 @@ def _read_states(info: dict, safe_key: str) -> tuple[np.ndarray, np.ndarray, np.
 
 def _shielded(env: Any, method: str, calibration: Any, model: Any, shield_kwargs: dict) -> Any:
     """``env`` under the shield of ``(method, calibration)``: all that touches the wrappers."""
-    import gymnasium as gym
-
-    from safety_filters.wrappers import VectorSafetyFilterWrapper
-
     if not isinstance(env, gym.vector.VectorEnv):
         raise ValueError(
             f"run_closed_loop needs a Gymnasium vector env, got {type(env).__name__}; wrap a "

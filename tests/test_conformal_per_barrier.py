@@ -25,7 +25,7 @@ from safety_filters.conformal import (
     risk_group,
     smooth_margin,
 )
-from safety_filters.conformal.per_barrier import SCALE_FLOOR
+from safety_filters.conformal.mondrian import SCALE_FLOOR
 
 TAU = (0.1, 0.45)
 DELTAS = (0.01, 0.10, 0.45)
@@ -395,7 +395,7 @@ def test_every_kind_round_trips(tmp_path):
         ("scale_counts", [1, 2], "scale_counts must have one entry per group"),
         ("scale_counts", [1, 2.5, 3], "'scale_counts' must be a list of non-negative integers"),
         ("score", "norm", "a per-barrier calibration is barrier-scored, got score 'norm'"),
-        ("version", 1, "unknown kind 'per_barrier_mondrian' for version 1"),
+        ("version", 1, r"unsupported version 1 \(this reader understands version 2\)"),
         ("buffer", "0.1", "'buffer' must be a number"),
     ],
 )

@@ -283,7 +283,7 @@ def test_from_quantiles_score_name_validation():
         GlobalCP.from_quantile(0.1, 0.2, score=None)
 
 
-# -------------------------------------------------------------------- file version 2
+# ------------------------------------------------------------------------- file format
 
 
 def test_score_round_trips_through_the_file(tmp_path):
@@ -297,41 +297,23 @@ def test_score_round_trips_through_the_file(tmp_path):
     assert GlobalCP.load(tmp_path / "g.json").score_ == "barrier"
 
 
-def _as_version_1(raw: dict) -> dict:
-    old = {k: v for k, v in raw.items() if k != "score"}
-    old["version"] = 1
-    return old
-
-
-def test_version_1_files_load_as_norm(tmp_path):
-    cp = _quiet(
-        RiskAwareMondrianCP.from_quantiles, TAU, DELTAS, [math.inf, 0.2, 0.05], EPS, [5, 40, 30]
-    )
-    g = GlobalCP.from_quantile(0.01, 0.37, count=120, group=0, thresholds=TAU)
-    for calibration, name in ((cp, "ra.json"), (g, "g.json")):
-        path = tmp_path / name
-        calibration.save(path)
-        path.write_text(json.dumps(_as_version_1(json.loads(path.read_text()))))
-        loaded = _quiet(load_calibration, path)
-        assert type(loaded) is type(calibration)
-        assert loaded.score_ == "norm"
-        np.testing.assert_array_equal(
-            loaded.margin(np.linspace(-1, 1, 21))[0], calibration.margin(np.linspace(-1, 1, 21))[0]
-        )
-        # Saving again writes the current version with the score.
-        loaded.save(path)
-        raw = json.loads(path.read_text())
-        assert raw["version"] == 2 and raw["score"] == "norm"
+def test_version_1_files_are_refused_naming_the_version(tmp_path):
+    """One format: a file of the version before ``score`` existed is refused, not guessed."""
+    path = tmp_path / "ra.json"
+    RiskAwareMondrianCP.from_quantiles(TAU, DELTAS, [0.3, 0.2, 0.05], EPS).save(path)
+    raw = {k: v for k, v in json.loads(path.read_text()).items() if k != "score"}
+    path.write_text(json.dumps({**raw, "version": 1}))
+    with pytest.raises(CalibrationFileError, match=r"unsupported version 1 \(.*version 2\)"):
+        load_calibration(path)
 
 
 @pytest.mark.parametrize(
     ("edit", "match"),
     [
-        (lambda raw: {**_as_version_1(raw), "score": "norm"}, "'score' is a version-2 key"),
         (lambda raw: {k: v for k, v in raw.items() if k != "score"}, r"missing keys \['score'\]"),
         (lambda raw: {**raw, "score": "l2"}, r"score must be one of \['norm', 'barrier'\]"),
         (lambda raw: {**raw, "score": None}, "score must be one of"),
-        (lambda raw: {**raw, "version": 0}, r"unsupported version 0 .*versions 1, 2"),
+        (lambda raw: {**raw, "version": 0}, r"unsupported version 0 .*version 2"),
     ],
 )
 def test_bad_score_or_version_in_file(tmp_path, edit, match):

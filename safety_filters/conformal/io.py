@@ -1,150 +1,60 @@
-"""The calibration file format: a versioned JSON object, written atomically, read strictly.
+"""The calibration file: one JSON format, versioned, written atomically, read strictly.
 
-A file holds ``format`` (``"lf-env-conformal"``), ``version``, ``kind``
-(``"risk_aware_mondrian"``, ``"global"`` or ``"per_barrier_mondrian"``), the ``score`` the
-calibration was fitted with (``"norm"`` or ``"barrier"``), the thresholds, the per-group
-miscoverage, the buffer, the quantiles (``"inf"`` for +inf: JSON has no infinity), the
-counts, the minimal finite-quantile sizes, free-form ``source`` provenance and the
-``created`` time; a global calibration adds the group and thresholds it was restricted to,
-and a per-barrier one its scales (its quantiles are those of the normalised score). Reading
-checks every key, type and length, and rejects anything it cannot trust with a
-:class:`CalibrationFileError` that names the path and the problem. Building the calibration
-objects from a checked payload is :mod:`safety_filters.conformal.calibration`'s part.
-
-Version history: 1 (no ``score``: every file is a norm-score ``risk_aware_mondrian`` or
-``global`` calibration, still read as such); 2 adds ``score`` and the
-``per_barrier_mondrian`` kind.
+A file is a JSON object: ``format`` (:data:`FORMAT_TAG`), ``version``
+(:data:`FORMAT_VERSION`) and the keys of :data:`READERS`, each read by its reader (types,
+lengths); a kind's required keys are :data:`REQUIRED`, any other key of :data:`READERS` is
+optional and reads as None when absent, and a key no reader knows is ignored. So a new
+optional key (a fingerprint of the world the calibration was fitted in, a closed-loop
+certificate) is one entry of :data:`READERS`, and older files stay readable. JSON has no
+infinity: an infinite quantile is spelled ``"inf"``. What the values mean is checked where
+the calibration is built (:func:`~safety_filters.conformal.load_calibration`).
 """
 
 from __future__ import annotations
 
-import datetime as _dt
 import json
 import math
 import os
 import secrets
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-import numpy as np
+from safety_filters.conformal.scores import SCORE_NAMES
 
-from safety_filters.conformal.ranks import _exact_miscoverage, min_calibration_size
-from safety_filters.conformal.scores import _check_score_name, _check_thresholds
-
-__all__ = ["FORMAT_TAG", "FORMAT_VERSION", "CalibrationFileError"]
+__all__ = [
+    "FORMAT_TAG",
+    "FORMAT_VERSION",
+    "KINDS",
+    "READERS",
+    "REQUIRED",
+    "CalibrationFileError",
+    "read_calibration_file",
+    "write_calibration_file",
+]
 
 FORMAT_TAG = "lf-env-conformal"
 FORMAT_VERSION = 2
-_READABLE_VERSIONS = (1, 2)
-
-KIND_RISK_AWARE = "risk_aware_mondrian"
-KIND_GLOBAL = "global"
-KIND_PER_BARRIER = "per_barrier_mondrian"
-_KINDS = {1: (KIND_RISK_AWARE, KIND_GLOBAL), 2: (KIND_RISK_AWARE, KIND_GLOBAL, KIND_PER_BARRIER)}
-
-_REQUIRED_KEYS = (
-    "format",
-    "version",
-    "kind",
-    "thresholds",
-    "miscoverage",
-    "buffer",
-    "quantiles",
-    "counts",
-    "min_n_for_finite",
-    "source",
-    "created",
-)
+KINDS = ("risk_aware_mondrian", "global", "per_barrier_mondrian")
 
 
 class CalibrationFileError(ValueError):
     """A calibration file that cannot be trusted (corrupted, foreign or inconsistent)."""
 
 
-def _check_source(source: Any) -> dict[str, Any] | None:
-    if source is None:
-        return None
-    if not isinstance(source, dict):
-        raise ValueError(f"source must be a dict of provenance metadata or None, got {source!r}")
-    try:
-        # A JSON round trip both checks serialisability and stores a private copy.
-        return json.loads(json.dumps(source, allow_nan=False))
-    except (TypeError, ValueError) as err:
-        raise ValueError(f"source must be JSON-serialisable (finite numbers): {err}") from err
+def _kind(value: Any, key: str) -> str:
+    if value not in KINDS:
+        raise ValueError(f"unknown kind {value!r} (expected one of {list(KINDS)})")
+    return value
 
 
-def _now_iso() -> str:
-    return _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
+def _score(value: Any, key: str) -> str:
+    if not isinstance(value, str) or value not in SCORE_NAMES:
+        raise ValueError(f"score must be one of {list(SCORE_NAMES)}, got {value!r}")
+    return value
 
 
-def _payload(
-    *,
-    kind: str,
-    score: str,
-    thresholds: list[float],
-    miscoverage: list[float],
-    buffer: float | None,
-    quantiles: np.ndarray,
-    counts: np.ndarray | None,
-    min_n: np.ndarray,
-    source: dict[str, Any] | None,
-    created: str | None,
-) -> dict[str, Any]:
-    return {
-        "format": FORMAT_TAG,
-        "version": FORMAT_VERSION,
-        "kind": kind,
-        "score": score,
-        "thresholds": [float(t) for t in thresholds],
-        "miscoverage": [float(d) for d in miscoverage],
-        "buffer": buffer,
-        # JSON has no infinity; +inf is spelled "inf".
-        "quantiles": ["inf" if math.isinf(q) else float(q) for q in quantiles],
-        "counts": None if counts is None else [int(c) for c in counts],
-        "min_n_for_finite": [int(m) for m in min_n],
-        "source": source,
-        "created": created or _now_iso(),
-    }
-
-
-def _write_json_atomic(path: Path, payload: dict[str, Any]) -> None:
-    """Serialise into a temporary file next to ``path``, then ``os.replace`` it into place.
-
-    A failure at any point (unserialisable source, full disk) leaves the previous file, if
-    any, untouched and removes the temporary file.
-    """
-    tmp = path.with_name(f".{path.name}.{secrets.token_hex(6)}.tmp")
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            json.dump(payload, fh, indent=2, allow_nan=False)
-            fh.write("\n")
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-
-
-def _reject_constant(name: str) -> None:
-    raise ValueError(f"non-standard JSON constant {name} (infinite quantiles are spelled 'inf')")
-
-
-def _read_json(path: Path) -> Any:
-    """The parsed JSON of ``path``; CalibrationFileError for text that is not UTF-8 JSON."""
-    try:
-        text = path.read_text(encoding="utf-8")
-    except UnicodeDecodeError as err:
-        raise CalibrationFileError(f"{path}: not UTF-8 text ({err})") from err
-    try:
-        return json.loads(text, parse_constant=_reject_constant)
-    except ValueError as err:
-        raise CalibrationFileError(f"{path}: invalid JSON ({err})") from err
-
-
-def _number_list(raw: dict[str, Any], key: str, allow_inf: bool = False) -> list[float]:
-    value = raw[key]
+def _numbers(value: Any, key: str, allow_inf: bool = False) -> list[float]:
     if not isinstance(value, list):
         raise ValueError(f"{key!r} must be a list, got {type(value).__name__}")
     out = []
@@ -159,20 +69,26 @@ def _number_list(raw: dict[str, Any], key: str, allow_inf: bool = False) -> list
     return out
 
 
-def _number_rows(raw: dict[str, Any], key: str) -> list[list[float]]:
-    """A list of equally long, non-empty lists of numbers (a matrix) under ``key``."""
-    value = raw[key]
+def _numbers_or_null(value: Any, key: str) -> list[float] | None:
+    return None if value is None else _numbers(value, key)
+
+
+def _quantiles(value: Any, key: str) -> list[float]:
+    return _numbers(value, key, allow_inf=True)
+
+
+def _matrix(value: Any, key: str) -> list[list[float]]:
+    """Equally long, non-empty lists of numbers."""
     if not isinstance(value, list) or not value:
         raise ValueError(f"{key!r} must be a non-empty list of lists of numbers, got {value!r}")
-    rows = [_number_list({f"{key}[{r}]": row}, f"{key}[{r}]") for r, row in enumerate(value)]
+    rows = [_numbers(row, f"{key}[{r}]") for r, row in enumerate(value)]
     widths = sorted({len(row) for row in rows})
     if widths[0] == 0 or len(widths) > 1:
         raise ValueError(f"{key!r} rows must be non-empty and of one length, got lengths {widths}")
     return rows
 
 
-def _int_list(raw: dict[str, Any], key: str, nullable: bool = False) -> list[int] | None:
-    value = raw[key]
+def _counts(value: Any, key: str, nullable: bool = True) -> list[int] | None:
     if value is None and nullable:
         return None
     if not isinstance(value, list) or any(
@@ -182,14 +98,120 @@ def _int_list(raw: dict[str, Any], key: str, nullable: bool = False) -> list[int
     return list(value)
 
 
-def _check_payload(raw: Any) -> dict[str, Any]:
-    """The fields every kind shares, checked (ValueError naming the first problem).
+def _min_sizes(value: Any, key: str) -> list[int]:
+    return _counts(value, key, nullable=False)
+
+
+def _number_or_null(value: Any, key: str) -> float | None:
+    if value is not None and (isinstance(value, bool) or not isinstance(value, int | float)):
+        raise ValueError(f"{key!r} must be a number or null, got {value!r}")
+    return None if value is None else float(value)
+
+
+def _int_or_null(value: Any, key: str) -> int | None:
+    if value is not None and (isinstance(value, bool) or not isinstance(value, int)):
+        raise ValueError(f"{key!r} must be an integer or null, got {value!r}")
+    return value
+
+
+def _object_or_null(value: Any, key: str) -> dict[str, Any] | None:
+    if value is not None and not isinstance(value, dict):
+        raise ValueError(f"{key!r} must be an object or null, got {type(value).__name__}")
+    return value
+
+
+def _time(value: Any, key: str) -> str:
+    if not isinstance(value, str):
+        raise ValueError(f"{key!r} must be an ISO time string, got {value!r}")
+    return value
+
+
+#: Every key of the format and its reader ``(value, key) -> value``.
+READERS: dict[str, Callable[[Any, str], Any]] = {
+    "kind": _kind,
+    "score": _score,
+    "thresholds": _numbers,
+    "miscoverage": _numbers,
+    "buffer": _number_or_null,
+    "quantiles": _quantiles,
+    "counts": _counts,
+    "min_n_for_finite": _min_sizes,
+    "source": _object_or_null,
+    "created": _time,
+    "calibration_group": _int_or_null,
+    "calibration_thresholds": _numbers_or_null,
+    "scales": _matrix,
+    "scale_counts": _counts,
+}
+_COMMON = (
+    "kind", "score", "thresholds", "miscoverage", "buffer", "quantiles", "counts",
+    "min_n_for_finite", "source", "created",
+)  # fmt: skip
+#: The keys each kind must have.
+REQUIRED = {
+    "risk_aware_mondrian": _COMMON,
+    "global": _COMMON,
+    "per_barrier_mondrian": (*_COMMON, "scales", "scale_counts"),
+}
+#: The keys with one entry per risk group.
+_PER_GROUP = ("miscoverage", "quantiles", "counts", "min_n_for_finite")
+
+
+def write_calibration_file(path: str | os.PathLike[str], fields: dict[str, Any]) -> None:
+    """Write ``fields`` (keys of :data:`READERS`) as a calibration file, atomically.
+
+    The JSON goes to a temporary file next to ``path``, which then replaces ``path``: a
+    failure at any point (an unserialisable source, a full disk) leaves the previous file,
+    if any, untouched and removes the temporary file.
+    """
+    path = Path(path)
+    payload = {"format": FORMAT_TAG, "version": FORMAT_VERSION, **fields}
+    payload["quantiles"] = ["inf" if math.isinf(q) else float(q) for q in fields["quantiles"]]
+    tmp = path.with_name(f".{path.name}.{secrets.token_hex(6)}.tmp")
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as fh:
+            json.dump(payload, fh, indent=2, allow_nan=False)
+            fh.write("\n")
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def read_calibration_file(path: str | os.PathLike[str]) -> dict[str, Any]:
+    """The fields of a calibration file, every present key read by its reader.
 
     Returns:
-        ``kind``, ``score`` (``"norm"`` for a version-1 file), ``thresholds``,
-        ``miscoverage``, ``quantiles``, ``counts`` (or None), ``source`` and ``created``;
-        the kind's own keys are left to its class.
+        A dict with every key of :data:`READERS` (None where an optional key is absent).
+
+    Raises:
+        FileNotFoundError: no such file.
+        CalibrationFileError: not UTF-8 JSON, another format or version, a missing key, a
+            value of the wrong type or length; the message names the path and the problem.
     """
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except UnicodeDecodeError as err:
+        raise CalibrationFileError(f"{path}: not UTF-8 text ({err})") from err
+    try:
+        raw = json.loads(text, parse_constant=_reject_constant)
+    except ValueError as err:
+        raise CalibrationFileError(f"{path}: invalid JSON ({err})") from err
+    try:
+        return _fields(raw)
+    except ValueError as err:
+        raise CalibrationFileError(f"{path}: {err}") from err
+
+
+def _reject_constant(name: str) -> None:
+    raise ValueError(f"non-standard JSON constant {name} (infinite quantiles are spelled 'inf')")
+
+
+def _fields(raw: Any) -> dict[str, Any]:
     if not isinstance(raw, dict):
         raise ValueError(f"top level must be a JSON object, got {type(raw).__name__}")
     if raw.get("format") != FORMAT_TAG:
@@ -197,68 +219,22 @@ def _check_payload(raw: Any) -> dict[str, Any]:
             f"not an {FORMAT_TAG} file (format tag {raw.get('format')!r}, expected {FORMAT_TAG!r})"
         )
     version = raw.get("version")
-    if isinstance(version, bool) or version not in _READABLE_VERSIONS:
+    if isinstance(version, bool) or version != FORMAT_VERSION:
         raise ValueError(
-            f"unsupported version {version!r} (this reader understands versions "
-            f"{', '.join(map(str, _READABLE_VERSIONS))})"
+            f"unsupported version {version!r} (this reader understands version {FORMAT_VERSION})"
         )
-    required = _REQUIRED_KEYS if version == 1 else (*_REQUIRED_KEYS, "score")
-    missing = [k for k in required if k not in raw]
+    kind = _kind(raw["kind"], "kind") if "kind" in raw else None
+    missing = [k for k in REQUIRED.get(kind, _COMMON) if k not in raw]
     if missing:
         raise ValueError(f"missing keys {missing}")
-    kind = raw["kind"]
-    if kind not in _KINDS[version]:
-        raise ValueError(
-            f"unknown kind {kind!r} for version {version} (expected one of {list(_KINDS[version])})"
-        )
-    if version == 1:
-        if "score" in raw:
+    fields = {key: None if key not in raw else read(raw[key], key) for key, read in READERS.items()}
+    if kind == "global" and fields["thresholds"]:
+        raise ValueError(f"a global calibration has no thresholds, got {fields['thresholds']}")
+    n_groups = len(fields["thresholds"]) + 1
+    for key in _PER_GROUP:
+        if fields[key] is not None and len(fields[key]) != n_groups:
             raise ValueError(
-                f"'score' is a version-2 key; a version-1 file is norm-scored, got {raw['score']!r}"
-            )
-        score = "norm"
-    else:
-        score = _check_score_name(raw["score"])
-    thresholds = _number_list(raw, "thresholds")
-    _check_thresholds(thresholds)
-    miscoverage = _number_list(raw, "miscoverage")
-    quantiles = _number_list(raw, "quantiles", allow_inf=True)
-    counts = _int_list(raw, "counts", nullable=True)
-    min_n = _int_list(raw, "min_n_for_finite")
-    n_groups = len(thresholds) + 1
-    if kind == KIND_GLOBAL and thresholds:
-        raise ValueError(f"a global calibration has no thresholds, got {thresholds}")
-    for key, seq in (
-        ("miscoverage", miscoverage),
-        ("quantiles", quantiles),
-        ("counts", counts),
-        ("min_n_for_finite", min_n),
-    ):
-        if seq is not None and len(seq) != n_groups:
-            raise ValueError(
-                f"length mismatch: {key!r} has {len(seq)} entries, expected {n_groups} "
+                f"length mismatch: {key!r} has {len(fields[key])} entries, expected {n_groups} "
                 f"(len(thresholds) + 1)"
             )
-    for r, d in enumerate(miscoverage):
-        _exact_miscoverage(d, name=f"miscoverage[{r}]")
-    expected_min_n = [min_calibration_size(d) for d in miscoverage]
-    if min_n != expected_min_n:
-        raise ValueError(
-            f"'min_n_for_finite' {min_n} is inconsistent with miscoverage {miscoverage} "
-            f"(expected {expected_min_n})"
-        )
-    source = raw["source"]
-    if source is not None and not isinstance(source, dict):
-        raise ValueError(f"'source' must be an object or null, got {type(source).__name__}")
-    if not isinstance(raw["created"], str):
-        raise ValueError(f"'created' must be an ISO time string, got {raw['created']!r}")
-    return {
-        "kind": kind,
-        "score": score,
-        "thresholds": thresholds,
-        "miscoverage": miscoverage,
-        "quantiles": quantiles,
-        "counts": counts,
-        "source": source,
-        "created": raw["created"],
-    }
+    return fields

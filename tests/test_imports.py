@@ -79,7 +79,6 @@ PUBLIC = {
         "cbf_residual",
         "prepare_qp",
         "solve_qp",
-        "solve_qp_exact",
     ],
     "safety_filters.shield": [
         "FALLBACKS",

@@ -17,7 +17,6 @@ from safety_filters.qp import (
     cbf_residual,
     prepare_qp,
     solve_qp,
-    solve_qp_exact,
 )
 
 LO = np.array([-1.0, -1.5])
@@ -277,14 +276,6 @@ def test_result_unpacks_like_a_tuple():
     assert info["backend"] == "exact" and info["iterations"] is None
     assert active.tolist() == [[True, False, False, False]]
     assert feasible2.tolist() == [True]
-
-
-def test_solve_qp_exact_matches_dispatch(rng):
-    u_nom, A, b = random_batch(rng, 200)
-    r1 = solve_qp_exact(u_nom, A, b, LO, HI)
-    r2 = solve_qp(u_nom, A, b, LO, HI, "exact")
-    np.testing.assert_array_equal(r1.u, r2.u)
-    np.testing.assert_array_equal(r1.feasible, r2.feasible)
 
 
 def test_cbf_residual():

@@ -8,14 +8,11 @@ the shield builds and keeps its own. There is no module-level cache.
 from __future__ import annotations
 
 import importlib
-from typing import TYPE_CHECKING, Any, ClassVar
+from typing import Any, ClassVar
 
 import numpy as np
 
 from safety_filters.qp.prepare import QPData
-
-if TYPE_CHECKING:
-    from safety_filters.qp.prepare import QPResult
 
 __all__ = ["QPBackend", "require"]
 
@@ -28,13 +25,6 @@ class QPBackend:
     def solve_prepared(self, data: QPData) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
         """Raw ``(u [B, 2], feasible [B], info)`` of a prepared batch."""
         raise NotImplementedError
-
-    def solve(self, *args: Any, **kwargs: Any) -> QPResult:
-        """:func:`~safety_filters.qp.solve_qp` with this backend (same arguments, without
-        ``backend``)."""
-        from safety_filters.qp.solve import solve_qp  # solve.py imports the backends
-
-        return solve_qp(*args, backend=self, **kwargs)
 
 
 def require(module: str) -> Any:

@@ -1,10 +1,4 @@
-"""The exact batched solver: enumerate every candidate of every instance at once (numpy).
-
-See :mod:`safety_filters.qp` for why the candidate set suffices. All candidates of all
-instances are built with elementwise kernels on contiguous ``[B, ·]`` arrays, the feasible
-ones are kept and the one with the smallest objective wins; instances whose box-clipped
-nominal input is already feasible skip the enumeration.
-"""
+"""The exact batched solver: enumerate every candidate of every instance at once (numpy)."""
 
 from __future__ import annotations
 
@@ -24,7 +18,17 @@ _AXIS_EPS = 1e-12  # |direction component| below this: the line is parallel to t
 def solve_prepared(
     data: QPData, *, det_tol: float = 1e-12
 ) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
-    """Exact enumeration on prepared data (see the package docstring for the candidate set).
+    """Exact enumeration on prepared data.
+
+    A strictly convex QP in the plane is solved at one of ``1 + m + m(m−1)/2`` candidates:
+    the box-clipped nominal input (no half-plane active), the best point of each constraint
+    line inside the box, and the vertex of each pair of lines. Why they suffice: drop the
+    rows that are not tight at the optimum ``u*``; by convexity ``u*`` stays optimal. No
+    tight row: ``u*`` minimises over the box, i.e. is the clipped nominal input; tight rows
+    on one line: ``u*`` is that line's best point in the box; two non-parallel tight rows:
+    ``u*`` is their vertex. So a non-empty polygon's minimiser is a candidate, and no
+    feasible candidate means the QP is infeasible. The feasible candidates are kept and the
+    one with the smallest objective wins.
 
     The box-clipped nominal input is tried first for the whole batch; only the instances it
     does not solve (some half-plane binds) go through the full enumeration. Both stages give

@@ -13,7 +13,7 @@ from safety_filters.qp.exact import solve_prepared
 from safety_filters.qp.osqp import OSQPBackend
 from safety_filters.qp.prepare import QPResult, finish, prepare_qp
 
-__all__ = ["BACKENDS", "available_backends", "make_backend", "solve_qp", "solve_qp_exact"]
+__all__ = ["BACKENDS", "available_backends", "make_backend", "solve_qp"]
 
 BACKENDS: tuple[str, ...] = ("exact", "osqp", "cvxpy")
 """Names accepted by :func:`solve_qp`, in order of preference."""
@@ -75,11 +75,29 @@ def solve_qp(
 ) -> QPResult:
     """Solve ``min ½‖u − u_nom‖² s.t. A u ≥ b, u_min ≤ u ≤ u_max`` for every instance.
 
+    Conventions shared by all backends (docs/conventions.md §6):
+
+    * **Rows** are normalised by their norm (``â = a / ‖a‖``, ``b̂ = b / ‖a‖``), so scaling a
+      row and its bound changes nothing; the normalised offset is clipped to ``±10 s``
+      (``s = 1 + max |box bound|`` of the instance), where the line lies outside the box
+      either way. A row with ``‖a‖ = 0`` exactly, ``0 · u ≥ b``, is satisfied iff
+      ``b ≤ tol`` and otherwise ignored by the solvers.
+    * **Feasibility**: a point satisfies row ``i`` if ``â_i · u − b̂_i ≥ −tol · (s + |b̂_i|)``
+      and the box within ``2 · tol · s``. The box must be finite, which keeps the feasible
+      set bounded.
+    * **An infeasible instance** gets ``feasible = False`` and ``u = clip(u_nom, u_min,
+      u_max)``: actuator-valid, identical for every backend, and *not* safe; the caller
+      (the shield) decides what to apply and reports the failure.
+    * **A feasible u** is clipped into the box (a change within the tolerance).
+    * **Active set**: ``active[b, i]`` iff the instance is feasible and
+      ``|â_i · u − b̂_i| ≤ active_tol · (s + |b̂_i|)`` (a zero row: ``|b_i| ≤ active_tol``),
+      computed from the returned ``u`` alike for every backend.
+
     Args:
         u_nom: Nominal inputs, shape ``[B, 2]``.
         A: Half-plane rows, shape ``[B, m, 2]``.
         b: Half-plane bounds, shape ``[B, m]``.
-        u_min: Lower input bounds, shape ``[2]`` or ``[B, 2]``.
+        u_min: Lower input bounds, shape ``[2]`` (shared) or ``[B, 2]``.
         u_max: Upper input bounds, shape ``[2]`` or ``[B, 2]``.
         backend: ``"exact"``, ``"osqp"`` or ``"cvxpy"`` (see :func:`available_backends`), or
             a backend object such as :class:`OSQPBackend` (reused as is). A name other than
@@ -119,27 +137,3 @@ def solve_qp(
             solver = backend
         u, feasible, info = solver.solve_prepared(data)
     return finish(data, u, feasible, info, active_tol)
-
-
-def solve_qp_exact(
-    u_nom: np.ndarray,
-    A: np.ndarray,
-    b: np.ndarray,
-    u_min: np.ndarray,
-    u_max: np.ndarray,
-    *,
-    tol: float = 1e-9,
-    active_tol: float = 1e-6,
-    det_tol: float = 1e-12,
-) -> QPResult:
-    """:func:`solve_qp` with the exact vectorised backend (the other arguments as there).
-
-    Args:
-        det_tol: Pairs of lines with ``|sin angle| ≤ det_tol`` give no vertex candidate.
-
-    Returns:
-        The :class:`QPResult`.
-    """
-    return solve_qp(
-        u_nom, A, b, u_min, u_max, "exact", tol=tol, active_tol=active_tol, det_tol=det_tol
-    )

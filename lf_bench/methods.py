@@ -26,27 +26,17 @@ from typing import Any
 from safety_filters import GlobalCP, MarginSource, RiskAwareMondrianCP
 from safety_filters.methods import METHODS as REGISTRY
 
-__all__ = ["ALL_METHODS", "MARGIN_METHODS", "PAPER_METHODS", "fit_margin"]
+__all__ = ["ALL_METHODS", "CLOSED_LOOP", "MARGIN_METHODS", "PAPER_METHODS", "fit_margin"]
 
-#: Every method lf-bench runs, in table order (all of them names of the registry).
-ALL_METHODS = (
-    "no_filter",
-    "nominal",
-    "global_low",
-    "global_high",
-    "mondrian",
-    "risk_aware",
-    "risk_aware_barrier",
-    "risk_aware_per_barrier",
-    "risk_aware_closed_loop",
-    "oracle",
-)
+#: Every method lf-bench runs, in table order: the registry's.
+ALL_METHODS = tuple(REGISTRY)
 #: The methods whose margin needs a calibration.
-MARGIN_METHODS = tuple(m for m in ALL_METHODS if REGISTRY[m].calibration is not None)
+MARGIN_METHODS = tuple(m for m, spec in REGISTRY.items() if spec.calibration is not None)
 #: The paper's four rows.
-PAPER_METHODS = ("nominal", "global_low", "global_high", "risk_aware")
-#: The methods calibrated under their own shield (after the offline fits).
-CLOSED_LOOP = {"risk_aware_closed_loop": "risk_aware"}
+PAPER_METHODS = tuple(m for m, spec in REGISTRY.items() if spec.paper)
+#: The methods calibrated under their own shield (after the offline fits) -> the method
+#: whose recipe makes their first calibration.
+CLOSED_LOOP = {m: spec.closed_loop_from for m, spec in REGISTRY.items() if spec.closed_loop_from}
 
 
 def fit_margin(

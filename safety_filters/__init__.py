@@ -1,11 +1,12 @@
 """safety_filters: risk-aware Mondrian conformal calibration and the conformal CBF-QP shield.
 
 Generic: it knows control-affine models and barriers through a small protocol
-(:class:`~safety_filters.shield.ControlAffineModel`), not any particular environment.
+(:class:`~safety_filters.cbf.ControlAffineModel`), not any particular environment.
 """
 
 from __future__ import annotations
 
+from safety_filters.cbf import CBFConstraints, ControlAffineModel, cbf_constraints
 from safety_filters.collect import collect_calibration_data
 from safety_filters.conformal import (
     BarrierScore,
@@ -28,17 +29,8 @@ from safety_filters.conformal import (
     trajectory_scores,
 )
 from safety_filters.qp import QPResult, available_backends, solve_qp
-from safety_filters.shield import (
-    FALLBACKS,
-    CBFConstraints,
-    ConformalCBFShield,
-    ControlAffineModel,
-    ShieldReport,
-    cbf_constraints,
-)
+from safety_filters.shield import FALLBACKS, ConformalCBFShield, ShieldReport
 from safety_filters.wrappers import (
-    METHODS,
-    FilterKeys,
     ParallelSafetyFilterWrapper,
     SafetyFilterWrapper,
     VectorSafetyFilterWrapper,
@@ -48,14 +40,12 @@ from safety_filters.wrappers import (
 __all__ = [
     "collect_calibration_data",
     "FALLBACKS",
-    "METHODS",
     "BarrierScore",
     "CBFConstraints",
     "CalibrationFileError",
     "ConformalCBFShield",
     "ConformalWarning",
     "ControlAffineModel",
-    "FilterKeys",
     "GlobalCP",
     "MarginSource",
     "NormScore",

@@ -2,7 +2,7 @@
 
 A conformal calibration needs pairs of trajectories (true state, estimate) from the closed
 loop it will shield. Any Gymnasium environment that reports both in ``info`` (lf_env's do,
-under the keys of :class:`~safety_filters.wrappers.FilterKeys`) gives them:
+as ``x_true`` and ``x_hat``) gives them:
 
 >>> trues, ests = collect_calibration_data(env, policy, episodes=120, seed=0)
 >>> cp = RiskAwareMondrianCP(...).fit(trues, ests, risk_fn=...)
@@ -20,8 +20,6 @@ from typing import Any
 import numpy as np
 from tqdm.auto import tqdm
 
-from safety_filters.wrappers import FilterKeys
-
 __all__ = ["collect_calibration_data"]
 
 
@@ -31,7 +29,6 @@ def collect_calibration_data(
     episodes: int,
     seed: int = 0,
     *,
-    keys: FilterKeys | None = None,
     safe_key: str = "safe",
     progress: bool = False,
 ) -> tuple[list[np.ndarray], list[np.ndarray]]:
@@ -49,7 +46,6 @@ def collect_calibration_data(
         policy: ``obs -> action``.
         episodes: Episodes to run (> 0); episode k is reset with seed ``seed + k``.
         seed: The first episode's seed.
-        keys: Info key names (default :class:`FilterKeys`: ``x_true``, ``x_hat``).
         safe_key: The info key that is False once the true state left the safe set (the
             trajectory is cut there); an env without it is not cut.
         progress: Show a progress bar (tqdm) over the episodes.
@@ -63,26 +59,25 @@ def collect_calibration_data(
     """
     if isinstance(episodes, bool) or not isinstance(episodes, (int, np.integer)) or episodes < 1:
         raise ValueError(f"episodes must be a positive int, got {episodes!r}")
-    keys = keys or FilterKeys()
     bar = tqdm(total=int(episodes), desc="calibration runs", unit="run", disable=not progress)
     with bar:
         if getattr(env, "num_envs", None) is not None:
-            return _collect_vector(env, policy, int(episodes), seed, keys, safe_key, bar)
-        return _collect_single(env, policy, int(episodes), seed, keys, safe_key, bar)
+            return _collect_vector(env, policy, int(episodes), seed, safe_key, bar)
+        return _collect_single(env, policy, int(episodes), seed, safe_key, bar)
 
 
-def _collect_single(env, policy, episodes: int, seed: int, keys: FilterKeys, safe_key: str, bar):
+def _collect_single(env, policy, episodes: int, seed: int, safe_key: str, bar):
     trues, ests = [], []
     for k in range(episodes):
         obs, info = env.reset(seed=seed + k)
-        _require(info, keys)
-        xs, xh = [np.asarray(info[keys.x_true], float)], [np.asarray(info[keys.x_hat], float)]
+        _require(info)
+        xs, xh = [np.asarray(info["x_true"], float)], [np.asarray(info["x_hat"], float)]
         while True:
             obs, _, terminated, truncated, info = env.step(policy(obs))
             if not info.get(safe_key, True):
                 break
-            xs.append(np.asarray(info[keys.x_true], float))
-            xh.append(np.asarray(info[keys.x_hat], float))
+            xs.append(np.asarray(info["x_true"], float))
+            xh.append(np.asarray(info["x_hat"], float))
             if terminated or truncated:
                 break
         trues.append(np.array(xs))
@@ -91,8 +86,8 @@ def _collect_single(env, policy, episodes: int, seed: int, keys: FilterKeys, saf
     return trues, ests
 
 
-def _require(info: dict, keys: FilterKeys) -> None:
-    for key in (keys.x_true, keys.x_hat):
+def _require(info: dict) -> None:
+    for key in ("x_true", "x_hat"):
         if key not in info:
             raise KeyError(
                 f"collect_calibration_data reads info[{key!r}], which the environment did "
@@ -100,22 +95,22 @@ def _require(info: dict, keys: FilterKeys) -> None:
             )
 
 
-def _collect_vector(env, policy, episodes: int, seed: int, keys: FilterKeys, safe_key: str, bar):
+def _collect_vector(env, policy, episodes: int, seed: int, safe_key: str, bar):
     """The vector-env case: each world's first episode of each round."""
     b = int(env.num_envs)
     trues, ests = [], []
     for start in range(0, episodes, b):
         obs, info = env.reset(seed=seed + start)
-        _require(info, keys)
-        xs, xh = [np.asarray(info[keys.x_true], float)], [np.asarray(info[keys.x_hat], float)]
+        _require(info)
+        xs, xh = [np.asarray(info["x_true"], float)], [np.asarray(info["x_hat"], float)]
         ends = np.full(b, -1)  # the step a world's episode ended (its last recorded step)
         t = 0
         while (ends < 0).any():
             obs, _, terminated, truncated, info = env.step(policy(obs))
             t += 1
             unsafe = ~np.asarray(info.get(safe_key, np.ones(b, bool)), bool)
-            xs.append(np.asarray(info[keys.x_true], float))
-            xh.append(np.asarray(info[keys.x_hat], float))
+            xs.append(np.asarray(info["x_true"], float))
+            xh.append(np.asarray(info["x_hat"], float))
             # Cut before an unsafe step; an episode that ends safely keeps its last step.
             ends = np.where((ends < 0) & unsafe, t - 1, ends)
             ends = np.where((ends < 0) & (terminated | truncated), t, ends)

@@ -1,8 +1,8 @@
-"""One vocabulary of safety-filter methods, shared by the wrappers and lf-bench.
+"""The safety-filter methods: one table, read by the wrappers and lf-bench alike.
 
-A method is a filter (what the CBF-QP sees) plus the kind of calibration its margin needs.
-``SafetyFilterWrapper(env, method=NAME, calibration=...)`` accepts every name lf-bench
-prints; lf-bench's recipes (``lf_bench.methods``) say how each calibration is made.
+A method is a filter (what the CBF-QP sees) plus the class of calibration its margin
+needs; ``SafetyFilterWrapper(env, method=NAME, calibration=...)`` accepts every name, and
+lf-bench's recipes (``lf_bench.methods``) say how each calibration is made.
 
 =========================  ============  ==================================================
 name                       filter        margin (calibration it needs)
@@ -11,7 +11,6 @@ name                       filter        margin (calibration it needs)
 ``nominal``                CBF on x_hat  none (the paper's "nominal" baseline)
 ``global_low``             CBF on x_hat  ``GlobalCP`` fitted on the lowest-risk group only
 ``global_high``            CBF on x_hat  ``GlobalCP`` fitted on the highest-risk group only
-``global_cp``              CBF on x_hat  any ``GlobalCP`` (pooled or one group)
 ``mondrian``               CBF on x_hat  ``RiskAwareMondrianCP`` with one delta for all
 ``risk_aware``             CBF on x_hat  ``RiskAwareMondrianCP``, norm score (the paper's)
 ``risk_aware_barrier``     CBF on x_hat  ``RiskAwareMondrianCP``, barrier score
@@ -20,17 +19,21 @@ name                       filter        margin (calibration it needs)
                                          shield (how it is made is lf-bench's recipe)
 ``oracle``                 CBF on x      none; reads the TRUE state (reference, it cheats)
 =========================  ============  ==================================================
-
-``"cbf"`` is the former name of ``nominal`` and still works, with a DeprecationWarning.
 """
 
 from __future__ import annotations
 
-import warnings
 from dataclasses import dataclass
 from typing import Any
 
-__all__ = ["ALIASES", "METHODS", "Method", "check_calibration", "get_method"]
+from safety_filters.conformal import (
+    GlobalCP,
+    PerBarrierMondrianCP,
+    RiskAwareMondrianCP,
+    ZeroMargin,
+)
+
+__all__ = ["METHODS", "Method", "check_calibration", "get_method"]
 
 
 @dataclass(frozen=True)
@@ -41,25 +44,28 @@ class Method:
         name: Its name.
         filter: ``"none"`` (no filter), ``"cbf"`` (the CBF-QP on the estimate) or
             ``"cbf_truth"`` (the CBF-QP on the true state: a reference only).
-        calibration: ``None`` (no margin), ``"global"``, ``"mondrian"`` or
-            ``"per_barrier"``: the class of margin source it needs.
-        group: For ``"global"``: ``"low"`` or ``"high"`` (the group it is calibrated on),
-            or None for any.
+        calibration: The class of margin source it needs, or ``None`` (no margin).
+        summary: One line for tables.
+        guarantee: Why (and when) its margin covers the error.
+        group: For a ``GlobalCP``: ``"low"`` or ``"high"``, the group it is calibrated on.
         score: The nonconformity score the calibration must use (``"norm"``,
             ``"barrier"``), or None for any.
         equal_miscoverage: The calibration must have one delta for every group.
-        summary: One line for tables.
-        guarantee: Why (and when) its margin covers the error.
+        paper: One of the paper's four methods.
+        closed_loop_from: The method whose calibration it refits on runs under its own
+            shield (None: calibrated offline only).
     """
 
     name: str
     filter: str
-    calibration: str | None
+    calibration: type | None
     summary: str
     guarantee: str
     group: str | None = None
     score: str | None = None
     equal_miscoverage: bool = False
+    paper: bool = False
+    closed_loop_from: str | None = None
 
     @property
     def uses_truth(self) -> bool:
@@ -87,34 +93,30 @@ METHODS: dict[str, Method] = {
             None,
             "CBF-QP on the raw estimate, no margin (the paper's nominal baseline)",
             "none: safe only if the estimate is exact",
+            paper=True,
         ),
         Method(
             "global_low",
             "cbf",
-            "global",
+            GlobalCP,
             "one margin, calibrated on the low-risk group only (delta = 0.45)",
             _ONE_GROUP,
             group="low",
+            paper=True,
         ),
         Method(
             "global_high",
             "cbf",
-            "global",
+            GlobalCP,
             "one margin, calibrated on the high-risk group only (delta = 0.01)",
             _ONE_GROUP,
             group="high",
-        ),
-        Method(
-            "global_cp",
-            "cbf",
-            "global",
-            "one margin from any GlobalCP calibration (pooled or one group)",
-            "split CP over the calibration's steps",
+            paper=True,
         ),
         Method(
             "mondrian",
             "cbf",
-            "mondrian",
+            RiskAwareMondrianCP,
             "Mondrian CP, one delta for every group",
             _MONDRIAN,
             equal_miscoverage=True,
@@ -122,15 +124,16 @@ METHODS: dict[str, Method] = {
         Method(
             "risk_aware",
             "cbf",
-            "mondrian",
+            RiskAwareMondrianCP,
             "risk-aware Mondrian CP, norm score (the paper's method)",
             _MONDRIAN,
             score="norm",
+            paper=True,
         ),
         Method(
             "risk_aware_barrier",
             "cbf",
-            "mondrian",
+            RiskAwareMondrianCP,
             "risk-aware Mondrian CP on barrier-coordinate scores",
             "Theorem 1 with the score E = max_l |h_l(x) - h_l(x_hat)| / L_l: E <= q~ gives "
             "h_l(x) >= h_l(x_hat) - L_l q~ directly; E never exceeds the norm score, so its "
@@ -140,7 +143,7 @@ METHODS: dict[str, Method] = {
         Method(
             "risk_aware_per_barrier",
             "cbf",
-            "per_barrier",
+            PerBarrierMondrianCP,
             "risk-aware Mondrian CP with one margin per barrier (range, bearing)",
             "Split conformal on a normalised max score: per-group per-barrier scales are "
             "fitted on half the calibration runs, the quantile on the other half, so the "
@@ -150,11 +153,12 @@ METHODS: dict[str, Method] = {
         Method(
             "risk_aware_closed_loop",
             "cbf",
-            "mondrian",
+            RiskAwareMondrianCP,
             "risk-aware Mondrian CP calibrated on runs under its own shield",
             _MONDRIAN + " The calibration runs come from the closed loop it is tested in, "
             "so exchangeability holds for that closed loop rather than the collector's.",
             score="norm",
+            closed_loop_from="risk_aware",
         ),
         Method(
             "oracle",
@@ -166,21 +170,13 @@ METHODS: dict[str, Method] = {
     )
 }
 
-#: Former names: old name -> current name.
-ALIASES = {"cbf": "nominal"}
-
 
 def get_method(name: str) -> Method:
-    """The method of a name (a former name warns and resolves).
+    """The method of a name.
 
     Raises:
         ValueError: an unknown name; the message lists the valid ones.
     """
-    if name in ALIASES:
-        warnings.warn(
-            f"method {name!r} is now called {ALIASES[name]!r}", DeprecationWarning, stacklevel=3
-        )
-        name = ALIASES[name]
     if name not in METHODS:
         raise ValueError(f"unknown method {name!r}; expected one of {list(METHODS)}")
     return METHODS[name]
@@ -193,16 +189,11 @@ def check_calibration(method: Method, calibration: Any) -> None:
         ValueError: a calibration for a method without margin, a missing one, or one of the
             wrong class, group, score or miscoverage; the message says what was expected.
     """
-    from safety_filters.conformal import GlobalCP, RiskAwareMondrianCP, ZeroMargin
-
-    kind = method.calibration
-    if kind is None:
+    expected = method.calibration
+    if expected is None:
         if calibration is not None and not isinstance(calibration, ZeroMargin):
             raise ValueError(f"method {method.name!r} uses no margin; do not pass a calibration")
         return
-    expected = {"global": GlobalCP, "mondrian": RiskAwareMondrianCP}.get(kind)
-    if expected is None:
-        from safety_filters.conformal import PerBarrierMondrianCP as expected
     if not isinstance(calibration, expected):
         raise ValueError(
             f"method {method.name!r} needs a fitted {expected.__name__} calibration, got "
@@ -218,11 +209,10 @@ def check_calibration(method: Method, calibration: Any) -> None:
                 f"{method.group}-risk group only (group={want} of its thresholds), got one "
                 f"calibrated on {'all steps' if got is None else f'group {got}'}"
             )
-    score = getattr(calibration, "score_", "norm")
-    if method.score is not None and score != method.score:
+    if method.score is not None and calibration.score_ != method.score:
         raise ValueError(
             f"method {method.name!r} needs a calibration with the {method.score!r} score, got "
-            f"one with the {score!r} score"
+            f"one with the {calibration.score_!r} score"
         )
     if method.equal_miscoverage and len(set(calibration.miscoverage)) != 1:
         raise ValueError(

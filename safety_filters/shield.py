@@ -1,85 +1,134 @@
-"""The conformal CBF-QP shield: pure and batched (docs/conventions.md §6, eq:ccbf-qp).
+"""The conformal CBF-QP shield, pure and batched: ``(x_hat, u_nom, u_lead) -> (u, report)``.
 
-From an estimate x_hat, a nominal action u_nom, the predecessor's broadcast control and a
-margin source, the shield builds the tightened barriers
-
-    h~_l(x_hat) = h_l(x_hat) - L_l q~(h(x_hat)),      h = min_l h_l,
-
-their Lie derivatives along the control-affine model x_dot = f(x, u_lead) + g(x) u, and solves
-
-    min_u 1/2 |u - u_nom|^2  s.t.  L_f h~_l + L_g h~_l u + gamma_l h~_l >= 0,  u in U.
-
-Because q~ depends on x_hat through h, the gradient of h~_l carries the term
-``-L_l q~'(h) grad h_{l*}`` (l* the minimising barrier) inside the transition buffers; it is
-included (the reason for a smooth margin).
-
-The shield never raises on the data of a step: a bad input, an infeasible QP or a missing
-certificate is reported and answered with a documented fallback (never a silent pass of
-u_nom):
-
-==========================  ==========================================================
-``fallback``                what is applied
-==========================  ==========================================================
-``"none"``                  the QP solution (feasible)
-``"relaxed"``               QP infeasible: the minimally relaxed QP. All tightened
-                            constraints are relaxed by the same smallest amount s
-                            (in units of the normalised constraint, reported as
-                            ``relaxation``) that makes them feasible in U, then the
-                            closest action to u_nom is taken. It does the least harm
-                            to the constraints; it is NOT certified (``feasible`` False).
-``"stop_no_certificate"``   the margin is infinite (a group had too few calibration
-                            data): no finite certificate exists; the robot stops
-                            (``u = clip(0, U)``).
-``"stop_bad_input"``        NaN/inf in x_hat, u_nom or u_lead: stop.
-``"stop_estimate_lost"``    the estimate has been invalid (leader not detected) for more
-                            than ``max_hold_steps``: stop. Until then the held estimate
-                            is filtered as usual (``estimate_held`` True).
-``"stop_broadcast_lost"``   the predecessor's broadcast (its control, used in L_f h)
-                            has not arrived for more than ``max_broadcast_age_steps``:
-                            stop. Until then the last one received is used.
-==========================  ==========================================================
+It tightens the barriers by a calibration's margin, solves the conformal CBF-QP
+(:mod:`safety_filters.cbf`, :mod:`safety_filters.qp`) and answers what the QP cannot (an
+infeasible QP, no certificate, bad or lost input) with a documented fallback
+(:class:`ConformalCBFShield`), reported in a :class:`ShieldReport`.
 """
 
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
-from safety_filters._shield_cbf import (
-    CBFConstraints,
-    ControlAffineModel,
-    cbf_constraints,
-    lie_derivatives,
-)
-from safety_filters._shield_margins import RowMargins, _check_margin
-from safety_filters._shield_report import (
-    _BAD_INPUT,
-    _BROADCAST,
-    _LOST,
-    _NO_CERT,
-    _NONE,
-    _RELAXED,
-    FALLBACKS,
-    ShieldReport,
-)
+from safety_filters.cbf import ControlAffineModel, cbf_constraints
 from safety_filters.conformal import MarginSource, ZeroMargin, check_compatible
 from safety_filters.qp import QPResult, available_backends, make_backend, solve_qp
 
-__all__ = [
-    "FALLBACKS",
-    "CBFConstraints",
-    "RowMargins",
-    "ConformalCBFShield",
-    "ControlAffineModel",
-    "ShieldReport",
-    "cbf_constraints",
-    "lie_derivatives",
-]
+__all__ = ["FALLBACKS", "ConformalCBFShield", "RowMargins", "ShieldReport"]
+
+#: The fallbacks by name; ``ShieldReport.fallback`` indexes this tuple.
+FALLBACKS = (
+    "none",
+    "relaxed",
+    "stop_no_certificate",
+    "stop_bad_input",
+    "stop_estimate_lost",
+    "stop_broadcast_lost",
+)
+_NONE, _RELAXED, _NO_CERT, _BAD_INPUT, _LOST, _BROADCAST = range(len(FALLBACKS))
+_FALLBACK_ARRAY = np.array(FALLBACKS)
+
+
+@dataclass
+class ShieldReport:
+    """What the shield did, batched ``[B]`` (``fallback``: see :class:`ConformalCBFShield`).
+
+    Attributes:
+        feasible: The conformal CBF-QP had a solution and it was applied.
+        fallback: ``[B]`` int index into :data:`FALLBACKS`.
+        margin: q~(h(x_hat)) (``inf`` where no certificate exists; the largest barrier's
+            margin for a source with one margin per barrier).
+        barrier_margin: ``[B, n_b]`` each barrier's margin.
+        risk: h(x_hat).
+        risk_group: The margin source's group of h(x_hat) (0 where it has none).
+        h_tilde: ``[B, n_b]`` tightened barriers at x_hat.
+        active: ``[B, n_b]`` constraints active at the applied action.
+        intervention: ``|u - u_nom|``.
+        relaxation: Uniform relaxation s of the ``"relaxed"`` fallback (0 otherwise).
+        estimate_held: The estimate was invalid this step and the held one was used.
+        u_nom: ``[B, m]`` the nominal actions received.
+        solve_time_s: Wall time of the whole batched call, seconds.
+    """
+
+    feasible: np.ndarray
+    fallback: np.ndarray
+    margin: np.ndarray
+    barrier_margin: np.ndarray
+    risk: np.ndarray
+    risk_group: np.ndarray
+    h_tilde: np.ndarray
+    active: np.ndarray
+    intervention: np.ndarray
+    relaxation: np.ndarray
+    estimate_held: np.ndarray
+    u_nom: np.ndarray
+    solve_time_s: float = 0.0
+
+    def fallback_names(self) -> list[str]:
+        """The fallback of each instance by name."""
+        return _FALLBACK_ARRAY[self.fallback].tolist()
+
+    def as_dict(self, index: int | None = None) -> dict[str, Any]:
+        """The report as a dict (of arrays, or of one instance's values with ``index``)."""
+        out: dict[str, Any] = {}
+        for name in (
+            "feasible", "margin", "barrier_margin", "risk", "risk_group", "h_tilde", "active",
+            "intervention", "relaxation", "estimate_held", "u_nom",
+        ):  # fmt: skip
+            value = getattr(self, name)
+            out[name] = value if index is None else _item(value[index])
+        if index is None:
+            out["fallback"] = _FALLBACK_ARRAY[self.fallback]
+        else:
+            out["fallback"] = FALLBACKS[int(self.fallback[index])]
+        out["solve_time_s"] = self.solve_time_s
+        return out
+
+
+def _item(value: Any) -> Any:
+    """A Python scalar for a 0-d value, a copy for an array."""
+    arr = np.asarray(value)
+    return arr.item() if arr.ndim == 0 else arr.copy()
 
 
 class ConformalCBFShield:
-    """Batched conformal CBF-QP safety filter.
+    """Batched conformal CBF-QP safety filter (eq:ccbf-qp).
+
+    From an estimate x_hat, a nominal action u_nom, the predecessor's broadcast control and
+    a margin source, it solves ``min_u 1/2 |u - u_nom|^2`` subject to the tightened CBF
+    conditions ``L_f h~_l + L_g h~_l u + gamma_l h~_l >= 0`` and ``u in U``, with
+    ``h~_l = h_l(x_hat) - L_l q~(h(x_hat))`` (:func:`~safety_filters.cbf.cbf_constraints`).
+
+    The shield never raises on the data of a step: a bad input, an infeasible QP or a
+    missing certificate is reported and answered with a documented fallback, never a silent
+    pass of u_nom:
+
+    ==========================  ========================================================
+    ``fallback``                what is applied
+    ==========================  ========================================================
+    ``"none"``                  the QP solution (feasible)
+    ``"relaxed"``               QP infeasible: the minimally relaxed QP. All tightened
+                                constraints are relaxed by the same smallest amount s
+                                (in units of the normalised constraint, reported as
+                                ``relaxation``) that makes them feasible in U, then the
+                                closest action to u_nom is taken. It does the least harm
+                                to the constraints; it is NOT certified (``feasible``
+                                False).
+    ``"stop_no_certificate"``   the margin is infinite (a group had too few calibration
+                                data): no finite certificate exists; the robot stops
+                                (``u = clip(0, U)``).
+    ``"stop_bad_input"``        NaN/inf in x_hat, u_nom or u_lead: stop.
+    ``"stop_estimate_lost"``    the estimate has been invalid (leader not detected) for
+                                more than ``max_hold_steps``: stop. Until then the held
+                                estimate is filtered as usual (``estimate_held`` True).
+    ``"stop_broadcast_lost"``   the predecessor's broadcast (its control, used in L_f h)
+                                has not arrived for more than ``max_broadcast_age_steps``:
+                                stop. Until then the last one received is used.
+    ==========================  ========================================================
 
     Args:
         model: A :class:`ControlAffineModel` (lf_env's ``LeaderFollowerModel`` is one).
@@ -362,3 +411,67 @@ def _all_finite(*arrays: np.ndarray) -> bool:
 def _safe_state(x: np.ndarray) -> np.ndarray:
     """A finite stand-in for rows with NaN (only so that assembly can run; never used)."""
     return np.ones_like(x)
+
+
+def _check_margin(margin: Any) -> MarginSource:
+    if not callable(getattr(margin, "margin", None)):
+        raise ValueError(f"margin must be a MarginSource with margin(h), got {margin!r}")
+    return margin
+
+
+class RowMargins:
+    """A margin source that gives instance i the margin of ``sources[index[i]]``.
+
+    For a batch whose instances use different calibrations (lf-bench tests every method and
+    follower in one batched call): ``shield.filter(..., margin=RowMargins(sources, index))``.
+    Sources may mix scalar margins and margins per barrier: when any source gives one per
+    barrier, a scalar margin is applied to every barrier (the same tightening).
+
+    Args:
+        sources: The margin sources.
+        index: ``[B]`` which source each instance uses.
+    """
+
+    def __init__(self, sources, index: np.ndarray) -> None:
+        self.sources = [_check_margin(src) for src in sources]
+        self.index = np.asarray(index, dtype=int)
+        if self.index.ndim != 1 or (
+            self.index.size and not 0 <= self.index.min() <= self.index.max() < len(self.sources)
+        ):
+            raise ValueError(
+                f"index must be [B] ints in 0..{len(self.sources) - 1}, got {self.index!r}"
+            )
+        self.thresholds: tuple[float, ...] = ()
+
+    def subset(self, rows: np.ndarray) -> RowMargins:
+        """The same assignment for the instances ``rows`` only."""
+        return RowMargins(self.sources, self.index[rows])
+
+    def margin(self, h: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        h = np.asarray(h, dtype=float)
+        if h.shape != self.index.shape:
+            raise ValueError(f"h must have shape {self.index.shape}, got {h.shape}")
+        parts = []
+        for k, src in enumerate(self.sources):
+            sel = self.index == k
+            if sel.any():
+                qk, dqk = (np.asarray(v, dtype=float) for v in src.margin(h[sel]))
+                parts.append((sel, qk, dqk))
+        widths = {qk.shape[1] for _, qk, _ in parts if qk.ndim == 2}
+        if len(widths) > 1:
+            raise ValueError(f"the sources give margins for different barrier counts {widths}")
+        shape = h.shape + tuple(widths)
+        q, dq = np.zeros(shape), np.zeros(shape)
+        for sel, qk, dqk in parts:
+            if widths and qk.ndim == 1:  # a scalar margin applies to every barrier
+                qk, dqk = qk[:, None], dqk[:, None]
+            q[sel], dq[sel] = qk, dqk
+        return q, dq
+
+    def group(self, h: np.ndarray) -> np.ndarray:
+        out = np.zeros(np.shape(h), dtype=int)
+        for k, src in enumerate(self.sources):
+            sel = self.index == k
+            if sel.any() and callable(getattr(src, "group", None)):
+                out[sel] = src.group(np.asarray(h)[sel])
+        return out

@@ -14,14 +14,12 @@ PUBLIC = {
     "safety_filters": [
         "collect_calibration_data",
         "FALLBACKS",
-        "METHODS",
         "BarrierScore",
         "CBFConstraints",
         "CalibrationFileError",
         "ConformalCBFShield",
         "ConformalWarning",
         "ControlAffineModel",
-        "FilterKeys",
         "GlobalCP",
         "MarginSource",
         "NormScore",
@@ -82,16 +80,17 @@ PUBLIC = {
     ],
     "safety_filters.shield": [
         "FALLBACKS",
-        "CBFConstraints",
         "ConformalCBFShield",
-        "ControlAffineModel",
+        "RowMargins",
         "ShieldReport",
+    ],
+    "safety_filters.cbf": [
+        "CBFConstraints",
+        "ControlAffineModel",
         "cbf_constraints",
         "lie_derivatives",
     ],
     "safety_filters.wrappers": [
-        "METHODS",
-        "FilterKeys",
         "ParallelSafetyFilterWrapper",
         "SafetyFilterWrapper",
         "VectorSafetyFilterWrapper",
@@ -121,7 +120,8 @@ def test_star_imports_give_the_public_names():
 def test_top_level_names_are_the_submodules_objects():
     import safety_filters
 
-    for module in ("safety_filters.conformal", "safety_filters.qp", "safety_filters.shield"):
+    for module in ("safety_filters.conformal", "safety_filters.qp", "safety_filters.shield",
+                   "safety_filters.cbf"):  # fmt: skip
         mod = importlib.import_module(module)
         for name in set(PUBLIC["safety_filters"]) & set(PUBLIC[module]):
             assert getattr(safety_filters, name) is getattr(mod, name), f"{module}.{name}"

@@ -13,8 +13,8 @@ from safety_filters import (
     cbf_constraints,
     solve_qp,
 )
+from safety_filters.cbf import lie_derivatives
 from safety_filters.qp import OSQPBackend, cbf_residual
-from safety_filters.shield import lie_derivatives
 
 MODEL = LeaderFollowerModel()
 CP = RiskAwareMondrianCP.from_quantiles((0.1, 0.45), (0.01, 0.10, 0.45), [0.30, 0.12, 0.05], 0.12)

@@ -108,7 +108,7 @@ def test_wrapper_construction_errors():
             EchoEnv(), method="risk_aware", calibration=GlobalCP.from_quantile(0.1, 0.2)
         )
     with pytest.raises(ValueError, match="needs a fitted GlobalCP"):
-        SafetyFilterWrapper(EchoEnv(), method="global_cp", calibration=CP)
+        SafetyFilterWrapper(EchoEnv(), method="global_low", calibration=CP)
     with pytest.raises(ValueError, match="uses no margin"):
         make_shield("nominal", MODEL, CP)
     bare = EchoEnv()
@@ -229,10 +229,10 @@ def test_every_registry_name_resolves_in_the_wrappers():
     low = GlobalCP.from_quantile(0.45, 0.1, group=2, thresholds=(0.1, 0.45))
     high = GlobalCP.from_quantile(0.01, 0.2, group=0, thresholds=(0.1, 0.45))
     mondrian = RiskAwareMondrianCP.from_quantiles((0.1, 0.45), 0.1, [0.2, 0.1, 0.05], 0.12)
-    good = {"global_low": low, "global_high": high, "global_cp": high, "mondrian": mondrian,
-            "risk_aware": CP, "risk_aware_closed_loop": CP}  # fmt: skip
+    good = {"global_low": low, "global_high": high, "mondrian": mondrian, "risk_aware": CP,
+            "risk_aware_closed_loop": CP}  # fmt: skip
     for name, spec in METHODS.items():
-        if spec.calibration == "per_barrier" or name == "risk_aware_barrier":
+        if name in ("risk_aware_per_barrier", "risk_aware_barrier"):
             continue  # their calibrations are tested with their classes
         env = SafetyFilterWrapper(EchoEnv(), method=name, calibration=good.get(name))
         assert env.method == name
@@ -252,12 +252,6 @@ def test_every_registry_name_resolves_in_the_wrappers():
         SafetyFilterWrapper(EchoEnv(), method="risk_aware_barrier", calibration=CP)
 
 
-def test_former_name_cbf_still_works_with_a_deprecation_warning():
-    with pytest.warns(DeprecationWarning, match="'cbf' is now called 'nominal'"):
-        env = SafetyFilterWrapper(EchoEnv(), method="cbf")
-    assert env.method == "nominal"
-
-
 def test_lf_bench_prints_only_registry_names():
     from lf_bench.protocol import ALL_METHODS
     from safety_filters.methods import METHODS
@@ -265,7 +259,7 @@ def test_lf_bench_prints_only_registry_names():
     assert set(ALL_METHODS) <= set(METHODS)
 
 
-# ------------------------------------------------------- robustness (issue 10 part 3)
+# ------------------------------------------------------------------------- robustness
 def _message(call) -> str:
     with pytest.raises(ValueError) as err:
         call()
@@ -372,8 +366,6 @@ def test_unknown_agents_calibration_keys_and_methods_raise_at_construction():
             make(method="nominal", cbf_gainz=1.0)
         with pytest.raises(ValueError, match=r"'no_filter' has no shield.*\['cbf_gain'\]"):
             make(method="no_filter", cbf_gain=1.0)
-        with pytest.raises(ValueError, match=r"keys must be a FilterKeys"):
-            make(method="nominal", keys={"x_hat": "estimate"})
     with pytest.raises(ValueError, match=r"a dict of calibrations .* is for Parallel"):
         SafetyFilterWrapper(LeaderFollowerEnv(), method="risk_aware", calibration={"a": CP})
 
@@ -437,7 +429,8 @@ def test_threshold_check_reads_the_envs_config_and_group_calibrations():
     high = GlobalCP.from_quantile(0.01, 0.2, group=0, thresholds=(0.1, 0.45))
     with pytest.raises(ValueError, match="differ from the env's risk_thresholds"):
         SafetyFilterWrapper(env, method="global_high", calibration=high)
-    SafetyFilterWrapper(env, method="global_cp", calibration=GlobalCP.from_quantile(0.1, 0.2))
+    SafetyFilterWrapper(env, method="global_low", calibration=GlobalCP.from_quantile(0.45, 0.1,
+                        group=2, thresholds=(0.2, 0.5)))  # fmt: skip
     bare = EchoEnv()
     del bare.risk_thresholds
     with pytest.raises(ValueError, match="EchoEnv has no risk_thresholds attribute"):

@@ -1,5 +1,5 @@
-"""The conformal CBF constraints of :mod:`safety_filters.shield`: the control-affine model it
-needs, the barriers' Lie derivatives and the QP rows of the tightened barriers.
+"""The conformal CBF constraints: the control-affine model they need, the barriers' Lie
+derivatives and the QP rows of the tightened barriers (eq:ccbf-qp; assembly, no solving).
 """
 
 from __future__ import annotations

@@ -109,7 +109,8 @@ def _random(rng, n: int, m: int = 4):
 def _adversarial(rng, n: int):
     """CBF constraints of random estimates, and rows built to sit on the edge."""
     from lf_env import LeaderFollowerModel
-    from safety_filters import RiskAwareMondrianCP, cbf_constraints
+    from safety_filters import RiskAwareMondrianCP
+    from safety_filters.cbf import cbf_constraints
 
     model = LeaderFollowerModel()
     k = n // 2
@@ -154,8 +155,7 @@ def _chebyshev(A: np.ndarray, b: np.ndarray) -> float:
 
 
 def fuzz(n: int = 100_000, seed: int = 0) -> dict:
-    from safety_filters import solve_qp
-    from safety_filters.qp import make_backend
+    from safety_filters.qp import make_backend, solve_qp
 
     rng = np.random.default_rng(seed)
     u_a, A_a, b_a = _random(rng, n // 2)

@@ -23,7 +23,8 @@ from __future__ import annotations
 
 from typing import Any
 
-from safety_filters import GlobalCP, MarginSource, RiskAwareMondrianCP
+from safety_filters import GlobalCP, RiskAwareMondrianCP
+from safety_filters.conformal import MarginSource
 from safety_filters.methods import METHODS as REGISTRY
 
 __all__ = ["ALL_METHODS", "CLOSED_LOOP", "MARGIN_METHODS", "PAPER_METHODS", "fit_margin"]

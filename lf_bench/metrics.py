@@ -9,7 +9,8 @@ import numpy as np
 
 from lf_env.geometry import wrap_angle
 from lf_env.safe_set import barriers
-from safety_filters import GlobalCP, MarginSource, RiskAwareMondrianCP
+from safety_filters import GlobalCP, RiskAwareMondrianCP
+from safety_filters.conformal import MarginSource
 from safety_filters.shield import FALLBACKS
 
 __all__ = ["CAUSES", "PAPER_SUCCESS", "TrialTable", "summarise", "trial_table", "wilson_interval"]
@@ -213,7 +214,8 @@ def _coverage(rollout, rows, srcs, thresholds, n_groups) -> list[dict]:
     barrier's error within its margin, for a margin per barrier).
     """
     from lf_env.model import LeaderFollowerModel
-    from safety_filters import BarrierScore, PerBarrierMondrianCP, trajectory_scores
+    from safety_filters import BarrierScore, PerBarrierMondrianCP
+    from safety_filters.conformal import trajectory_scores
 
     model = LeaderFollowerModel(safe_set_config=rollout.safe_set)
     barrier_score = BarrierScore(model.barriers, model.lipschitz)

@@ -31,10 +31,8 @@ from lf_bench.rollout import Rollout, rollout
 from lf_env import paper
 from lf_env.config import WorldConfig, replace
 from lf_env.model import LeaderFollowerModel
-from safety_filters import (
-    ConformalWarning,
-    MarginSource,
-)
+from safety_filters import ConformalWarning
+from safety_filters.conformal import MarginSource
 
 __all__ = [
     "ALL_METHODS",

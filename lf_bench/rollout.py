@@ -18,7 +18,8 @@ from lf_env.config import SafeSetConfig
 from lf_env.core import World
 from lf_env.model import LeaderFollowerModel
 from lf_env.safe_set import barriers
-from safety_filters import ConformalCBFShield, MarginSource, ZeroMargin
+from safety_filters import ConformalCBFShield
+from safety_filters.conformal import MarginSource, ZeroMargin
 from safety_filters.methods import METHODS as REGISTRY
 from safety_filters.shield import RowMargins
 

@@ -6,15 +6,9 @@ import numpy as np
 import pytest
 
 from lf_env import LeaderFollowerModel
-from safety_filters import (
-    ConformalCBFShield,
-    GlobalCP,
-    RiskAwareMondrianCP,
-    cbf_constraints,
-    solve_qp,
-)
-from safety_filters.cbf import lie_derivatives
-from safety_filters.qp import OSQPBackend, cbf_residual
+from safety_filters import ConformalCBFShield, GlobalCP, RiskAwareMondrianCP
+from safety_filters.cbf import cbf_constraints, lie_derivatives
+from safety_filters.qp import OSQPBackend, cbf_residual, solve_qp
 
 MODEL = LeaderFollowerModel()
 CP = RiskAwareMondrianCP.from_quantiles((0.1, 0.45), (0.01, 0.10, 0.45), [0.30, 0.12, 0.05], 0.12)

@@ -15,8 +15,8 @@ from safety_filters import (
     RiskAwareMondrianCP,
     SafetyFilterWrapper,
     VectorSafetyFilterWrapper,
-    make_shield,
 )
+from safety_filters.wrappers import make_shield
 
 MODEL = LeaderFollowerModel()
 CP = RiskAwareMondrianCP.from_quantiles((0.1, 0.45), (0.01, 0.10, 0.45), [0.2, 0.1, 0.05], 0.12)

@@ -1,24 +1,8 @@
-"""The safety-filter methods: one table, read by the wrappers and lf-bench alike.
+"""The safety-filter methods: one table, :data:`METHODS`, read by the wrappers and lf-bench.
 
-A method is a filter (what the CBF-QP sees) plus the class of calibration its margin
-needs; ``SafetyFilterWrapper(env, method=NAME, calibration=...)`` accepts every name, and
-lf-bench's recipes (``lf_bench.methods``) say how each calibration is made.
-
-=========================  ============  ==================================================
-name                       filter        margin (calibration it needs)
-=========================  ============  ==================================================
-``no_filter``              none          none: the nominal action passes, reported
-``nominal``                CBF on x_hat  none (the paper's "nominal" baseline)
-``global_low``             CBF on x_hat  ``GlobalCP`` fitted on the lowest-risk group only
-``global_high``            CBF on x_hat  ``GlobalCP`` fitted on the highest-risk group only
-``mondrian``               CBF on x_hat  ``RiskAwareMondrianCP`` with one delta for all
-``risk_aware``             CBF on x_hat  ``RiskAwareMondrianCP``, norm score (the paper's)
-``risk_aware_barrier``     CBF on x_hat  ``RiskAwareMondrianCP``, barrier score
-``risk_aware_per_barrier`` CBF on x_hat  ``PerBarrierMondrianCP`` (a margin per barrier)
-``risk_aware_closed_loop`` CBF on x_hat  ``RiskAwareMondrianCP`` calibrated under its own
-                                         shield (how it is made is lf-bench's recipe)
-``oracle``                 CBF on x      none; reads the TRUE state (reference, it cheats)
-=========================  ============  ==================================================
+A method is a filter (what the CBF-QP sees) plus the class of calibration its margin needs;
+its ``summary`` and ``guarantee`` say what it is and why its margin covers the error. The
+README lists them; lf-bench's recipes (``lf_bench.methods``) say how each calibration is made.
 """
 
 from __future__ import annotations

@@ -184,18 +184,10 @@ class ConformalCBFShield:
         self.backend = backend
         # The shield's own solver object (its set-ups are reused from step to step).
         self._qp_backend = backend if backend == "exact" else make_backend(backend)
-        if not isinstance(max_hold_steps, (int, np.integer)) or max_hold_steps < 0:
-            raise ValueError(f"max_hold_steps must be an int >= 0, got {max_hold_steps!r}")
-        self.max_hold_steps = int(max_hold_steps)
-        if (
-            isinstance(max_broadcast_age_steps, bool)
-            or not isinstance(max_broadcast_age_steps, (int, np.integer))
-            or max_broadcast_age_steps < 0
-        ):
-            raise ValueError(
-                f"max_broadcast_age_steps must be an int >= 0, got {max_broadcast_age_steps!r}"
-            )
-        self.max_broadcast_age_steps = int(max_broadcast_age_steps)
+        self.max_hold_steps = _check_steps(max_hold_steps, "max_hold_steps")
+        self.max_broadcast_age_steps = _check_steps(
+            max_broadcast_age_steps, "max_broadcast_age_steps"
+        )
         if expected_thresholds is not None:
             check_compatible(self.margin, expected_thresholds)
         self.u_min = np.asarray(model.u_min, dtype=float)
@@ -360,11 +352,11 @@ class ConformalCBFShield:
         )
         return u, report
 
-    def _solve(self, u_nom: np.ndarray, A: np.ndarray, b: np.ndarray) -> QPResult:
-        """The QP on the shield's backend, without the validation filter() already did."""
-        return solve_qp(
-            u_nom, A, b, self.u_min, self.u_max, self._qp_backend, validate=self._validate_qp
-        )
+    def _solve(self, u_nom: np.ndarray, A: np.ndarray, b: np.ndarray, backend=None) -> QPResult:
+        """The QP on the shield's backend (or ``backend``), without the validation filter()
+        already did."""
+        backend = self._qp_backend if backend is None else backend
+        return solve_qp(u_nom, A, b, self.u_min, self.u_max, backend, validate=self._validate_qp)
 
     def _apply_relaxed(self, infeasible, un, con, u, active, relaxation, fallback) -> None:
         """The relaxed fallback for the rows ``infeasible``, written in place."""
@@ -390,13 +382,19 @@ class ConformalCBFShield:
         lo = np.zeros_like(hi)
         for _ in range(50):
             mid = 0.5 * (lo + hi)
-            res = solve_qp(u_nom, A, b - mid[:, None] * w, self.u_min, self.u_max, "exact")
+            res = self._solve(u_nom, A, b - mid[:, None] * w, "exact")
             hi = np.where(res.feasible, mid, hi)
             lo = np.where(res.feasible, lo, mid)
             if np.all(hi - lo <= 1e-9 * (1 + hi)):
                 break
-        res = solve_qp(u_nom, A, b - hi[:, None] * w, self.u_min, self.u_max, "exact")
+        res = self._solve(u_nom, A, b - hi[:, None] * w, "exact")
         return res.u, hi, res.active
+
+
+def _check_steps(value: object, name: str) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 0:
+        raise ValueError(f"{name} must be an int >= 0, got {value!r}")
+    return int(value)
 
 
 def _all_finite(*arrays: np.ndarray) -> bool:

@@ -20,8 +20,6 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from safety_filters.conformal.scores import SCORE_NAMES
-
 __all__ = [
     "FORMAT_TAG",
     "FORMAT_VERSION",
@@ -48,9 +46,8 @@ def _kind(value: Any, key: str) -> str:
     return value
 
 
-def _score(value: Any, key: str) -> str:
-    if not isinstance(value, str) or value not in SCORE_NAMES:
-        raise ValueError(f"score must be one of {list(SCORE_NAMES)}, got {value!r}")
+def _as_is(value: Any, key: str) -> Any:
+    """A value the calibration checks when it is built (the score's name)."""
     return value
 
 
@@ -129,7 +126,7 @@ def _time(value: Any, key: str) -> str:
 #: Every key of the format and its reader ``(value, key) -> value``.
 READERS: dict[str, Callable[[Any, str], Any]] = {
     "kind": _kind,
-    "score": _score,
+    "score": _as_is,
     "thresholds": _numbers,
     "miscoverage": _numbers,
     "buffer": _number_or_null,

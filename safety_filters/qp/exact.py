@@ -47,7 +47,7 @@ def solve_prepared(
     """
     # x and y components in separate contiguous [B, ·] arrays: every step below is then a
     # plain elementwise numpy kernel (strided [..., 0] views and [B, K, m] temporaries
-    # reduced over a short last axis were measured 2-4x slower). prepare_qp's normals are
+    # reduced over a short last axis are several times slower). prepare_qp's normals are
     # contiguous per component already, so only u_nom is copied here.
     ux = np.ascontiguousarray(data.u_nom[:, 0:1])  # [B, 1]
     uy = np.ascontiguousarray(data.u_nom[:, 1:2])
@@ -72,7 +72,7 @@ def solve_prepared(
         feasible &= holds[:, i]
     u = np.hstack((x0, y0))
     hard = np.flatnonzero(~feasible)
-    # Chunks keep the [chunk, K] temporaries in cache (measured ~30 % faster at B = 10k).
+    # Chunks keep the [chunk, K] temporaries in cache.
     args = (ux, uy, *box, nx, ny, c, shift, data.scale[:, None])
     for start in range(0, hard.size, _CHUNK):
         # All instances hard (common for small B): slices are views, no gather needed.

@@ -33,7 +33,7 @@ __all__ = [
 ]
 
 #: Where a wrapper puts the shield's report in info.
-INFO_KEY = "safety_filter"
+_INFO_KEY = "safety_filter"
 
 
 def make_shield(
@@ -287,7 +287,7 @@ class _ShieldedWrapper:
             report = _pass_through_report(action, self._batch)
             applied = report["u_nom"]
         info = dict(info)
-        info[INFO_KEY] = {**report, "method": self.method, "applied_action": applied}
+        info[_INFO_KEY] = {**report, "method": self.method, "applied_action": applied}
         self._last_info = info
         return obs, reward, terminated, truncated, info
 
@@ -537,6 +537,6 @@ class ParallelSafetyFilterWrapper(BaseParallelWrapper, gym.utils.RecordConstruct
                 rep = _pass_through_report(actions[agent], None)
                 rep.update(method=self.method, applied_action=rep["u_nom"])
             if agent in infos:
-                infos[agent][INFO_KEY] = rep
+                infos[agent][_INFO_KEY] = rep
         self._last_info = infos
         return obs, rewards, terminations, truncations, infos

@@ -131,10 +131,11 @@ class ConformalCBFShield:
     ==========================  ========================================================
 
     Args:
-        model: A :class:`ControlAffineModel` (lf_env's ``LeaderFollowerModel`` is one).
-        margin: A margin source: :class:`~safety_filters.conformal.RiskAwareMondrianCP`,
-            :class:`~safety_filters.conformal.GlobalCP`, or ``None``/``ZeroMargin`` for the
-            CBF on the raw estimate.
+        model: A :class:`~safety_filters.cbf.ControlAffineModel` (lf_env's
+            ``LeaderFollowerModel`` is one).
+        margin: A margin source (:class:`~safety_filters.conformal.MarginSource`: a
+            ``RiskAwareMondrianCP``, ``PerBarrierMondrianCP`` or ``GlobalCP``), or
+            ``None``/``ZeroMargin`` for the CBF on the raw estimate.
         cbf_gain: gamma > 0, scalar or one per barrier; None: the model's
             ``default_cbf_gain`` (lf_env's model gives the paper's), and a model without one
             needs an explicit gain.

@@ -29,6 +29,7 @@ __all__ = [
     "CalibrationFileError",
     "read_calibration_file",
     "write_calibration_file",
+    "write_json_atomic",
 ]
 
 FORMAT_TAG = "lf-env-conformal"
@@ -155,15 +156,20 @@ _PER_GROUP = ("miscoverage", "quantiles", "counts", "min_n_for_finite")
 
 
 def write_calibration_file(path: str | os.PathLike[str], fields: dict[str, Any]) -> None:
-    """Write ``fields`` (keys of :data:`READERS`) as a calibration file, atomically.
+    """Write ``fields`` (keys of :data:`READERS`) as a calibration file, atomically."""
+    payload = {"format": FORMAT_TAG, "version": FORMAT_VERSION, **fields}
+    payload["quantiles"] = ["inf" if math.isinf(q) else float(q) for q in fields["quantiles"]]
+    write_json_atomic(path, payload)
+
+
+def write_json_atomic(path: str | os.PathLike[str], payload: Any) -> None:
+    """Write ``payload`` as strict JSON (no NaN or infinity) to ``path``, atomically.
 
     The JSON goes to a temporary file next to ``path``, which then replaces ``path``: a
-    failure at any point (an unserialisable source, a full disk) leaves the previous file,
+    failure at any point (an unserialisable value, a full disk) leaves the previous file,
     if any, untouched and removes the temporary file.
     """
     path = Path(path)
-    payload = {"format": FORMAT_TAG, "version": FORMAT_VERSION, **fields}
-    payload["quantiles"] = ["inf" if math.isinf(q) else float(q) for q in fields["quantiles"]]
     tmp = path.with_name(f".{path.name}.{secrets.token_hex(6)}.tmp")
     fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
     try:

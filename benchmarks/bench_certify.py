@@ -58,7 +58,7 @@ def synthetic(reps: int, find_runs: int, cert_runs: int) -> dict:
     """The procedure on the synthetic oscillating loop, ``reps`` times per rank."""
     import test_certify as t
 
-    from safety_filters import certified_calibration
+    from safety_filters.in_loop import certified_calibration
 
     law = t.oscillating_law()
     out: dict = {}
@@ -100,10 +100,10 @@ def fast_backend(reps: int, find_runs: int, cert_runs: int, worlds: int) -> dict
         ConformalWarning,
         RiskAwareMondrianCP,
         VectorSafetyFilterWrapper,
-        certified_calibration,
         collect_calibration_data,
-        run_closed_loop,
     )
+    from safety_filters.closed_loop import run_closed_loop
+    from safety_filters.in_loop import certified_calibration
     from safety_filters.closed_loop import calibration_data
 
     venv = gym.make_vec(

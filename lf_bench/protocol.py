@@ -26,7 +26,8 @@ from lf_bench.config import ProtocolConfig
 from lf_bench.methods import CLOSED_LOOP, MARGIN_METHODS, fit_margin
 from lf_bench.rollout import Rollout, rollout
 from lf_env.model import LeaderFollowerModel
-from safety_filters import ConformalWarning, MarginSource
+from safety_filters import ConformalWarning
+from safety_filters.conformal import MarginSource
 
 __all__ = ["Calibrations", "collect", "fit_calibrations"]
 

@@ -17,7 +17,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 from scipy import stats
 
-from safety_filters.conformal.ranks import _check_count, _exact_miscoverage
+from safety_filters.conformal.mondrian import _check_count, _exact_miscoverage
 
 __all__ = [
     "clopper_pearson_lower",

@@ -27,9 +27,8 @@ from safety_filters.binomial import (
     max_certified_exceedances,
     min_certification_size,
 )
-from safety_filters.conformal import CalibrationFileError
-from safety_filters.conformal.io import _read_json, _write_json_atomic
-from safety_filters.conformal.ranks import _exact_miscoverage
+from safety_filters.conformal.io import write_json_atomic
+from safety_filters.conformal.mondrian import _exact_miscoverage
 from safety_filters.recalibrate import calibration_margins
 
 __all__ = [
@@ -290,7 +289,7 @@ class Certificate:
 
     def save(self, path: str | os.PathLike[str]) -> None:
         """Write the certificate atomically to a versioned JSON file."""
-        _write_json_atomic(Path(path), self.to_dict())
+        write_json_atomic(Path(path), self.to_dict())
 
     @classmethod
     def load(cls, path: str | os.PathLike[str]) -> Certificate:
@@ -301,10 +300,11 @@ class Certificate:
             CertificateFileError: not JSON, not a certificate, or inconsistent; the message
                 names the path.
         """
+        path = Path(path)
         try:
-            raw = _read_json(Path(path))
-        except CalibrationFileError as err:
-            raise CertificateFileError(str(err)) from err
+            raw = json.loads(path.read_text(encoding="utf-8"))
+        except (UnicodeDecodeError, ValueError) as err:
+            raise CertificateFileError(f"{path}: invalid JSON ({err})") from err
         try:
             return cls.from_dict(raw)
         except CertificateFileError as err:

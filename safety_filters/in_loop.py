@@ -28,7 +28,7 @@ import numpy as np
 from safety_filters.certify import Certificate, certify_trajectories
 from safety_filters.closed_loop import Trajectory, check_seed_blocks
 from safety_filters.conformal import Score
-from safety_filters.conformal.ranks import _exact_miscoverage
+from safety_filters.conformal.mondrian import _exact_miscoverage
 from safety_filters.recalibrate import calibration_margins, inflate, pac_calibration, with_margins
 
 __all__ = [

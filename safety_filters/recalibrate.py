@@ -23,8 +23,7 @@ from safety_filters.conformal import (
     PerBarrierMondrianCP,
     RiskAwareMondrianCP,
 )
-from safety_filters.conformal.per_barrier import SCALE_FLOOR
-from safety_filters.conformal.ranks import _kth_smallest
+from safety_filters.conformal.mondrian import SCALE_FLOOR, _kth_smallest
 
 __all__ = ["calibration_margins", "inflate", "pac_calibration", "with_margins"]
 

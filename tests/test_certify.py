@@ -27,27 +27,31 @@ from lf_env import FormationController
 from safety_filters import (
     BarrierScore,
     Certificate,
-    CertificateFileError,
     ConformalWarning,
     GlobalCP,
     PerBarrierMondrianCP,
     RiskAwareMondrianCP,
-    Trajectory,
     VectorSafetyFilterWrapper,
-    certified_calibration,
     certify,
-    certify_inflations,
-    certify_trajectories,
+    collect_calibration_data,
+)
+from safety_filters.binomial import (
     clopper_pearson_lower,
     clopper_pearson_upper,
-    collect_calibration_data,
-    conformal_rank,
-    find_calibration,
+    max_certified_exceedances,
+    min_certification_size,
     pac_conformal_rank,
+)
+from safety_filters.certificate import CertificateFileError
+from safety_filters.certify import certify_trajectories
+from safety_filters.closed_loop import (
+    Trajectory,
+    calibration_data,
+    check_seed_blocks,
     run_closed_loop,
 )
-from safety_filters.binomial import max_certified_exceedances, min_certification_size
-from safety_filters.closed_loop import calibration_data, check_seed_blocks
+from safety_filters.conformal import conformal_rank
+from safety_filters.in_loop import certified_calibration, certify_inflations, find_calibration
 from safety_filters.recalibrate import calibration_margins, inflate, pac_calibration, with_margins
 
 TAU = (0.1, 0.45)
@@ -417,7 +421,7 @@ def test_certify_trajectories_validates_its_input():
     with pytest.raises(ValueError, match=r"group 3 out of range for 3 risk group\(s\)"):
         certify_trajectories([Trajectory(x, x, np.ones(3, bool), np.zeros(2), [0, 3])], cal)
     with pytest.raises(ValueError, match=r"with per-group targets delta_r\), got ZeroMargin"):
-        from safety_filters import ZeroMargin
+        from safety_filters.conformal import ZeroMargin
 
         certify_trajectories([good], ZeroMargin())
     with pytest.raises(ValueError, match="x_true is not finite at step 1"):

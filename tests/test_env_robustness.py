@@ -1,6 +1,6 @@
 """Odd but plausible inputs to every env: seeds, episode order, actions, num_envs, render,
-the scripted leader's action (issue 10 part 2). Each raises a ValueError or ResetNeeded
-that says what was expected, or works; none is silently reinterpreted."""
+the scripted leader's action. Each raises a ValueError or ResetNeeded that says what was
+expected, or works; none is silently reinterpreted."""
 
 from __future__ import annotations
 

@@ -389,7 +389,7 @@ def test_override_paths_presets_and_errors():
         override(WorldConfig(), {"timing": 0.1})
 
 
-# ------------------------------------------------------------ faults (issue 10)
+# ------------------------------------------------ NaN measurements, IMU drift, broadcast
 def _faults(**kw):
     from lf_env.config import FaultConfig
 

@@ -1,4 +1,4 @@
-"""The public math API over shapes, dtypes and bad inputs (issue 10, part 1).
+"""The public math API over shapes, dtypes and bad inputs.
 
 Every public function of lf_env.geometry, lf_env.dynamics, lf_env.safe_set, the
 LeaderFollowerModel methods and the formation controller:
@@ -23,16 +23,8 @@ from hypothesis.extra import numpy as hnp
 
 from lf_env.config import ControllerGains, RobotLimits, SafeSetConfig, WorldConfig
 from lf_env.controllers import FormationController, formation_control
-from lf_env.controllers import formation_control as _formation_control
 from lf_env.dynamics import f, g, integrate_unicycle, relative_dynamics, unicycle_velocity
-from lf_env.dynamics import f as _f
-from lf_env.dynamics import g as _g
-from lf_env.dynamics import integrate_unicycle as _integrate_unicycle
-from lf_env.dynamics import relative_dynamics as _relative_dynamics
-from lf_env.dynamics import unicycle_velocity as _unicycle_velocity
 from lf_env.geometry import follower_pose_from_relative, relative_state, wrap_angle
-from lf_env.geometry import follower_pose_from_relative as _follower_pose_from_relative
-from lf_env.geometry import relative_state as _relative_state
 from lf_env.model import LeaderFollowerModel
 from lf_env.safe_set import (
     barrier_gradients,
@@ -41,8 +33,6 @@ from lf_env.safe_set import (
     lipschitz_constants,
     min_barrier,
 )
-from lf_env.safe_set import barrier_gradients as _barrier_gradients
-from lf_env.safe_set import barriers as _barriers
 
 D = 0.254
 DT = 0.05
@@ -307,52 +297,6 @@ def test_wrap_angle_passes_nan_through():
     with np.errstate(invalid="ignore"):
         out = wrap_angle([np.nan, np.inf, 0.5])
     assert np.isnan(out[:2]).all() and out[2] == 0.5
-
-
-# --------------------------------------------------------------------- twins
-TWINS = {
-    "relative_state": (
-        lambda lp, fp: _relative_state(lp, fp, D),
-        lambda lp, fp: relative_state(lp, fp, D),
-        ["pose", "pose"],
-    ),
-    "follower_pose_from_relative": (
-        lambda lp, x: _follower_pose_from_relative(lp, x, D),
-        lambda lp, x: follower_pose_from_relative(lp, x, D),
-        ["pose", "state"],
-    ),
-    "f": (_f, f, ["state", "control"]),
-    "g": (lambda x: _g(x, D, False), lambda x: g(x, D), ["state"]),
-    "relative_dynamics": (
-        lambda x, uf, ul: _relative_dynamics(x, uf, ul, D, False),
-        lambda x, uf, ul: relative_dynamics(x, uf, ul, D),
-        ["state", "control", "control"],
-    ),
-    "unicycle_velocity": (_unicycle_velocity, unicycle_velocity, ["pose", "control"]),
-    "integrate_unicycle": (
-        lambda p, u: _integrate_unicycle(p, u, DT),
-        lambda p, u: integrate_unicycle(p, u, DT),
-        ["pose", "control"],
-    ),
-    "barriers": (lambda x: _barriers(x, SS), lambda x: barriers(x, SS), ["state"]),
-    "barrier_gradients": (_barrier_gradients, barrier_gradients, ["state"]),
-    "formation_control": (
-        lambda x, u, sp: _formation_control(x, u, sp, D, GAINS),
-        lambda x, u, sp: formation_control(x, u, sp, D, GAINS),
-        ["state", "control", "setpoint"],
-    ),
-}
-
-
-@pytest.mark.parametrize("name", TWINS)
-@PROPERTY
-@given(data=st.data())
-def test_twins_equal_the_public_functions(name, data):
-    """The unchecked twins give the public functions' numbers bit for bit."""
-    twin, public, kinds = TWINS[name]
-    batch = data.draw(BATCHES, label="batch")
-    values = [data.draw(_values(k, batch, False), label=k) for k in kinds]
-    _assert_same(twin(*values), public(*values))
 
 
 # ----------------------------------------------------------------- validation

@@ -265,7 +265,7 @@ def test_lf_bench_prints_only_registry_names():
     assert set(ALL_METHODS) <= set(METHODS)
 
 
-# ------------------------------------------------------- robustness (issue 10 part 3)
+# ------------------------------------------------------------------------ robustness
 def _message(call) -> str:
     with pytest.raises(ValueError) as err:
         call()

@@ -1,21 +1,8 @@
 """``lf-bench``: the paper's comparison, and the benchmark of conditions, from the command line.
 
-    lf-bench reproduce --out results/                 # the paper's protocol, condition 'paper'
-    lf-bench reproduce --condition improved_range --followers 2 --seed 3 --out results/chain
-    lf-bench sweep --seeds 0 1 2 3 4 --out results/seeds
-    lf-bench suite --out results/suite                 # every method on every condition
-    lf-bench suite --conditions paper,latency_50ms --seeds 0 1 --out results/two
-    lf-bench suite --conditions-file my_conditions.toml --out results/mine
-    lf-bench conditions                                # the conditions, with reasons and sources
-    lf-bench reproduce --estimator camera --calibration-runs 100 --trials 20 \\
-        --out results/camera
-
-``--estimator camera`` renders every follower's RGB-D camera and runs the real perception
-pipeline (needs pybullet and torch).
-
-Bad options give a one-line error and exit code 2 (before any work: ``--out`` is checked
-first); a failure while running gives one line and exit code 1 (``--debug`` shows the
-traceback); Ctrl-C gives one line and exit code 130, and leaves no half-written results.
+Commands and examples: the README ("Usage") and ``lf-bench --help``. Bad options give a
+one-line error and exit code 2 before any work; a failure while running one line and exit
+code 1 (``--debug`` shows the traceback); Ctrl-C exit code 130, with no half-written results.
 """
 
 from __future__ import annotations

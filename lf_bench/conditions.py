@@ -1,21 +1,9 @@
 """Conditions: named physical settings of the perception, timing and actuation under which
 lf-bench compares the methods.
 
-A condition is a set of overrides of the world (:func:`lf_env.config.override`: the
-surrogate's error model, the estimate's timing, the robots' limits, the scenario), of the
-camera pipeline (:class:`perception.pipeline.PipelineConfig`, used by the camera estimator)
-and of the rendered scene (:class:`lf_env.bullet.RenderConfig`), with a one-line physical
-reason and its source. Nothing here is tuned to make a method win or lose: each setting is
-what its source says, and the suite reports whatever comes out.
-
-Users add conditions from a TOML or JSON file (``lf-bench suite --conditions-file F``)::
-
-    [cold_camera]                       # TOML; in JSON the same as {"cold_camera": {...}}
-    description = "a 10 Hz camera: ..."
-    source = "..."
-    overrides = { "timing.frame_rate_hz" = 10.0 }
-    pipeline = {}                       # optional, PipelineConfig fields
-    render = {}                         # optional, "part.field" overrides of RenderConfig
+A condition overrides the world, the camera pipeline and the rendered scene, with a
+one-line physical reason and its source; nothing is tuned to make a method win or lose.
+Users add conditions from a TOML or JSON file (docs/benchmark.md, "Conditions files").
 """
 
 from __future__ import annotations

@@ -1,26 +1,8 @@
 """Where lf-bench's protocols run: in this process, or as tasks on a Ray cluster.
 
-``--engine local`` runs each protocol in this process (the suite may spread its cells over
-``--jobs`` local processes). ``--engine ray [--address ADDR]`` splits every protocol into Ray
-tasks: one task calibrates (the collector's runs, every margin method's fit, the closed-loop
-refinements), then one task per method runs that method's test trials, all of them at once
-across the cluster; the driver joins a protocol's pieces with
-:func:`lf_bench.report.assemble`. A trial's row does not depend on the other rows of its
-batch (counter-based noise per world, one QP per row), so the pieces give the numbers of the
-local run, bit for bit with the surrogate estimator (tested).
-
-With the camera estimator a task renders through Ray actors (the camera estimator's
-``engine="ray"``, :mod:`perception.ray_workers`): each task reserves ``--render-workers``
-render actors of one CPU as one placement group (packed on a node where it fits) and holds
-no CPU itself, since stepping the worlds and solving the QPs is light beside rendering. So
-the unit of work on a cluster is a gang of render actors serving one protocol piece: the
-calibration task (the largest piece: every calibration run at once) spreads its worlds over
-its actors, the per-method trial tasks run on further gangs as CPUs free up, and a frame's
-traffic between a task and its actors is the poses out and three numbers per follower back.
-
-Ray is an optional dependency: ``pip install 'lf-env[distributed]'``. On a cluster every node
-needs lf-env installed (the tasks import it); ``--address auto`` joins a running cluster,
-no address starts a local one with ``--jobs`` CPUs.
+``--engine ray`` runs each protocol's calibration and each method's trials as Ray tasks
+and joins them with :func:`lf_bench.report.assemble`, giving the local run's numbers
+(docs/benchmark.md, "Engines"). Ray is optional: ``pip install 'lf-env[distributed]'``.
 """
 
 from __future__ import annotations

@@ -1,11 +1,7 @@
 """Writing a run's files into its output folder so that nothing is lost or half-written.
 
-Everything is written into a temporary folder beside the target first and moved in when
-complete, the index file (``summary.json``, ``suite.json``) last: while the files are
-swapped in, the folder holds no index claiming it is complete, and an interrupted run leaves
-the previous index out (never a half-written one). Files an earlier run left in the folder
-that this run's kinds of output would have written (its stale calibrations, figures of
-methods no longer run) are removed, so the folder describes one run.
+Written into a temporary folder, moved in when complete, the index file last; stale files
+of an earlier run are removed (docs/benchmark.md, "Outputs").
 """
 
 from __future__ import annotations

@@ -1,20 +1,10 @@
 """The nominal controller of a protocol run: the scripted one, or a stable-baselines3 policy.
 
-``lf-bench reproduce --policy PATH.zip`` (``ProtocolConfig(policy=PATH)``) puts a trained
-SB3 model in the place of the formation controller: every method's shield filters its
-actions, in the calibration runs and in the trials, exactly as it filters the scripted
-controller's. The policy must act on the observation layout of the package's envs, the
-one it would have been trained on with ``LeaderFollower-v0`` or
-:class:`lf_env.sb3.SB3VecEnv` (and that ``examples/train_ppo_shielded.py`` writes):
-
-* observations ``Box(10,)``, :data:`lf_env.core.OBS_FIELDS` (x_hat, valid, IMU heading,
-  the predecessor's heading and control, setpoint), raw: no ``VecNormalize`` statistics;
-* actions ``Box(2,)`` [v, omega].
-
-In a chain every follower's observation goes through the same policy (parameter sharing).
-Actions are deterministic (``predict(..., deterministic=True)``) and clipped to the
-policy's action box, as SB3 does. Loading a policy sets torch to one thread: the policy is
-a small MLP on one batch per step, and a second thread only contends with the numpy world.
+``lf-bench reproduce --policy PATH.zip`` puts a trained SB3 model in the formation
+controller's place, in the calibration runs and the trials alike. The policy acts on the
+envs' raw observation ``Box(10,)`` (:data:`lf_env.core.OBS_FIELDS`, no ``VecNormalize``)
+and returns ``Box(2,)`` [v, omega]; every follower of a chain shares it, its actions are
+deterministic and clipped to its action box.
 """
 
 from __future__ import annotations
@@ -95,6 +85,7 @@ def load_policy(path: str) -> PolicyController:
         ) from None
     import torch
 
+    # A small MLP on one batch per step: a second thread only contends with the numpy world.
     torch.set_num_threads(1)
     errors = []
     for name in ALGORITHMS:

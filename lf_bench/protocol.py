@@ -1,17 +1,12 @@
 """The paper's protocol (docs/conventions.md §8) on the batched core and the batched shield.
 
-1. **Calibration**: ``calibration_runs`` independent runs of the closed loop under an
-   explicit *data-collection* method (default ``"nominal"``: the formation controller
-   filtered by the CBF on the raw estimate). Each follower's trajectory pair (x, x_hat) is
-   cut where its true state first leaves the safe set: after that the leader is lost and
-   the estimate no longer describes the same closed loop. Each follower gets its own
-   calibration: risk-aware Mondrian CP, plain Mondrian CP (one delta), and the global
-   baselines (one bound calibrated on the low-risk, or the high-risk, group only).
-2. **Test**: ``trials`` fresh seeds per method, all methods in ONE batched world (a row per
-   trial and method), the shield solving every row at once. A trial ends (and its row
-   freezes) at its first failure: a true safety violation (``h(x) < -safety_tol``) or a
-   step where the QP was not feasible.
-3. Metrics and figures come from the recorded arrays (lf_bench.metrics, figures).
+1. **Calibration**: ``calibration_runs`` runs of the closed loop under an explicit
+   collector (default ``"nominal"``, the CBF on the raw estimate), each follower's
+   (x, x_hat) cut where its true state first leaves the safe set, then every margin
+   method's calibration per follower.
+2. **Test**: ``trials`` fresh seeds per method, all methods in one batched world (a row
+   per trial and method); a row freezes at its first failure (a true violation beyond
+   ``safety_tol``, or an infeasible QP).
 """
 
 from __future__ import annotations

@@ -1,8 +1,5 @@
-"""One batched run of the protocol's closed loop and the arrays it records.
-
-:func:`rollout` runs B worlds at once (a method and a seed per row) under the batched
-shield and returns a :class:`Rollout`; :mod:`lf_bench.protocol` builds the calibration and
-the trials from such runs.
+"""One batched run of the protocol's closed loop (a method and a seed per row) and the arrays
+it records (:class:`Rollout`).
 """
 
 from __future__ import annotations

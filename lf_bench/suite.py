@@ -1,28 +1,8 @@
 """``lf-bench suite``: every method on every condition and seed, as one matrix.
 
-Each cell (condition x seed) is the whole protocol of :func:`lf_bench.report.run_reproduction`
-on that condition's world: calibration runs under the collector, every method's calibration,
-the test trials of every method on the same seeds. A cell's numbers depend only on its
-condition, seed and sizes, never on which process ran it or in which order, so the suite
-runs its cells in ``jobs`` processes and gives the same numbers for any ``jobs``.
-
-Outputs (:func:`write_suite`, written into a temporary folder and moved in, ``suite.json``
-last):
-
-* ``suite.json``: ``conditions[name]`` = ``{description, source, overrides, pipeline,
-  render, methods, scores}``; each method entry holds ``success_rate``, ``success_ci95``
-  (pooled over the seeds' trials), ``safety_rate`` (no true violation), ``failure_causes``
-  (counts), ``fallback_steps`` (follower-steps by the shield's fallback), ``mean_margin``,
-  ``quantiles`` (follower 1's group quantiles from high to low risk of the first seed, null
-  for a method without a margin; for a margin per barrier, the largest barrier's),
-  ``e_L_mean``, ``e_alpha_mean`` (over successful trials), ``coverage_by_group`` (pooled)
-  and ``per_seed``; ``scores`` summarises the collector's per-step and trajectory-level
-  scores by risk group;
-* ``suite.md``: the matrix, with the failure causes in the cells, and one table per
-  condition;
-* ``fig_suite_success.png`` (heatmap), ``fig_suite_margin_tracking.png`` (mean margin
-  against tracking error per condition), ``fig_suite_scores.png`` (score distributions by
-  risk group per condition).
+Each cell (condition x seed) is the whole protocol of :func:`lf_bench.report.run_reproduction`;
+its numbers do not depend on the process that ran it, so any ``jobs`` gives the same
+result. The files it writes: docs/benchmark.md ("Running it").
 """
 
 from __future__ import annotations

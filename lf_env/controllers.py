@@ -1,15 +1,10 @@
 """Scripted nominal policies: the feedback-linearising formation controller (eq:controller).
 
-u = g_z(x)^{-1} (K (z_d - z) - f_z(x, u_pred)), z = [L, alpha], with g_z, f_z the first two
-rows of g and f (docs/conventions.md §2). det g_z = -d / L, so g_z is invertible for d > 0, L > 0.
-The angle error is wrapped.
-
-:func:`formation_control` follows the argument policy of the pure math modules
-(:mod:`lf_env.geometry` states it; L <= 0 is an error in the setpoint too).
-:class:`FormationController` is a policy in the loop: it checks its offset and gains once,
-in ``__init__``, and the observation's shape at each call, and skips the value checks, so
-that NaN in an observation gives NaN actions (which the env rejects and a safety filter
-answers with its ``"stop_bad_input"`` fallback) instead of an exception inside a rollout.
+u = g_z(x)^{-1} (K (z_d - z) - f_z(x, u_pred)), z = [L, alpha] (docs/conventions.md §2).
+:func:`formation_control` follows the pure math's argument policy (:mod:`lf_env.geometry`).
+:class:`FormationController` checks its offset and gains once and skips the value checks
+per call, so NaN in an observation gives NaN actions (which the env rejects and a safety
+filter answers with its ``"stop_bad_input"`` fallback), never an exception in a rollout.
 """
 
 from __future__ import annotations

@@ -1,16 +1,8 @@
 """Pure, batched dynamics: unicycle integration, relative kinematics (docs/conventions.md §2).
 
-The relative kinematics are control affine, ``x_dot = f(x, u_leader) + g(x) u_follower``,
-with x = [L, alpha, phi], u = [v, omega]. The third row of the paper's eq:dynamic_system
-omits the ``-omega_follower`` term that differentiating ``phi = beta - theta_f`` gives; this
-module uses the corrected row. The paper's row is available only through the clearly named
-``paper_phi_row=True`` option, for comparison.
-
-Arguments follow the policy :mod:`lf_env.geometry` states (zero or more broadcasting leading
-axes, lists, ints and any float precision; ValueError naming the argument for a wrong shape,
-NaN or inf, L <= 0, or a camera offset or time step that is not a finite number > 0;
-``check_values=False`` checks dtypes and shapes only). The angles alpha and phi enter only
-through sin and cos, so they need no wrapping; integrated headings are wrapped to [-pi, pi).
+``x_dot = f(x, u_leader) + g(x) u_follower`` with the corrected third row of the paper's
+eq:dynamic_system (``paper_phi_row=True`` gives the paper's, for comparison only).
+Arguments follow the policy :mod:`lf_env.geometry` states.
 """
 
 from __future__ import annotations

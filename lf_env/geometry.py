@@ -1,30 +1,14 @@
 """Pure geometry: world poses <-> relative state x = [L, alpha, phi] (docs/conventions.md §2).
 
-Conventions (batched over leading axes, angles in rad, lengths in m):
-
-* a pose is ``[..., 3] = [x, y, theta]`` in the world frame;
-* the camera sits ``camera_offset_m`` = d ahead of the follower's centre:
-  ``c = p_f + d [cos theta_f, sin theta_f]``;
-* beta is the world bearing of the leader's centre seen from the camera;
-* ``L = |p_l - c|``, ``phi = wrap(beta - theta_f)`` (where the leader is in the image,
-  positive to the left of the optical axis), ``alpha = wrap(theta_l - beta)``,
-  so that ``alpha + phi = theta_l - theta_f`` (mod 2 pi).
-
-Argument policy (the same in :mod:`lf_env.dynamics`, :mod:`lf_env.safe_set` and
-:func:`lf_env.controllers.formation_control`): arrays may be numpy arrays or lists of ints
-or floats of any precision, with zero or more leading axes that broadcast between the
-arguments (one pose of shape ``(3,)`` gives what ``pose[None]`` gives, without the axis);
-results are float64. A last axis of the wrong size, leading axes that do not broadcast, a
-NaN or infinite entry, a state with L <= 0, and a camera offset that is not a finite number
-> 0 raise ValueError naming the argument, what was expected and what was received.
-:func:`relative_state` also raises when the leader's centre is exactly at the camera
-(L = 0: the bearings are undefined). Input angles may be any real number; output angles
-are wrapped to [-pi, pi). With ``check_values=False`` (the batched world's hot path, whose
-states are valid by construction) only dtypes and shapes are checked, in O(1).
-
-:func:`wrap_angle` is the one exception: an elementwise map on angles of any shape, used on
-estimates in which NaN marks a missing value, it passes NaN through (and maps +-inf to NaN)
-as numpy's own trigonometric functions do.
+Argument policy of the pure math (:mod:`lf_env.dynamics`, :mod:`lf_env.safe_set`,
+:func:`lf_env.controllers.formation_control`): arrays or lists of ints or floats, with zero
+or more leading axes that broadcast between the arguments (a pose of shape ``(3,)`` gives
+what ``pose[None]`` gives, without the axis); results are float64; input angles may be any
+real number, output angles are wrapped to [-pi, pi). A last axis of the wrong size, leading
+axes that do not broadcast, a NaN or inf entry, a state with L <= 0 and a camera offset that
+is not a finite number > 0 raise ValueError naming the argument, what was expected and what
+was received. ``check_values=False`` (the world's hot path) checks dtypes and shapes only.
+:func:`wrap_angle` alone passes NaN through (NaN marks a missing estimate).
 """
 
 from __future__ import annotations

@@ -33,6 +33,7 @@ __all__ = [
     "LeaderFollowerEnv",
     "LeaderFollowerVectorEnv",
     "follower_info",
+    "follower_infos",
     "follower_observation_space",
 ]
 
@@ -51,30 +52,37 @@ def follower_observation_space(config: WorldConfig) -> spaces.Box:
     return spaces.Box(low, high, dtype=np.float32)
 
 
-def follower_info(snap: Snapshot, b: int, i: int) -> dict[str, Any]:
-    """Ground truth and diagnostics of follower ``i`` in world ``b`` (see the env docstring)."""
+def follower_infos(snap: Snapshot, i: int) -> dict[str, np.ndarray]:
+    """Follower ``i``'s info of every world, each entry with a leading ``[B]`` axis (views)."""
     return {
-        "x_true": snap.x_true[b, i].copy(),
-        "x_hat": snap.x_hat[b, i].copy(),
-        "estimate_valid": bool(snap.detected[b, i]),
-        "steps_since_detection": int(snap.steps_since_detection[b, i]),
-        "estimate_age_s": float(snap.estimate_age_s[b, i]),
-        "frame_time_s": float(snap.frame_time_s[b, i]),
-        "broadcast_age_steps": int(snap.broadcast_age_steps[b, i]),
-        "u_pred": snap.u_pred[b, i].copy(),
-        "pose": snap.poses[b, i + 1].copy(),
-        "predecessor_pose": snap.poses[b, i].copy(),
-        "barriers": snap.barriers[b, i].copy(),
-        "h": float(snap.h[b, i]),
-        "safe": bool(snap.safe[b, i]),
-        "risk_group": int(snap.risk_group[b, i]),
-        "cost": float(snap.cost[b, i]),
-        "action_clipped": bool(snap.action_clipped[b, i]),
-        "applied_action": snap.applied[b, i + 1].copy(),
-        "setpoint": snap.setpoint[b].copy(),
-        "regime": int(snap.regime[b]),
-        "time_s": float(snap.time_s[b]),
+        "x_true": snap.x_true[:, i],
+        "x_hat": snap.x_hat[:, i],
+        "estimate_valid": snap.detected[:, i],
+        "steps_since_detection": snap.steps_since_detection[:, i],
+        "estimate_age_s": snap.estimate_age_s[:, i],
+        "frame_time_s": snap.frame_time_s[:, i],
+        "broadcast_age_steps": snap.broadcast_age_steps[:, i],
+        "u_pred": snap.u_pred[:, i],
+        "pose": snap.poses[:, i + 1],
+        "predecessor_pose": snap.poses[:, i],
+        "barriers": snap.barriers[:, i],
+        "h": snap.h[:, i],
+        "safe": snap.safe[:, i],
+        "risk_group": snap.risk_group[:, i],
+        "cost": snap.cost[:, i],
+        "action_clipped": snap.action_clipped[:, i],
+        "applied_action": snap.applied[:, i + 1],
+        "setpoint": snap.setpoint,
+        "regime": snap.regime,
+        "time_s": snap.time_s,
     }
+
+
+def follower_info(snap: Snapshot, b: int, i: int) -> dict[str, Any]:
+    """Follower ``i``'s info in world ``b``: Python scalars and array copies (keys: the env
+    docstring's Info)."""
+    infos = follower_infos(snap, i)
+    return {k: v[b].item() if v.ndim == 1 else v[b].copy() for k, v in infos.items()}
 
 
 class LeaderFollowerEnv(WorldView, gym.Env):
@@ -301,29 +309,7 @@ class LeaderFollowerVectorEnv(WorldView, gym.vector.VectorEnv):
         return self._snap.obs[:, 0].astype(np.float32)
 
     def _infos(self) -> dict[str, np.ndarray]:
-        s = self._snap
-        infos = {
-            "x_true": s.x_true[:, 0],
-            "x_hat": s.x_hat[:, 0],
-            "estimate_valid": s.detected[:, 0],
-            "steps_since_detection": s.steps_since_detection[:, 0],
-            "estimate_age_s": s.estimate_age_s[:, 0],
-            "frame_time_s": s.frame_time_s[:, 0],
-            "broadcast_age_steps": s.broadcast_age_steps[:, 0],
-            "u_pred": s.u_pred[:, 0],
-            "pose": s.poses[:, 1],
-            "predecessor_pose": s.poses[:, 0],
-            "barriers": s.barriers[:, 0],
-            "h": s.h[:, 0],
-            "safe": s.safe[:, 0],
-            "risk_group": s.risk_group[:, 0],
-            "cost": s.cost[:, 0],
-            "action_clipped": s.action_clipped[:, 0],
-            "applied_action": s.applied[:, 1],
-            "setpoint": s.setpoint,
-            "regime": s.regime,
-            "time_s": s.time_s,
-        }
+        infos = follower_infos(self._snap, 0)
         # Gymnasium's vector-info convention: "_key" marks which worlds carry "key" (all);
         # one all-True mask, made once, serves every key of every step.
         present = self._present

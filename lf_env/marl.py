@@ -1,18 +1,8 @@
 """Multi-agent RL on the chain: the followers as the agents, the scripted leader hidden.
 
-:class:`FollowersOnly` wraps the PettingZoo parallel env (or any wrapper of it, such as
-``safety_filters.ParallelSafetyFilterWrapper``) so that its agents are ``follower_1`` ...
-``follower_N`` alone, all with the same spaces: what a parameter-shared policy and
-SuperSuit's ``pettingzoo_env_to_vec_env_v1`` need. The scripted leader
-(``leader_mode="scripted"``, action space ``Discrete(1)``) still drives; the wrapper passes
-its only action, 0. ``lf_env.sb3.pettingzoo_vec_env`` turns it into a stable-baselines3
-``VecEnv`` of worlds x followers::
-
-    from lf_env import leader_follower_v0
-    from lf_env.marl import FollowersOnly
-
-    env = FollowersOnly(leader_follower_v0.parallel_env(num_followers=2))
-    obs, infos = env.reset(seed=0)          # {"follower_1": ..., "follower_2": ...}
+:class:`FollowersOnly` leaves ``follower_1`` ... ``follower_N`` as the agents, all with the
+same spaces (what a parameter-shared policy and SuperSuit need), and passes the scripted
+leader its only action, 0; :func:`lf_env.sb3.pettingzoo_vec_env` makes an SB3 ``VecEnv`` of it.
 """
 
 from __future__ import annotations

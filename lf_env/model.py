@@ -1,13 +1,10 @@
 """The leader-follower model as the control-affine system a safety filter works with.
 
-:class:`LeaderFollowerModel` satisfies the protocol of
-:class:`safety_filters.shield.ControlAffineModel` (``f``, ``g``, ``barriers``,
-``barrier_jacobian``, ``lipschitz``, ``u_min``, ``u_max``) without importing safety_filters.
-Its methods are the filter's hot path: they check dtypes and shapes (ValueError) but not
-values, so that a bad estimate reaches the filter, which answers it with a reported fallback
-rather than an exception inside a step: NaN in gives NaN out, and a state with L <= 0 gives
-NaN rows in ``f``, ``g`` and the Lie derivatives (the barriers stay finite: negative h_1).
-Use :mod:`lf_env.dynamics` and :mod:`lf_env.safe_set` to check values.
+:class:`LeaderFollowerModel` satisfies :class:`safety_filters.shield.ControlAffineModel`
+without importing safety_filters. Its methods are the filter's hot path: they check dtypes
+and shapes but not values, so a bad estimate reaches the filter, which answers it with a
+reported fallback (NaN in gives NaN out; L <= 0 gives NaN rows in ``f``, ``g`` and the Lie
+derivatives). Use :mod:`lf_env.dynamics` and :mod:`lf_env.safe_set` to check values.
 """
 
 from __future__ import annotations

@@ -1,10 +1,8 @@
-"""The paper's settings, written once (Section V of "Formation-Aware Adaptive Conformalized
-Perception for Safe Leader-Follower Multi-Robot Systems").
+"""The paper's settings (Section V of "Formation-Aware Adaptive Conformalized Perception for
+Safe Leader-Follower Multi-Robot Systems"), written once.
 
-The world's configuration (:mod:`lf_env.config`), the model's recommended CBF gain
-(:class:`lf_env.model.LeaderFollowerModel`), lf-bench's protocol and CLI and the perception
-analysis read these, so a value is changed in one place. Values the paper does not give
-(the control rate, the scenario's geometry) are lf-env's own and live with their configs.
+The configs, the model's CBF gain, lf-bench and the perception analysis read these; values
+the paper does not give are lf-env's own and live with their configs.
 """
 
 from __future__ import annotations

@@ -1,10 +1,8 @@
 """Counter-based random numbers, so that a world's noise does not depend on its batch.
 
-Each world owns a 64-bit key; a draw is a pure hash of (key, step counter, stream id,
-element index). World b of a batch therefore sees exactly the numbers a lone world with
-the same key sees, whatever the batch size and whatever the other worlds do. The hash is
-SplitMix64's finaliser, which passes BigCrush as a generator of its counter; that is ample
-for simulation noise and it vectorises in plain numpy.
+A draw is a pure hash (SplitMix64's finaliser) of (the world's 64-bit key, step counter,
+stream id, element index): world b of a batch sees exactly what a lone world with the same
+key sees.
 """
 
 from __future__ import annotations

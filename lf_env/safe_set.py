@@ -1,16 +1,9 @@
-"""Pure, batched barriers of the perception-safe set (docs/conventions.md §3).
+"""Pure, batched barriers of the perception-safe set and its risk groups (docs/conventions.md
+§3-4).
 
-C = {D_min <= L <= D_max, |phi| <= psi_max}, with
-``h_1 = L - D_min``, ``h_2 = D_max - L``, ``h_3 = phi + psi_max``, ``h_4 = psi_max - phi``.
-phi is an angle: the barriers use it wrapped to [-pi, pi), so phi and phi + 2 pi k are the
-same bearing and give the same barriers. Each barrier is affine in x (in wrapped phi), so
-its gradient is constant and its Lipschitz constant in the Euclidean norm of x is exactly 1
-(L_h = 1). h_3 and h_4 jump at phi = +-pi, far outside C; their minimum does not.
-
-Arguments follow the policy :mod:`lf_env.geometry` states (a state ``[..., 3]`` with zero or
-more leading axes, lists, ints and any float precision; ValueError naming the argument for
-a wrong shape, NaN or inf, L <= 0 or a ``safe_set`` that is not a
-:class:`~lf_env.config.SafeSetConfig`; ``check_values=False`` checks dtypes and shapes only).
+``h_1 = L - D_min``, ``h_2 = D_max - L``, ``h_3 = phi + psi_max``, ``h_4 = psi_max - phi``,
+on phi wrapped to [-pi, pi); each is affine with a unit gradient (L_h = 1). Arguments follow
+the policy :mod:`lf_env.geometry` states.
 """
 
 from __future__ import annotations

@@ -1,12 +1,8 @@
 """stable-baselines3's ``VecEnv`` over a native Gymnasium vector env: B worlds, one call.
 
-:class:`SB3VecEnv` gives SB3's ``VecEnv`` API (``step_async``/``step_wait``, same-step
-autoreset with ``terminal_observation``, infos as a list of dicts) to a vector env that
-batches its worlds itself, such as :class:`lf_env.gym_env.LeaderFollowerVectorEnv` (shielded
-or not), so PPO collects every world in one batched step; what SB3 sees equals a
-``DummyVecEnv`` of ``gym.make`` envs with the same seeds (``tests/test_sb3.py``).
-:func:`pettingzoo_vec_env` does the same for a PettingZoo chain whose followers share a
-policy. Needs stable-baselines3 (``pip install 'lf-env[rl]'``); the README shows PPO on it.
+:class:`SB3VecEnv` gives what a ``DummyVecEnv`` of ``gym.make`` envs with the same seeds
+gives, with every world in one batched step; :func:`pettingzoo_vec_env` does the same for a
+PettingZoo chain whose followers share a policy. Needs ``pip install 'lf-env[rl]'``.
 """
 
 from __future__ import annotations

@@ -1,20 +1,8 @@
 """The oval race track, the leader's script on it, setpoints and initial states.
 
-The leader drives a counter-clockwise oval: a straight, a half circle, a straight, a half
-circle. Its script is a sequence of :class:`~lf_env.config.Segment` (piecewise-constant
-leader control and formation setpoint), chosen to induce the paper's three regimes:
-
-1. *low risk*: the first straight, setpoint alpha_d = 0: the follower sits directly behind
-   the leader, which is near the image centre;
-2. *medium risk*: the first half circle: sustained turning puts the leader between the
-   image centre and its edge;
-3. *high risk*: the second straight with alpha_d beyond psi_max: in steady straight motion
-   phi settles at -alpha_d, so the nominal controller pushes the leader out of the image
-   and only the safety filter keeps it in (the safe set binds);
-4. back to low risk on the second half circle.
-
-A per-episode speed factor s scales the leader's speed and yaw rate and shortens time by
-1/s, so the path is the same oval for every speed. Everything here is pure and batched.
+The script's segments induce the paper's low-, medium- and high-risk regimes
+(docs/conventions.md §8, "The scenario"); a per-episode speed factor rescales time, not the
+path. Pure and batched.
 """
 
 from __future__ import annotations

@@ -1,28 +1,9 @@
-"""Measurement models of the surrogate estimator: surrogate camera perception, IMU, broadcast.
+"""Measurement models of the surrogate estimator: camera perception, IMU, broadcast.
 
-The surrogate reproduces the *mechanisms* that make a camera pipeline's error
-heteroscedastic (docs/conventions.md §9) instead of painting a formula on |phi|:
-
-* **The image edge cuts the leader.** The leader subtends the angular interval
-  ``[phi - a, phi + a]`` with ``a = atan(w / L)`` (w its half width). Only the part inside
-  ``[-psi_max, psi_max]`` is seen. The bounding-box centre is the centre of the *visible*
-  part, so once the leader is cut (``|phi| > psi_max - a``) the bearing is biased toward
-  the image centre: the estimate claims more margin than there is. A cut box also gives
-  the classifier less to go on: a wider spread and more misclassifications. Below a
-  minimum visible fraction nothing is detected and the estimate is flagged invalid
-  (the last valid estimate is held).
-* **Bearing classes.** The classifier outputs one of ``num_bearing_bins`` uniform bins over
-  the FOV; the estimate is the bin centre (quantisation error up to half a bin).
-* **Range from depth.** Range noise grows with L^2 (RGB-D depth noise); a cut box mixes in
-  background pixels and biases the range upward; a z-depth estimator (``range_z_depth``,
-  the paper's) is short by cos(phi); ``range_bias_m`` is a constant offset.
-* **Correlation in time.** Noise processes are AR(1) with coefficient ``correlation`` per
-  control step (tracker state, motion blur), so trajectory-level scores differ from
-  per-step ones.
-* **Heading.** alpha_hat = wrap(theta_pred_broadcast - theta_imu - phi_hat) (docs/conventions.md §2
-  sign), with IMU noise on both headings.
-
-All functions are pure and batched; random draws come in as arguments.
+They reproduce the mechanisms behind a camera pipeline's heteroscedastic error (the image
+edge cutting the leader, bearing classes, range noise growing with L^2, AR(1) correlation
+in time), described in docs/estimation.md ("The surrogate's error model"). Pure and
+batched; random draws come in as arguments.
 """
 
 from __future__ import annotations

@@ -1,16 +1,7 @@
 """What the views of the world share: the Gymnasium env, the vector env, the PettingZoo env.
 
-One copy each of: the configuration from ``config`` or keyword overrides, the constructor
-opening (configuration, render mode, world), the follower's action box, the top-view
-render, and the episode-order errors (:class:`ResetNeeded`). Actions are checked by the
-world's one check (:func:`lf_env.core.check_action`); a view only arranges its caller's
-actions in the world's layout.
-
-Episode order, the same in every env of the package: ``step()``, ``render()`` and
-``state()`` before the first ``reset()`` raise :class:`ResetNeeded`, and so does ``step()``
-after the episode ended (terminated or truncated) without a ``reset()``, except in the
-vector env, which resets an ended world itself (autoreset). After a reset, ``render()``
-returns the frame of the render mode (``None`` for ``render_mode=None``).
+The configuration from ``config`` or keyword overrides, the opening of the world, the
+action box, the top-view render, and the episode-order errors (:class:`ResetNeeded`).
 """
 
 from __future__ import annotations

@@ -1,28 +1,10 @@
 """The bearing classifier: a small ConvNeXt-style network in plain torch.
 
-The paper classifies the follower bearing phi into 21 uniform bins over the FOV with a
-ConvNeXt and takes the predicted bin's centre as phi_hat. This is the same idea sized for
-a CPU at 96 x 72: a patchify stem, three stages of ConvNeXt blocks (depthwise 7 x 7
-convolution, LayerNorm, inverted-bottleneck MLP with GELU, layer scale, residual) with
-LayerNorm + strided-convolution downsampling between them, and a head that keeps the
-horizontal layout (average over rows into a few columns) because bearing is a horizontal
-position. An extra input channel holds the normalised column coordinate (CoordConv), so
-the network need not infer absolute position from padding alone. The network is fully
-convolutional up to an adaptive pooling, so any resolution works (224 x 224 too).
-
-Bins and centres come from :func:`lf_env.sensors.bearing_bin_centers`; the label of an
-image is the bin of its true phi clipped to the FOV (a leader beyond the edge is labelled
-with the edge bin: a bin centre cannot lie outside the image).
-
-Chains: a network with ``num_types`` = 2 is told which predecessor to look for (0 the
-leader's ROSbot, 1 a follower's Jackal, :data:`perception.detector.PREDECESSOR_TYPES`)
-through a fifth input plane (-1 or +1), so one network serves every follower of a chain,
-also when both robots, or two Jackals, are in view. Weights are saved with a sha256
-sidecar and verified at load (:mod:`perception.weights_file`). The shipped weights
-(:data:`SHIPPED`): ``bearing_net.pt`` (96 x 72, both types), ``bearing_net_224.pt``
-(224 x 224, both types, the paper's input size) and ``bearing_net_v1.pt`` (96 x 72, the
-leader only, primitive scene: the network the surrogate presets were fitted with);
-:func:`default_weights` picks by resolution.
+phi is classified into ``num_classes`` uniform bins over the FOV
+(:func:`lf_env.sensors.bearing_bin_centers`), phi_hat is the predicted bin's centre; a
+label is the bin of the true phi clipped to the FOV. With ``num_types`` = 2 an input plane
+says which predecessor to look for (ROSbot or Jackal), so one network serves a whole chain.
+Architecture and the shipped weights: perception/README.md and docs/camera.md.
 """
 
 from __future__ import annotations

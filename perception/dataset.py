@@ -1,39 +1,8 @@
 """Render a labelled dataset of predecessor images for the bearing network and the detector.
 
-``python -m perception.dataset --out DIR --n N [--scene mixed] [--with-seg]`` writes
-
-* ``DIR/rgb.npy``: ``[N, H, W, 3]`` uint8 camera images (noisy, randomised appearance);
-* ``DIR/labels.npz``: ``x`` ``[N, 3]`` the true relative state [L, alpha, phi] of the
-  *target* (the camera's predecessor), ``type`` ``[N]`` its look (0 the leader's ROSbot, 1 a
-  follower's Jackal, :data:`lf_env.bullet.config.ROBOT_TYPES`), ``cls`` ``[N]`` bearing
-  classes (phi clipped to the FOV), ``visible_px`` ``[N]`` target pixels in the
-  segmentation, ``mask_box`` ``[N, 4]`` their bounding box (-1 if none), ``ahead`` ``[N]``
-  the robot in front of the target (0 none, 1 a ROSbot, 2 a Jackal, as in a chain),
-  ``x_ahead`` ``[N, 3]`` its relative state from the camera (NaN if none), ``style``
-  ``[N]`` the scene style (index into :data:`lf_env.bullet.config.SCENE_STYLES`),
-  ``detected`` ``[N]`` whether the colour detector finds the target, ``det_box`` ``[N, 4]``;
-* ``DIR/seg.npy`` (with ``--with-seg``): ``[N, H, W]`` uint8 ground-truth labels per pixel,
-  0 background, 1 ROSbot, 2 Jackal (the target, when it is one), 3 a Jackal farther ahead
-  (the target's own predecessor, as a chain shows it behind the camera's predecessor),
-  from the renderer's segmentation; the learned detector trains on them;
-* ``DIR/depth.npy`` (with ``--with-depth``): ``[N, H, W]`` float16 measured depth, m;
-* ``DIR/meta.json``: the command, seed, image size, bins, scene and sampling ranges.
-
-Sampling (what a chain's cameras see): the camera's follower stands somewhere on or near
-the oval track (lateral offset and heading jitter, so the background varies like in the
-closed loop); the target is a ROSbot (what follower 1 sees) or, with probability
-``p_follower_target``, a Jackal (what follower k >= 2 sees), placed at a relative state
-with L ~ U(l_min, l_max), phi ~ U(-psi_max - beyond, psi_max + beyond) (across AND beyond
-the FOV: partly visible targets at the image edge are where the error matters) and alpha
-mostly in +-alpha_spread, sometimes anywhere. A Jackal target has, with probability
-``p_ahead``, its own predecessor in front of it, as in a chain (a Jackal with
-probability ``p_ahead_jackal``, else the ROSbot), at a relative state from the target's
-camera with L ~ U(ahead_l_range_m), |phi| <= ahead_phi_rad, |alpha| <= ahead_alpha_rad: the
-camera then sees two robots, possibly two Jackals, and must report its predecessor.
-Every image has its own randomised appearance (lighting, colours) and RGB-D noise.
-Chunks of ``CHUNK`` samples have independent seeds spawned from ``--seed``; with
-``--scene mixed`` even chunks are rendered in the realistic scene and odd ones in the
-primitive scene. The dataset does not depend on ``--workers``.
+``python -m perception.dataset --out DIR --n N [--scene mixed] [--with-seg]``; the files it
+writes and how it samples a chain's views: perception/README.md ("Datasets, training and
+evaluation").
 """
 
 from __future__ import annotations

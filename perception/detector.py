@@ -1,21 +1,11 @@
 """Predecessor detection on the RGB image: colour segmentation in HSV and the largest blob.
 
-A real image method, not the simulator's segmentation: a pixel is a candidate when its hue
-is within ``hue_tol_deg`` of the predecessor type's colour (:data:`TYPE_TARGETS`: the
-ROSbot's saturated red, the Jackal's yellow), and it is saturated and bright enough; the
-box is the bounding box of the largest 8-connected candidate blob. Works batched on
-``[B, H, W, 3]`` uint8 images (numpy + scipy.ndimage, no torch). This is the fast
-baseline; :mod:`perception.detector_net` is the learned detector, with the same output
-(:class:`Detections`, through :func:`detect_mask`).
-
-Box convention: ``(u0, v0, u1, v1)`` in pixels, ``u`` the column and ``v`` the row, with
-``u1``/``v1`` exclusive (one past the last pixel), so the box's continuous centre is
-``((u0 + u1) / 2, (v0 + v1) / 2)`` in the image coordinates of
-:mod:`lf_env.bullet.camera`.
-
-Where it fails, and why that matters: when the leader is partly outside the image, the
-box is cut at the image border, so its centre is biased toward the image centre (docs/conventions.md
-§9). When too few pixels remain (``min_area_px``), nothing is detected.
+The fast baseline (numpy + scipy, batched ``[B, H, W, 3]`` uint8): a pixel is a candidate
+when its hue is near the predecessor type's colour (:data:`TYPE_TARGETS`) and it is
+saturated and bright enough; the box is that of the largest 8-connected blob. Boxes are
+``(u0, v0, u1, v1)`` in pixels, ``u`` the column, ``u1``/``v1`` exclusive, in the image
+coordinates of :mod:`lf_env.bullet.camera`. A leader cut by the image border gives a box
+whose centre is biased toward the image centre (docs/conventions.md §9).
 """
 
 from __future__ import annotations

@@ -1,26 +1,10 @@
 """The learned detector: a small encoder-decoder that labels each pixel, in plain torch.
 
-The network predicts, for every pixel, background, ROSbot, the predecessor Jackal, or a
-Jackal farther ahead (:data:`perception.detector.PREDECESSOR_TYPES`; the last class is a
-chain's: behind the camera's predecessor the camera often sees the predecessor's own
-predecessor, in line, and a detector of types alone merges the two into one box). It is
-trained on rendered images with the renderer's ground-truth masks
-(``python -m perception.dataset --with-seg``, ``python -m perception.train_detector``). A
-detection of type k is then the largest 8-connected blob of pixels labelled k
-(:func:`perception.detector.detect_mask`, as for the colour detector), so the box, its
-centre and the range box behave like the HSV baseline's but cover the whole robot (the
-Jackal's black chassis too, not only its yellow fenders) and do not depend on a colour
-window.
-
-Architecture (about 60k parameters): a stride-2 stem and two stride-2 stages of 3 x 3
-convolutions with BatchNorm and ReLU (the last one dilated, for context), a decoder that
-upsamples twice with skip connections back to half resolution, and a 1 x 1 head; the
-logits are upsampled bilinearly to the input size. Images of another size than
-the training one are resized to the training width (the cameras share the horizontal
-field of view, so the objects keep their size in pixels) and the logits resized back.
-
-Weights are saved with a sha256 sidecar and verified at load, exactly as the bearing
-network's (:mod:`perception.weights_file`): ``weights/detector_net.pt`` is shipped.
+Classes: background, ROSbot, the predecessor Jackal and a Jackal farther ahead
+(:data:`perception.detector.PREDECESSOR_TYPES`). A detection of type k is the largest
+8-connected blob of pixels labelled k (:func:`perception.detector.detect_mask`, shared with
+the colour detector). Architecture and training: docs/camera.md ("The learned detector");
+weights as the bearing network's (:mod:`perception.weights_file`).
 """
 
 from __future__ import annotations

@@ -1,21 +1,8 @@
 """Evaluate the real pipeline on held-out renders: bearing, range and detection, by band.
 
 ``python -m perception.evaluate --data DIR --out OUT [--detector net|hsv] [--weights W]``
-
-``DIR`` is a dataset of :mod:`perception.dataset` rendered with ``--with-depth`` (and
-``--with-seg`` for nothing more than the record) from a seed the networks were not
-trained on. The whole pipeline (:class:`perception.pipeline.PerceptionPipeline`: detector,
-bearing network, range from depth) runs on every image with the image's predecessor type,
-as each follower of a chain would, and the report (``OUT/evaluation.json``, a Markdown
-table ``OUT/evaluation.md`` and ``OUT/bearing_error_by_band.png``) gives
-
-* per predecessor type and |phi| band: images, detection rate, bearing-bin accuracy
-  among the detected, mean |phi_hat - phi|, mean error toward the image centre, and the
-  mean absolute range error of the fully visible targets;
-* the detector's IoU, hit, miss and false-detection rates by distance and |phi| band
-  (:mod:`perception.metrics`) for the pipeline's detector;
-* the figure: histograms of phi_hat - phi per |phi| band (the analogue of the paper's
-  heteroscedasticity figure, from the real pipeline rather than from a network alone).
+on a dataset rendered ``--with-depth``; what the report holds: perception/README.md
+("Datasets, training and evaluation").
 """
 
 from __future__ import annotations

@@ -1,20 +1,8 @@
 """Detection quality: box IoU, miss and false-detection rates, by distance and |phi| band.
 
-Pure numpy. Used by the detector's training report (:mod:`perception.train_detector`) and
-by the evaluation of whole pipelines (:mod:`perception.evaluate`), for the learned detector
-and the colour baseline alike.
-
-Definitions (per image, against the target's ground-truth mask box):
-
-* a *positive* is an image whose target shows at least ``min_visible_px`` pixels; its
-  detection is *missed* when the detector returns nothing, and a *hit* when the box's IoU
-  with the mask box is at least 0.5; ``iou`` is the mean IoU over the positives that were
-  detected (a detection of the wrong robot counts, with its low IoU);
-* a *negative* is an image in which neither the target nor another robot of its type is in
-  view; a detection there is a *false detection* (a distractor). Where only another robot
-  of the target's type is in view (a chain's farther Jackal), a detection is counted
-  apart, as ``other_same_type_rate``: a detector of types cannot tell which Jackal is the
-  predecessor, and the pipeline then reports the one it sees.
+Pure numpy, for the learned detector and the colour baseline alike; the definitions of a
+positive, a hit, a miss and a false detection are in perception/README.md ("Detection
+quality").
 """
 
 from __future__ import annotations

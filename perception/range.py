@@ -1,18 +1,9 @@
-"""Range from the depth image: mean depth inside the leader's box (the paper) and variants.
+"""Range from the depth image: mean depth in the predecessor's box (the paper) and variants.
 
-Depth images hold **z-depth**, the distance along the optical axis, not the distance from
-the camera: a point at bearing phi and horizontal distance r has ``z = r cos(phi)``. The
-paper's estimate, the mean depth in the box, is therefore short by the factor cos(phi)
-away from the image centre (6 % at the FOV edge, psi_max = 0.76 rad) and it measures the
-leader's visible *surface*, not its centre. :func:`range_from_depth` offers both
-corrections (``euclidean``: divide by cos(phi_hat); ``surface_offset_m``: add the distance
-from the visible surface to the body's centre); ``perception/README.md`` reports which
-is better, measured.
-
-Missing depth pixels (value 0.0, or NaN) are ignored. The box mean is computed with
-summed-area tables, batched, without a Python loop over images. :func:`mask_median_depth`
-is the median over the detection's own pixels instead of a box: a box around a robot with
-a mast or wheels holds background, whose depth drags a mean far behind the robot.
+Depth images hold z-depth (``z = r cos(phi)``), and a box mean measures the visible surface,
+not the centre: :func:`range_from_depth` offers both corrections, :func:`mask_median_depth`
+the median over the detection's own pixels (perception/README.md, "Range", measures them).
+Missing depth pixels (0.0 or NaN) are ignored.
 """
 
 from __future__ import annotations

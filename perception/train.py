@@ -1,22 +1,8 @@
 """Train the bearing classifier on a rendered dataset.
 
-``python -m perception.train --data DIR --epochs E --out perception/weights/bearing_net.pt``
-
-* uses the images in which the target (the camera's predecessor) shows at least
-  ``--min-visible`` pixels (the pipeline asks the network only when a detector found it),
-  split 80/10/10 into train/validation/test by a seeded permutation;
-* a dataset with Jackal targets (a chain's) gives a network of two predecessor types, told
-  which one to look for by an input plane (:class:`perception.bearing_net.NetConfig`);
-* loss: cross-entropy against soft labels, a Gaussian over the bins around the true
-  (FOV-clipped) phi with a std of half a bin, so that a neighbouring bin costs less than a
-  far one (the classes are ordered);
-* augmentation: horizontal flips (phi -> -phi, class k -> K-1-k; the principal point is
-  the image centre, so a mirrored image is the mirrored pose);
-* AdamW with a one-cycle schedule, ``torch.set_num_threads(--threads)`` (2 by default);
-* keeps the epoch with the best validation accuracy, then reports the test accuracy, the
-  within-one-bin accuracy and the mean absolute bearing error by |phi| band, overall and
-  per predecessor type and scene style, and writes the weights and a JSON of the metadata
-  (with its sha256) beside them.
+``python -m perception.train --data DIR --epochs E --out perception/weights/bearing_net.pt``;
+its split, loss, augmentation and report: perception/README.md ("Datasets, training and
+evaluation").
 """
 
 from __future__ import annotations

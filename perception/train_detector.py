@@ -1,22 +1,8 @@
 """Train the learned detector on a rendered dataset with ground-truth masks.
 
 ``python -m perception.train_detector --data DIR --epochs E --out weights/detector_net.pt``
-
-* the dataset needs ``seg.npy`` (``python -m perception.dataset --with-seg``): the
-  per-pixel labels 0 background, 1 ROSbot, 2 Jackal of every robot in view;
-* split 80/10/10 into train/validation/test by the seeded permutation of the bearing
-  network's training (:func:`perception.train.split_indices`);
-* classes: background, ROSbot, the predecessor Jackal, and a Jackal farther ahead (a
-  chain's: the network learns to label the nearest Jackal as the predecessor, so that two
-  Jackals in line do not merge into one box); loss: per-pixel cross-entropy, robot pixels
-  weighted ``--fg-weight`` (they are a few per cent of an image); augmentation: horizontal
-  flips;
-* AdamW with a one-cycle schedule (the loop of :func:`perception.train.fit_loop`), the epoch
-  with the best validation hit rate kept;
-* reports, on the test split, the box IoU, hit and miss rates and false detections of the
-  predecessor's detection (:mod:`perception.metrics`), by distance and |phi| band, per
-  predecessor type, for this network and for the colour baseline on the same images, and
-  writes the weights with their sha256 sidecar.
+(a dataset rendered ``--with-seg``); its classes, loss and report: perception/README.md
+("Datasets, training and evaluation").
 """
 
 from __future__ import annotations

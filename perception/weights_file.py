@@ -1,17 +1,7 @@
-"""Checksummed weights files: one ``.pt`` and the JSON sidecar that proves it intact.
+"""Checksummed weights files: a ``.pt`` and the JSON sidecar (its sha256) that proves it intact.
 
-Every network of this package (:mod:`perception.bearing_net`,
-:mod:`perception.detector_net`) saves and loads its weights through here, so they load and
-fail the same way:
-
-* :func:`save_checked` writes ``torch.save(payload)`` and a sidecar (``net.pt`` ->
-  ``net.json``) recording the file's sha256 as ``weights_sha256``, then the network's
-  metadata;
-* :func:`load_checked` refuses, with a :class:`WeightsError` saying what it expected, what
-  it found and what to do, a missing file, a missing, unparseable or incomplete sidecar,
-  weights whose sha256 differs from the recorded one, an unreadable file and a file of
-  another format. ``verify=False`` is the explicit opt-out for weights of one's own whose
-  sidecar is missing or stale (an unreadable sidecar then only warns).
+Both networks (:mod:`perception.bearing_net`, :mod:`perception.detector_net`) save and load
+through here, so they load and fail the same way (:class:`WeightsError`).
 """
 
 from __future__ import annotations

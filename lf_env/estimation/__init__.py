@@ -1,13 +1,9 @@
 """The estimation seam: where each follower's estimate of its predecessor comes from.
 
-The batched world hands the ground truth of B worlds to ONE :class:`Estimator` at every
-control step, and every face of the package (the Gymnasium and vector envs, the PettingZoo
-env, lf-bench) reads the estimates from there: ``"surrogate"`` (:class:`SurrogateEstimator`,
-numpy), ``"camera"`` (``perception.estimator.CameraEstimator``, found through the
-``lf_env.estimators`` entry point group), ``"none"`` (:class:`NullEstimator`) or any
-registered factory. :class:`FrameEstimator` writes once what every camera stack needs
-around its pipeline: IMU and broadcast headings, frame rate and latency, injected faults
-and hold-last-valid (docs/estimation.md describes each).
+The world hands the ground truth of B worlds to one :class:`Estimator` per step:
+``"surrogate"``, ``"camera"`` (through the ``lf_env.estimators`` entry point), ``"none"`` or
+any registered factory; :class:`FrameEstimator` adds the timing, faults and
+hold-last-valid every camera stack needs (docs/estimation.md).
 """
 
 from __future__ import annotations

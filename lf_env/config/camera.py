@@ -5,9 +5,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from lf_env import checks as check
 from lf_env import paper
-from lf_env.checks import finite as _finite
-from lf_env.checks import positive as _positive
 
 __all__ = ["CameraConfig", "SafeSetConfig"]
 
@@ -27,13 +26,13 @@ class SafeSetConfig:
     psi_max_rad: float = paper.FOV_RAD / 2
 
     def __post_init__(self) -> None:
-        _positive("d_min_m", self.d_min_m)
-        _positive("d_max_m", self.d_max_m)
+        check.positive("d_min_m", self.d_min_m)
+        check.positive("d_max_m", self.d_max_m)
         if self.d_min_m >= self.d_max_m:
             raise ValueError(
                 f"d_min_m must be < d_max_m, got d_min_m={self.d_min_m!r}, d_max_m={self.d_max_m!r}"
             )
-        _finite("psi_max_rad", self.psi_max_rad)
+        check.finite("psi_max_rad", self.psi_max_rad)
         if not 0.0 < self.psi_max_rad < math.pi / 2:
             raise ValueError(f"psi_max_rad must be in (0, pi/2), got {self.psi_max_rad!r}")
 
@@ -58,12 +57,12 @@ class CameraConfig:
     height_m: float = 0.3
 
     def __post_init__(self) -> None:
-        _positive("offset_m", self.offset_m)
-        _finite("fov_rad", self.fov_rad)
+        check.positive("offset_m", self.offset_m)
+        check.finite("fov_rad", self.fov_rad)
         if not 0.0 < self.fov_rad < math.pi:
             raise ValueError(f"fov_rad must be in (0, pi), got {self.fov_rad!r}")
         for name in ("width_px", "height_px"):
             value = getattr(self, name)
             if not isinstance(value, int) or value < 8:
                 raise ValueError(f"{name} must be an int >= 8, got {value!r}")
-        _positive("height_m", self.height_m)
+        check.positive("height_m", self.height_m)

@@ -5,21 +5,25 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from lf_env.checks import finite as _finite
-from lf_env.checks import non_negative as _non_negative
+from lf_env import checks as check
 
 __all__ = ["FaultConfig"]
 
 
+def _start_prob(rate: float, mean: float) -> float:
+    """Probability per step that a loss begins, for a long-run ``rate`` and mean length."""
+    return rate / (mean * (1.0 - rate))
+
+
 def _markov_rate(name: str, rate: float, mean_name: str, mean: float) -> None:
     """A two-state loss process: long-run ``rate`` in [0, 1), mean loss length >= 1."""
-    _finite(name, rate)
+    check.finite(name, rate)
     if not 0.0 <= rate < 1.0:
         raise ValueError(f"{name} must be in [0, 1), got {rate!r}")
-    _finite(mean_name, mean)
+    check.finite(mean_name, mean)
     if mean < 1.0:
         raise ValueError(f"{mean_name} must be >= 1 (steps), got {mean!r}")
-    start = rate / (mean * (1.0 - rate))
+    start = _start_prob(rate, mean)
     if rate > 0 and start > 1.0:
         raise ValueError(
             f"{name}={rate!r} with {mean_name}={mean!r} needs a loss to begin with probability "
@@ -31,31 +35,9 @@ def _markov_rate(name: str, rate: float, mean_name: str, mean: float) -> None:
 class FaultConfig:
     """Faults of the perception and communication stack, injected in the world.
 
-    Every fault is off by default. The perception faults act at the estimation seam on
-    whatever estimator the world uses (the surrogate or the camera pipeline), after its
-    measurement; the broadcast faults act on what the predecessor's broadcast delivers.
-
-    * **Detection dropout** (a tracker's losses: motion blur, partial occlusion): a
-      two-state Markov chain per follower and frame, "seen" or "lost". In the lost state
-      the frame's detection is dropped (the seam holds the last valid estimate).
-      ``dropout_rate`` is the long-run fraction of frames lost and ``dropout_mean_frames``
-      the mean length of a loss in frames (1: independent losses): a loss ends with
-      probability ``1 / mean`` per frame and begins with probability
-      ``rate / (mean (1 - rate))``. Every episode starts in the seen state.
-    * **NaN estimates** (a failed inference, a corrupted depth frame): each frame's
-      measurement is NaN with probability ``nan_rate``. The seam treats a non-finite
-      measurement as no detection, so the last valid estimate is held and flagged.
-    * **IMU heading bias drift** (an uncalibrated gyro bias integrating into the heading):
-      the IMU heading errs by ``b t`` with ``|b| = imu_drift_radps`` and a random sign per
-      follower and episode; alpha_hat, built from it, drifts with it.
-    * **Broadcast delay** (network latency of the predecessor's state messages): the
-      broadcast heading and control arrive ``ceil(broadcast_delay_s / dt_s)`` steps late.
-    * **Broadcast loss** (dropped messages): a two-state Markov chain per follower and
-      control step like the dropout (``broadcast_loss_rate``, ``broadcast_loss_mean_steps``).
-      While messages are lost the follower keeps the last broadcast it received, and
-      ``broadcast_age_steps`` (in info) counts the steps since a message arrived; the
-      safety filter's fallback ``stop_broadcast_lost`` stops the robot once the age
-      passes its ``max_broadcast_age_steps``.
+    Every fault is off by default; docs/reliability.md ("The fault models") describes each
+    (detection dropout and broadcast loss as two-state Markov chains, NaN measurements, IMU
+    drift, broadcast delay) and what the safety filter does about it.
 
     Attributes:
         dropout_rate: Long-run fraction of frames whose detection is lost, in [0, 1).
@@ -80,25 +62,21 @@ class FaultConfig:
                      self.dropout_mean_frames)  # fmt: skip
         _markov_rate("broadcast_loss_rate", self.broadcast_loss_rate,
                      "broadcast_loss_mean_steps", self.broadcast_loss_mean_steps)  # fmt: skip
-        _finite("nan_rate", self.nan_rate)
+        check.finite("nan_rate", self.nan_rate)
         if not 0.0 <= self.nan_rate < 1.0:
             raise ValueError(f"nan_rate must be in [0, 1), got {self.nan_rate!r}")
-        _non_negative("imu_drift_radps", self.imu_drift_radps)
-        _non_negative("broadcast_delay_s", self.broadcast_delay_s)
-
-    @staticmethod
-    def _start(rate: float, mean: float) -> float:
-        return rate / (mean * (1.0 - rate))
+        check.non_negative("imu_drift_radps", self.imu_drift_radps)
+        check.non_negative("broadcast_delay_s", self.broadcast_delay_s)
 
     @property
     def dropout_start_prob(self) -> float:
         """Probability per frame that a detection loss begins (from the seen state)."""
-        return self._start(self.dropout_rate, self.dropout_mean_frames)
+        return _start_prob(self.dropout_rate, self.dropout_mean_frames)
 
     @property
     def broadcast_start_prob(self) -> float:
         """Probability per step that a broadcast loss begins."""
-        return self._start(self.broadcast_loss_rate, self.broadcast_loss_mean_steps)
+        return _start_prob(self.broadcast_loss_rate, self.broadcast_loss_mean_steps)
 
     def broadcast_delay_steps(self, dt_s: float) -> int:
         """The broadcast delay in control steps, ``ceil(delay / dt_s)`` (within 1e-9)."""

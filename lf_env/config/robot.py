@@ -5,10 +5,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from lf_env import checks as check
 from lf_env import paper
-from lf_env.checks import finite as _finite
-from lf_env.checks import positive as _positive
-from lf_env.checks import positive_or_none as _positive_or_none
 
 __all__ = ["ControllerGains", "RobotLimits"]
 
@@ -18,26 +16,9 @@ class RobotLimits:
     """Box limits U on a unicycle's control u = [v, omega], and how fast it can change.
 
     The box is what the safety filter's QP knows (the paper's plain control box). The
-    acceleration limits model the robot's own velocity controller: the applied control
-    moves toward the commanded one by at most ``limit * dt_s`` per control step (each
-    component on its own), so a command is reached after a ramp instead of at once. The
-    robot is at rest after a reset. Reference values (stock velocity-controller
-    configurations of the paper's robots):
-
-    ========================  ==============  ==================  ===============================
-    robot                     accel (m/s^2)   yaw accel (rad/s^2) source
-    ========================  ==============  ==================  ===============================
-    Clearpath Jackal          20.0            25.0                jackal/jackal, jackal_control/
-                                                                  config/control.yaml
-    Jackal, local planner     10.0            20.0                jackal_navigation/params/
-                                                                  base_local_planner_params.yaml
-    Husarion ROSbot 2 / PRO   1.0             4.0                 husarion/rosbot_ros, rosbot_
-                                                                  controller/config/rosbot/
-                                                                  diff_drive_controller.yaml
-    ========================  ==============  ==================  ===============================
-
-    A heavier payload, a soft floor or a conservative tuning lowers these; 1-2 m/s^2 and
-    3-6 rad/s^2 are typical of cautious indoor set-ups.
+    acceleration limits model the robot's velocity controller: the applied control moves
+    toward the command by at most ``limit * dt_s`` per step and component; the robot is at
+    rest after a reset. Stock values of the paper's robots: docs/estimation.md.
 
     Attributes:
         v_min_mps: Lowest forward speed, m/s.
@@ -54,17 +35,17 @@ class RobotLimits:
     yaw_accel_max_radps2: float | None = None
 
     def __post_init__(self) -> None:
-        _finite("v_min_mps", self.v_min_mps)
-        _finite("v_max_mps", self.v_max_mps)
+        check.finite("v_min_mps", self.v_min_mps)
+        check.finite("v_max_mps", self.v_max_mps)
         if self.v_min_mps >= self.v_max_mps:
             raise ValueError(
                 f"v_min_mps must be < v_max_mps, got {self.v_min_mps!r} >= {self.v_max_mps!r}"
             )
-        _positive("omega_max_radps", self.omega_max_radps)
+        check.positive("omega_max_radps", self.omega_max_radps)
         for name in ("accel_max_mps2", "yaw_accel_max_radps2"):
             value = getattr(self, name)
             if value is not None:
-                _positive_or_none(name, value)
+                check.positive_or_none(name, value)
 
     @property
     def lower(self) -> tuple[float, float]:
@@ -100,5 +81,5 @@ class ControllerGains:
     k_alpha: float = paper.K_ALPHA
 
     def __post_init__(self) -> None:
-        _positive("k_l", self.k_l)
-        _positive("k_alpha", self.k_alpha)
+        check.positive("k_l", self.k_l)
+        check.positive("k_alpha", self.k_alpha)

@@ -4,10 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from lf_env.checks import finite as _finite
-from lf_env.checks import non_negative as _non_negative
-from lf_env.checks import pair as _pair
-from lf_env.checks import positive as _positive
+from lf_env import checks as check
 
 __all__ = ["ScenarioConfig", "Segment"]
 
@@ -35,11 +32,11 @@ class Segment:
     regime: str = "low"
 
     def __post_init__(self) -> None:
-        _positive("duration_s", self.duration_s)
-        _finite("v_mps", self.v_mps)
-        _finite("omega_radps", self.omega_radps)
-        _positive("l_d_m", self.l_d_m)
-        _finite("alpha_d_rad", self.alpha_d_rad)
+        check.positive("duration_s", self.duration_s)
+        check.finite("v_mps", self.v_mps)
+        check.finite("omega_radps", self.omega_radps)
+        check.positive("l_d_m", self.l_d_m)
+        check.finite("alpha_d_rad", self.alpha_d_rad)
         if self.regime not in ("low", "medium", "high"):
             raise ValueError(f"regime must be 'low', 'medium' or 'high', got {self.regime!r}")
 
@@ -81,17 +78,17 @@ class ScenarioConfig:
     segments: tuple[Segment, ...] | None = None
 
     def __post_init__(self) -> None:
-        _positive("straight_m", self.straight_m)
-        _positive("radius_m", self.radius_m)
-        _positive("speed_mps", self.speed_mps)
-        _non_negative("speed_jitter", self.speed_jitter)
+        check.positive("straight_m", self.straight_m)
+        check.positive("radius_m", self.radius_m)
+        check.positive("speed_mps", self.speed_mps)
+        check.non_negative("speed_jitter", self.speed_jitter)
         if self.speed_jitter >= 1:
             raise ValueError(f"speed_jitter must be in [0, 1), got {self.speed_jitter!r}")
-        _positive("l_d_m", self.l_d_m)
-        _finite("alpha_d_turn_rad", self.alpha_d_turn_rad)
-        _finite("alpha_d_high_rad", self.alpha_d_high_rad)
+        check.positive("l_d_m", self.l_d_m)
+        check.finite("alpha_d_turn_rad", self.alpha_d_turn_rad)
+        check.finite("alpha_d_high_rad", self.alpha_d_high_rad)
         for name in ("init_l_range_m", "init_alpha_range_rad", "init_phi_range_rad"):
-            lo, hi = _pair(name, getattr(self, name))
+            lo, hi = check.pair(name, getattr(self, name))
             if lo > hi:
                 raise ValueError(f"{name} must be (low, high) with low <= high, got {(lo, hi)!r}")
         if self.init_l_range_m[0] <= 0:

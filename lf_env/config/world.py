@@ -5,9 +5,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field, replace
 
+from lf_env import checks as check
 from lf_env import paper
-from lf_env.checks import int_at_least as _int_at_least
-from lf_env.checks import positive as _positive
 from lf_env.config.camera import CameraConfig, SafeSetConfig
 from lf_env.config.faults import FaultConfig
 from lf_env.config.robot import ControllerGains, RobotLimits
@@ -54,10 +53,10 @@ class WorldConfig:
     faults: FaultConfig = field(default_factory=FaultConfig)
 
     def __post_init__(self) -> None:
-        _int_at_least("num_followers", self.num_followers, 1)
-        _positive("dt_s", self.dt_s)
+        check.int_at_least("num_followers", self.num_followers, 1)
+        check.positive("dt_s", self.dt_s)
         if self.horizon_s is not None:
-            _positive("horizon_s", self.horizon_s)
+            check.positive("horizon_s", self.horizon_s)
         if self.horizon_s is not None and self.horizon_s < self.dt_s:
             raise ValueError(
                 f"horizon_s must be >= dt_s, got horizon_s={self.horizon_s!r}, dt_s={self.dt_s!r}"

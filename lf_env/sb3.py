@@ -13,6 +13,8 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from lf_env import checks as check
+
 try:
     from stable_baselines3.common.vec_env import VecEnv
     from stable_baselines3.common.vec_env.base_vec_env import VecEnvIndices
@@ -238,12 +240,7 @@ def pettingzoo_vec_env(parallel_env: Any, num_worlds: int) -> VecEnv:
         ImportError: SuperSuit is not installed (``pip install 'lf-env[rl]'``).
         ValueError: ``num_worlds`` is not a positive integer.
     """
-    if (
-        isinstance(num_worlds, bool)
-        or not isinstance(num_worlds, (int, np.integer))
-        or num_worlds < 1
-    ):
-        raise ValueError(f"num_worlds must be an int >= 1, got {num_worlds!r}")
+    check.int_at_least("num_worlds", num_worlds, 1)
     try:
         import supersuit
         from supersuit.vector.sb3_vector_wrapper import SB3VecEnvWrapper

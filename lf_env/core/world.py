@@ -1,11 +1,10 @@
-""":class:`World`, B batched leader-follower worlds (timing of a step and actuation: see
-:mod:`lf_env.core`).
-"""
+""":class:`World`, B batched leader-follower worlds stepped at once."""
 
 from __future__ import annotations
 
 import numpy as np
 
+from lf_env import checks as check
 from lf_env import rng
 from lf_env.config import RobotLimits, WorldConfig
 from lf_env.core.actions import check_action, follower_name
@@ -48,15 +47,8 @@ class World:
         if config is not None and not isinstance(config, WorldConfig):
             raise ValueError(f"config must be a WorldConfig, got {type(config).__name__}")
         self.config = config or WorldConfig()
-        if (
-            isinstance(num_worlds, bool)
-            or not isinstance(num_worlds, (int, np.integer))
-            or num_worlds < 1
-        ):
-            raise ValueError(f"num_worlds must be an int >= 1, got {num_worlds!r}")
-        if leader_mode not in ("scripted", "controlled"):
-            raise ValueError(f"leader_mode must be 'scripted' or 'controlled', got {leader_mode!r}")
-        self.num_worlds = int(num_worlds)
+        self.num_worlds = check.int_at_least("num_worlds", num_worlds, 1)
+        check.choice("leader_mode", leader_mode, ("scripted", "controlled"))
         self.leader_mode = leader_mode
         self.script = Script(self.config.scenario)
         cfg = self.config

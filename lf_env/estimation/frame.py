@@ -9,6 +9,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from lf_env import checks as check
 from lf_env import rng
 from lf_env.config import WorldConfig
 from lf_env.estimation.protocol import Estimate, GroundTruth
@@ -32,12 +33,8 @@ class FrameEstimator:
     def __init__(self, config: WorldConfig, num_worlds: int) -> None:
         if not isinstance(config, WorldConfig):
             raise ValueError(f"config must be a WorldConfig, got {type(config).__name__}")
-        if isinstance(num_worlds, bool) or not isinstance(num_worlds, (int, np.integer)):
-            raise ValueError(f"num_worlds must be an int >= 1, got {num_worlds!r}")
-        if num_worlds < 1:
-            raise ValueError(f"num_worlds must be an int >= 1, got {num_worlds!r}")
         self.config = config
-        self.num_worlds = b = int(num_worlds)
+        self.num_worlds = b = check.int_at_least("num_worlds", num_worlds, 1)
         n = config.num_followers
         timing = config.timing
         self.delay_steps = timing.delay_steps(config.dt_s)

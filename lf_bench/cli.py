@@ -59,70 +59,63 @@ def _parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
 
     def common(p):
-        p.add_argument(
-            "--trials", type=_positive_int, default=d.trials, help="test trials per method"
-        )
-        p.add_argument(
+        add = p.add_argument
+        add("--trials", type=_positive_int, default=d.trials, help="test trials per method")
+        add(
             "--calibration-runs",
             type=_positive_int,
             default=d.calibration_runs,
             help="calibration runs under the collector",
         )
-        p.add_argument(
-            "--followers", type=_positive_int, default=d.followers, help="followers in the chain"
-        )
-        p.add_argument(
-            "--methods", default=",".join(ALL_METHODS), help="comma-separated methods to test"
-        )
-        p.add_argument(
+        add("--followers", type=_positive_int, default=d.followers, help="followers in the chain")
+        add("--methods", default=",".join(ALL_METHODS), help="comma-separated methods to test")
+        add(
             "--thresholds",
             type=_floats,
             default=d.thresholds,
             help="Mondrian thresholds tau, e.g. 0.1,0.45",
         )
-        p.add_argument(
+        add(
             "--miscoverage",
             type=_floats,
             default=d.miscoverage,
             help="risk-aware delta per group, high to low risk",
         )
-        p.add_argument(
-            "--buffer", type=float, default=d.buffer, help="smooth-margin buffer epsilon"
-        )
-        p.add_argument(
+        add("--buffer", type=float, default=d.buffer, help="smooth-margin buffer epsilon")
+        add(
             "--collector",
             choices=COLLECTORS,
             default=d.collector,
             help="method that collects the calibration runs",
         )
-        p.add_argument(
+        add(
             "--calibration-iterations",
             type=_non_negative_int,
             default=d.calibration_iterations,
             help="refine every margin method's calibration on runs under its own "
             "shield (risk_aware_closed_loop is always refined once)",
         )
-        p.add_argument(
+        add(
             "--estimator",
             choices=("surrogate", "camera"),
             default=d.estimator,
             help="where the estimates come from: the surrogate or the camera "
             "pipeline on rendered frames",
         )
-        p.add_argument(
+        add(
             "--render-workers",
             type=_non_negative_int,
             default=None,
             help="render workers of --estimator camera: processes, or Ray actors per task with "
             "--engine ray (default: one per core, at most one per world; 0: in process)",
         )
-        p.add_argument(
+        add(
             "--safety-tol",
             type=float,
             default=d.safety_tol,
             help="a true state with h >= -tol counts as safe",
         )
-        p.add_argument(
+        add(
             "--set",
             dest="overrides",
             action="append",
@@ -131,7 +124,7 @@ def _parser() -> argparse.ArgumentParser:
             help="override a world setting after the condition's, e.g. "
             "timing.latency_s=0.1, sensor=paper (repeatable)",
         )
-        p.add_argument(
+        add(
             "--pipeline",
             default=None,
             metavar="NAME",
@@ -139,7 +132,7 @@ def _parser() -> argparse.ArgumentParser:
             "perception.pipeline.PIPELINE_PRESETS name (default, improved_range, paper, "
             "edge_bias, hsv)",
         )
-        p.add_argument(
+        add(
             "--render",
             dest="render",
             action="append",
@@ -148,13 +141,13 @@ def _parser() -> argparse.ArgumentParser:
             help="override the RenderConfig of --estimator camera after the condition's, e.g. "
             "scene.style=primitive (repeatable)",
         )
-        p.add_argument(
+        add(
             "--conditions-file",
             type=Path,
             default=None,
             help="TOML or JSON file of extra conditions",
         )
-        p.add_argument(
+        add(
             "--policy",
             default=None,
             metavar="PATH.zip",
@@ -162,9 +155,9 @@ def _parser() -> argparse.ArgumentParser:
             "the scripted formation controller); it must act on the envs' raw observations "
             "Box(10,) and actions Box(2,) [v, omega] (lf_bench/policy.py)",
         )
-        p.add_argument("--no-figures", action="store_true", help="write no figures")
-        p.add_argument("--quiet", action="store_true", help="no progress bar")
-        p.add_argument("--debug", action="store_true", help="show tracebacks of failures")
+        add("--no-figures", action="store_true", help="write no figures")
+        add("--quiet", action="store_true", help="no progress bar")
+        add("--debug", action="store_true", help="show tracebacks of failures")
 
     rep = sub.add_parser("reproduce", help="run the paper's protocol once", formatter_class=fmt)
     common(rep)

@@ -8,7 +8,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from lf_env.geometry import wrap_angle
-from lf_env.safe_set import barriers
+from lf_env.safe_set import barriers, risk_group
 from safety_filters import GlobalCP, MarginSource, RiskAwareMondrianCP
 from safety_filters.shield import FALLBACKS
 
@@ -118,10 +118,6 @@ def trial_table(rollout, row_methods, seeds) -> TrialTable:
     )  # fmt: skip
 
 
-def _visited_groups(h_hat: np.ndarray, thresholds) -> set[int]:
-    return set(np.searchsorted(np.asarray(thresholds), h_hat, side="right").tolist())
-
-
 def summarise(
     table: TrialTable,
     rollout,
@@ -156,13 +152,11 @@ def summarise(
             "violation_rate": causes["violation"] / n,
             "infeasible_rate": causes["infeasible"] / n,
             "failure_causes": causes,
-            "e_L_mean": _nan_none(np.mean(table.e_l[ok])) if ok.any() else None,
-            "e_L_std": _nan_none(np.std(table.e_l[ok])) if ok.any() else None,
-            "e_alpha_mean": _nan_none(np.mean(table.e_alpha[ok])) if ok.any() else None,
-            "e_alpha_std": _nan_none(np.std(table.e_alpha[ok])) if ok.any() else None,
-            "mean_margin": _nan_none(np.nanmean(table.mean_margin[sel]))
-            if np.isfinite(table.mean_margin[sel]).any()
-            else None,
+            "e_L_mean": _stat(np.mean, table.e_l[ok]),
+            "e_L_std": _stat(np.std, table.e_l[ok]),
+            "e_alpha_mean": _stat(np.mean, table.e_alpha[ok]),
+            "e_alpha_std": _stat(np.std, table.e_alpha[ok]),
+            "mean_margin": _stat(np.nanmean, table.mean_margin[sel]),
             "coverage_by_group": None,
             "union_bound": None,
             "fallback_steps": _fallback_steps(rollout, rows),
@@ -181,7 +175,7 @@ def summarise(
                 for i in range(rollout.x_hat.shape[2]):
                     _, xh = rollout.cut_pairs(b, i)
                     h_hat = barriers(xh, rollout.safe_set).min(-1)
-                    total += sum(deltas[g] for g in _visited_groups(h_hat, thresholds))
+                    total += sum(deltas[g] for g in set(risk_group(h_hat, thresholds).tolist()))
                 bounds.append(1.0 - total)
             entry["union_bound"] = float(np.mean(bounds))
         out[method] = entry
@@ -198,8 +192,10 @@ def _fallback_steps(rollout, rows) -> dict[str, int]:
     return out
 
 
-def _nan_none(value: float) -> float | None:
-    return None if not np.isfinite(value) else float(value)
+def _stat(reduce, values: np.ndarray) -> float | None:
+    """``reduce(values)`` over the finite values as a float; None when there are none."""
+    values = values[np.isfinite(values)]
+    return float(reduce(values)) if values.size else None
 
 
 def _coverage(rollout, rows, srcs, thresholds, n_groups) -> list[dict]:

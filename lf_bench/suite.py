@@ -53,7 +53,7 @@ def cell_config(
 def _score_data(run) -> dict[str, list]:
     """Per risk group: per-step scores (subsampled) and trajectory maxima of follower 1's
     collector runs, judged on h(x_hat) as the calibration is."""
-    from lf_env.safe_set import barriers
+    from lf_env.safe_set import barriers, risk_group
 
     trues, ests = run.calibrations.pairs[0]
     tau = np.asarray(run.config.thresholds)
@@ -62,7 +62,7 @@ def _score_data(run) -> dict[str, list]:
     for x, xh in zip(trues, ests, strict=True):
         if len(x) == 0:
             continue
-        g = np.searchsorted(tau, barriers(xh, run.safe_set).min(-1), side="right")
+        g = risk_group(barriers(xh, run.safe_set).min(-1), tau)
         err = np.linalg.norm(x - xh, axis=-1)
         for r in np.unique(g):
             per_step[r].append(err[g == r])

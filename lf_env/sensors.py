@@ -199,24 +199,10 @@ def perceive(
     sensor: SensorConfig,
     safe_set: SafeSetConfig,
 ) -> PerceptionOutput:
-    """One frame of the surrogate camera pipeline with its IMU and broadcast headings.
-
-    :func:`measure_camera`, :func:`measure_headings` and :func:`leader_bearing` together,
-    as :class:`lf_env.estimation.SurrogateEstimator` uses them.
-
-    Args:
-        x: ``[..., 3]`` true relative state [L, alpha, phi].
-        heading_own: ``[...]`` follower's true heading, rad.
-        heading_pred: ``[...]`` predecessor's true heading, rad.
-        noise: AR(1) noise states for this frame (unit variance).
-        misclass_uniform: ``[..., 2]`` uniforms in (0, 1): whether and which way a bin slips.
-        sensor: Error model parameters.
-        safe_set: Gives psi_max (the image half width).
-
-    Returns:
-        The estimate; where ``detected`` is False, ``x_hat`` is still computed from the
-        clipped geometry, and the caller decides what to hold.
-    """
+    """One frame of the surrogate pipeline: :func:`measure_camera`,
+    :func:`measure_headings` and :func:`leader_bearing` together (arguments as theirs;
+    ``noise`` holds this frame's AR(1) states). Where ``detected`` is False, ``x_hat`` is
+    still computed from the clipped geometry; the caller decides what to hold."""
     l_hat, phi_hat, detected, cut = measure_camera(
         x, noise.bearing, noise.range, misclass_uniform, sensor, safe_set
     )

@@ -184,15 +184,8 @@ class _Block(nn.Module):
 
 
 class BearingNet(nn.Module):
-    """ConvNeXt-style bearing classifier.
-
-    Input: ``[B, C, H, W]`` float from :func:`preprocess` (normalised RGB, column
-    coordinate, and with ``num_types`` = 2 the type plane; C = 4 or 5). Output:
-    ``[B, num_classes]`` logits.
-
-    Args:
-        config: Architecture and bins.
-    """
+    """ConvNeXt-style bearing classifier: ``[B, 4 or 5, H, W]`` from :func:`preprocess` to
+    ``[B, num_classes]`` logits."""
 
     def __init__(self, config: NetConfig | None = None) -> None:
         super().__init__()
@@ -305,23 +298,15 @@ def preprocess(rgb: np.ndarray | torch.Tensor, types: np.ndarray | None = None) 
 
 
 def save_model(path: str | Path, model: BearingNet, meta: dict[str, Any]) -> Path:
-    """Write the weights (``.pt``) and a JSON sidecar beside them (``.json``).
-
-    The sidecar records the weights' sha256 (``weights_sha256``), which :func:`load_model`
-    checks, the network's config and its bin centres, then ``meta``.
-
-    Args:
-        path: Weights file to write.
-        model: The trained network.
-        meta: Training metadata (command, data, accuracy, ...); JSON-serialisable, without
-            the keys save_model writes itself (``config``, ``bin_centers_rad``,
-            ``weights_sha256``).
+    """Write the weights (``.pt``) and the JSON sidecar beside them: the weights' sha256
+    (``weights_sha256``, checked by :func:`load_model`), the config, the bin centres, then
+    ``meta`` (JSON-serialisable training metadata).
 
     Returns:
         The JSON's path.
 
     Raises:
-        ValueError: ``meta`` sets one of the keys save_model writes.
+        ValueError: ``meta`` sets ``config``, ``bin_centers_rad`` or ``weights_sha256``.
     """
     config = model.config.to_dict()
     payload = {"config": config}
@@ -337,21 +322,17 @@ def load_model(
 
     Args:
         path: Weights file (default: the shipped :data:`DEFAULT_WEIGHTS`).
-        verify: Check, before reading the weights, that their sha256 is the one recorded
-            as ``weights_sha256`` in the JSON sidecar beside them (:func:`save_model`
-            writes it; ``perception.train`` uses save_model). ``False`` skips the sidecar
-            checks, for weights of one's own whose sidecar is missing or stale; then an
-            unreadable sidecar only warns and the metadata is ``{"config": ...}``.
+        verify: Check the weights' sha256 against the sidecar's ``weights_sha256`` before
+            reading them. ``False`` skips the sidecar checks, for weights of one's own whose
+            sidecar is missing or stale (an unreadable sidecar then only warns).
 
     Returns:
-        ``(model in eval mode, metadata)``; the metadata is the sidecar's content when
-        there is one, else ``{"config": ...}``.
+        ``(model in eval mode, metadata)``: the sidecar's content, or ``{"config": ...}``.
 
     Raises:
         WeightsError: the file is missing, unreadable, corrupted or not a bearing network;
             with ``verify``, also a missing, corrupted or incomplete sidecar, or weights
-            whose sha256 differs from the sidecar's. Each message says what was expected,
-            what was found and what to do.
+            whose sha256 differs from the sidecar's.
         ValueError: ``verify`` is not a bool.
     """
     path = Path(path) if path is not None else DEFAULT_WEIGHTS

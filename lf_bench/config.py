@@ -54,11 +54,8 @@ class ProtocolConfig:
             nothing a perception error does. 0 is the strict criterion.
         world: The world's configuration (termination is handled here, so
             ``terminate_on_violation`` is ignored).
-        estimator: Where each follower's estimate comes from, a name of
-            :func:`lf_env.estimation.available_estimators` other than ``"none"``:
-            ``"surrogate"`` (the perception error model) or ``"camera"`` (its RGB-D camera
-            rendered at the world's poses and the real perception pipeline,
-            :mod:`perception.estimator`), as for the environments.
+        estimator: Where each follower's estimate comes from, as for the envs: a name of
+            :func:`lf_env.estimation.available_estimators` other than ``"none"``.
         render_workers: Render workers of the camera estimator (None: its default,
             one per core, at most one per world; 0: in process).
         render_engine: What a render worker of the camera estimator is: ``"local"`` (a

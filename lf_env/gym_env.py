@@ -195,10 +195,8 @@ class LeaderFollowerEnv(WorldView, gym.Env):
 
     def check_action(self, action) -> np.ndarray:
         """``action`` as a float ``[2]`` array, or the ValueError :meth:`step` raises for it
-        (NaN and inf pass: a safety filter answers them with its fallback).
-
-        A documented hook for safety-filter wrappers, so that they reject a wrong action
-        with the env's own message instead of reshaping it."""
+        (NaN and inf pass: a safety filter answers them with its fallback). For wrappers, so
+        that they reject a wrong action with the env's own message."""
         return check_action(action, (2,), "action", agent_in_world("follower_1"), values=False)
 
     def step(self, action):

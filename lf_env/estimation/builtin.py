@@ -1,6 +1,4 @@
-"""The built-in estimators: the surrogate camera pipeline and the one that
-measures nothing.
-"""
+"""The built-in estimators: the surrogate camera pipeline and the one that measures nothing."""
 
 from __future__ import annotations
 
@@ -16,9 +14,8 @@ __all__ = ["NullEstimator", "SurrogateEstimator"]
 class SurrogateEstimator(FrameEstimator):
     """The surrogate camera pipeline (:func:`lf_env.sensors.measure_camera`).
 
-    The error model is ``config.sensor`` (:class:`lf_env.config.SensorConfig`): the
-    visible part of the leader's box, bearing classes, range noise growing with L^2,
-    detection threshold, AR(1) noise with ``correlation`` per frame.
+    The error model is ``config.sensor`` (:class:`lf_env.config.SensorConfig`;
+    docs/estimation.md, "The surrogate's error model").
 
     Args:
         config: The world's configuration.

@@ -1,12 +1,8 @@
 """stable-baselines3's ``VecEnv`` over a native Gymnasium vector env: B worlds, one call.
 
-:class:`SB3VecEnv` gives SB3's ``VecEnv`` API (``step_async``/``step_wait``, same-step
-autoreset with ``terminal_observation``, infos as a list of dicts) to a vector env that
-batches its worlds itself, such as :class:`lf_env.gym_env.LeaderFollowerVectorEnv` (shielded
-or not), so PPO collects every world in one batched step; what SB3 sees equals a
-``DummyVecEnv`` of ``gym.make`` envs with the same seeds (``tests/test_sb3.py``).
-:func:`pettingzoo_vec_env` does the same for a PettingZoo chain whose followers share a
-policy. Needs stable-baselines3 (``pip install 'lf-env[rl]'``); the README shows PPO on it.
+:class:`SB3VecEnv` gives what a ``DummyVecEnv`` of ``gym.make`` envs with the same seeds
+gives, with every world in one batched step; :func:`pettingzoo_vec_env` does the same for a
+PettingZoo chain whose followers share a policy. Needs ``pip install 'lf-env[rl]'``.
 """
 
 from __future__ import annotations
@@ -16,6 +12,8 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
+
+from lf_env import checks as check
 
 try:
     from stable_baselines3.common.vec_env import VecEnv
@@ -242,12 +240,7 @@ def pettingzoo_vec_env(parallel_env: Any, num_worlds: int) -> VecEnv:
         ImportError: SuperSuit is not installed (``pip install 'lf-env[rl]'``).
         ValueError: ``num_worlds`` is not a positive integer.
     """
-    if (
-        isinstance(num_worlds, bool)
-        or not isinstance(num_worlds, (int, np.integer))
-        or num_worlds < 1
-    ):
-        raise ValueError(f"num_worlds must be an int >= 1, got {num_worlds!r}")
+    check.int_at_least("num_worlds", num_worlds, 1)
     try:
         import supersuit
         from supersuit.vector.sb3_vector_wrapper import SB3VecEnvWrapper

@@ -1,28 +1,10 @@
 """The bearing classifier: a small ConvNeXt-style network in plain torch.
 
-The paper classifies the follower bearing phi into 21 uniform bins over the FOV with a
-ConvNeXt and takes the predicted bin's centre as phi_hat. This is the same idea sized for
-a CPU at 96 x 72: a patchify stem, three stages of ConvNeXt blocks (depthwise 7 x 7
-convolution, LayerNorm, inverted-bottleneck MLP with GELU, layer scale, residual) with
-LayerNorm + strided-convolution downsampling between them, and a head that keeps the
-horizontal layout (average over rows into a few columns) because bearing is a horizontal
-position. An extra input channel holds the normalised column coordinate (CoordConv), so
-the network need not infer absolute position from padding alone. The network is fully
-convolutional up to an adaptive pooling, so any resolution works (224 x 224 too).
-
-Bins and centres come from :func:`lf_env.sensors.bearing_bin_centers`; the label of an
-image is the bin of its true phi clipped to the FOV (a leader beyond the edge is labelled
-with the edge bin: a bin centre cannot lie outside the image).
-
-Chains: a network with ``num_types`` = 2 is told which predecessor to look for (0 the
-leader's ROSbot, 1 a follower's Jackal, :data:`perception.detector.PREDECESSOR_TYPES`)
-through a fifth input plane (-1 or +1), so one network serves every follower of a chain,
-also when both robots, or two Jackals, are in view. Weights are saved with a sha256
-sidecar and verified at load (:mod:`perception.weights_file`). The shipped weights
-(:data:`SHIPPED`): ``bearing_net.pt`` (96 x 72, both types), ``bearing_net_224.pt``
-(224 x 224, both types, the paper's input size) and ``bearing_net_v1.pt`` (96 x 72, the
-leader only, primitive scene: the network the surrogate presets were fitted with);
-:func:`default_weights` picks by resolution.
+phi is classified into ``num_classes`` uniform bins over the FOV
+(:func:`lf_env.sensors.bearing_bin_centers`), phi_hat is the predicted bin's centre; a
+label is the bin of the true phi clipped to the FOV. With ``num_types`` = 2 an input plane
+says which predecessor to look for (ROSbot or Jackal), so one network serves a whole chain.
+Architecture and the shipped weights: perception/README.md and docs/camera.md.
 """
 
 from __future__ import annotations
@@ -202,15 +184,8 @@ class _Block(nn.Module):
 
 
 class BearingNet(nn.Module):
-    """ConvNeXt-style bearing classifier.
-
-    Input: ``[B, C, H, W]`` float from :func:`preprocess` (normalised RGB, column
-    coordinate, and with ``num_types`` = 2 the type plane; C = 4 or 5). Output:
-    ``[B, num_classes]`` logits.
-
-    Args:
-        config: Architecture and bins.
-    """
+    """ConvNeXt-style bearing classifier: ``[B, 4 or 5, H, W]`` from :func:`preprocess` to
+    ``[B, num_classes]`` logits."""
 
     def __init__(self, config: NetConfig | None = None) -> None:
         super().__init__()
@@ -323,23 +298,15 @@ def preprocess(rgb: np.ndarray | torch.Tensor, types: np.ndarray | None = None) 
 
 
 def save_model(path: str | Path, model: BearingNet, meta: dict[str, Any]) -> Path:
-    """Write the weights (``.pt``) and a JSON sidecar beside them (``.json``).
-
-    The sidecar records the weights' sha256 (``weights_sha256``), which :func:`load_model`
-    checks, the network's config and its bin centres, then ``meta``.
-
-    Args:
-        path: Weights file to write.
-        model: The trained network.
-        meta: Training metadata (command, data, accuracy, ...); JSON-serialisable, without
-            the keys save_model writes itself (``config``, ``bin_centers_rad``,
-            ``weights_sha256``).
+    """Write the weights (``.pt``) and the JSON sidecar beside them: the weights' sha256
+    (``weights_sha256``, checked by :func:`load_model`), the config, the bin centres, then
+    ``meta`` (JSON-serialisable training metadata).
 
     Returns:
         The JSON's path.
 
     Raises:
-        ValueError: ``meta`` sets one of the keys save_model writes.
+        ValueError: ``meta`` sets ``config``, ``bin_centers_rad`` or ``weights_sha256``.
     """
     config = model.config.to_dict()
     payload = {"config": config}
@@ -355,21 +322,17 @@ def load_model(
 
     Args:
         path: Weights file (default: the shipped :data:`DEFAULT_WEIGHTS`).
-        verify: Check, before reading the weights, that their sha256 is the one recorded
-            as ``weights_sha256`` in the JSON sidecar beside them (:func:`save_model`
-            writes it; ``perception.train`` uses save_model). ``False`` skips the sidecar
-            checks, for weights of one's own whose sidecar is missing or stale; then an
-            unreadable sidecar only warns and the metadata is ``{"config": ...}``.
+        verify: Check the weights' sha256 against the sidecar's ``weights_sha256`` before
+            reading them. ``False`` skips the sidecar checks, for weights of one's own whose
+            sidecar is missing or stale (an unreadable sidecar then only warns).
 
     Returns:
-        ``(model in eval mode, metadata)``; the metadata is the sidecar's content when
-        there is one, else ``{"config": ...}``.
+        ``(model in eval mode, metadata)``: the sidecar's content, or ``{"config": ...}``.
 
     Raises:
         WeightsError: the file is missing, unreadable, corrupted or not a bearing network;
             with ``verify``, also a missing, corrupted or incomplete sidecar, or weights
-            whose sha256 differs from the sidecar's. Each message says what was expected,
-            what was found and what to do.
+            whose sha256 differs from the sidecar's.
         ValueError: ``verify`` is not a bool.
     """
     path = Path(path) if path is not None else DEFAULT_WEIGHTS

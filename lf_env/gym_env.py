@@ -18,12 +18,16 @@ from gymnasium.vector.utils import batch_space
 
 from lf_env import checks as check
 from lf_env.config import WorldConfig
-from lf_env.core import OBS_DIM, OBS_INDEX, Snapshot
+from lf_env.core import OBS_DIM, OBS_INDEX
 from lf_env.core.actions import check_action
 from lf_env.views import (
+    ActionScale,
+    RenderModes,
+    ResetNeeded,
     WorldView,
-    action_box,
     agent_in_world,
+    follower_info,
+    follower_infos,
     one_follower_config,
     require_reset,
     require_running,
@@ -32,8 +36,6 @@ from lf_env.views import (
 __all__ = [
     "LeaderFollowerEnv",
     "LeaderFollowerVectorEnv",
-    "follower_info",
-    "follower_infos",
     "follower_observation_space",
 ]
 
@@ -52,39 +54,6 @@ def follower_observation_space(config: WorldConfig) -> spaces.Box:
     return spaces.Box(low, high, dtype=np.float32)
 
 
-def follower_infos(snap: Snapshot, i: int) -> dict[str, np.ndarray]:
-    """Follower ``i``'s info of every world, each entry with a leading ``[B]`` axis (views)."""
-    return {
-        "x_true": snap.x_true[:, i],
-        "x_hat": snap.x_hat[:, i],
-        "estimate_valid": snap.detected[:, i],
-        "steps_since_detection": snap.steps_since_detection[:, i],
-        "estimate_age_s": snap.estimate_age_s[:, i],
-        "frame_time_s": snap.frame_time_s[:, i],
-        "broadcast_age_steps": snap.broadcast_age_steps[:, i],
-        "u_pred": snap.u_pred[:, i],
-        "pose": snap.poses[:, i + 1],
-        "predecessor_pose": snap.poses[:, i],
-        "barriers": snap.barriers[:, i],
-        "h": snap.h[:, i],
-        "safe": snap.safe[:, i],
-        "risk_group": snap.risk_group[:, i],
-        "cost": snap.cost[:, i],
-        "action_clipped": snap.action_clipped[:, i],
-        "applied_action": snap.applied[:, i + 1],
-        "setpoint": snap.setpoint,
-        "regime": snap.regime,
-        "time_s": snap.time_s,
-    }
-
-
-def follower_info(snap: Snapshot, b: int, i: int) -> dict[str, Any]:
-    """Follower ``i``'s info in world ``b``: Python scalars and array copies (keys: the env
-    docstring's Info)."""
-    infos = follower_infos(snap, i)
-    return {k: v[b].item() if v.ndim == 1 else v[b].copy() for k, v in infos.items()}
-
-
 class LeaderFollowerEnv(WorldView, gym.Env):
     """One follower keeps formation behind a scripted leader on an oval race track.
 
@@ -101,8 +70,10 @@ class LeaderFollowerEnv(WorldView, gym.Env):
     ## Action Space
 
     ``Box(2,)`` float32: [v (m/s), omega (rad/s)] within the follower's limits
-    (default v in [-0.5, 2.0], omega in [-2.5, 2.5]). Values outside are clipped and
-    ``info["action_clipped"]`` is True. Anything but two real numbers (another shape,
+    (default v in [-0.5, 2.0], omega in [-2.5, 2.5]); with ``normalize_actions=True`` the
+    symmetric ``Box(-1, 1, (2,))``, -1 and 1 meaning the limits (``info["applied_action"]``
+    stays in m/s and rad/s). Values outside are clipped and ``info["action_clipped"]`` is
+    True. Anything but two real numbers (another shape,
     strings, complex, bool, objects) and NaN/inf raise ValueError naming the agent and the
     world (``"follower_1 in world 0"``); :meth:`check_action` runs the same check without
     the finiteness test.
@@ -151,7 +122,9 @@ class LeaderFollowerEnv(WorldView, gym.Env):
     (true Mondrian group, 0 = highest risk), ``cost`` (1 on violation), ``action_clipped``
     (the command was outside the box), ``applied_action`` (what the robot applied: the
     clipped command, rate-limited under acceleration limits), ``setpoint``, ``regime``
-    (0/1/2 = low/medium/high, intended by the script), ``time_s``.
+    (0/1/2 = low/medium/high, intended by the script), ``time_s``. Values are numpy scalars
+    (``np.float64``, ``np.bool_``, ``np.int64``) and arrays, the same keys after ``reset()``
+    and every ``step()`` (:data:`lf_env.views.INFO_KEYS`).
 
     ## Arguments
 
@@ -162,15 +135,18 @@ class LeaderFollowerEnv(WorldView, gym.Env):
     pipeline on rendered RGB-D frames; pybullet and torch), or any name, factory or
     instance :func:`lf_env.estimation.make_estimator` takes; ``estimator_kwargs``: passed
     to the estimator's factory (``workers=``, ``pipeline=`` for the camera);
-    ``render_mode``: ``None`` or ``"rgb_array"`` (top view). The observation space and
-    info keys are the same for every estimator.
+    ``render_mode``: ``None``, ``"rgb_array"`` (top view: the robots, the FOV, the
+    estimate beside the truth, and what a safety filter did) or ``"human"`` (the same in a
+    window; needs pygame, ``pip install 'lf-env[render]'``, and a display);
+    ``normalize_actions``: the symmetric action space above. The observation space and
+    info keys are the same for every estimator. An unknown keyword raises TypeError.
 
     ## Version History
 
     * v0: initial version.
     """
 
-    metadata = {"render_modes": ["rgb_array"], "render_fps": 20}
+    metadata = RenderModes(("rgb_array", "human"), render_fps=20)
 
     def __init__(
         self,
@@ -178,19 +154,23 @@ class LeaderFollowerEnv(WorldView, gym.Env):
         render_mode: str | None = None,
         estimator: Any = "surrogate",
         estimator_kwargs: dict | None = None,
+        normalize_actions: bool = False,
         **overrides,
     ) -> None:
         config = one_follower_config(config, overrides)
-        self._open(config, 1, render_mode, estimator, estimator_kwargs)
+        self._scale = ActionScale(config.follower_limits, normalize_actions)
+        self._open(config, 1, render_mode, estimator, estimator_kwargs, "scripted",
+                   normalize_actions)  # fmt: skip
         self.metadata = {**self.metadata, "render_fps": int(round(1.0 / config.dt_s))}
         self.observation_space = follower_observation_space(config)
-        self.action_space = action_box(config.follower_limits)
+        self.action_space = self._scale.space
         self._ended = False
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
         self._snap = self.world.reset(seeds=None if seed is None else [seed])
         self._ended = False
+        self._updated()
         return self._obs(), follower_info(self._snap, 0, 0)
 
     def check_action(self, action) -> np.ndarray:
@@ -203,15 +183,18 @@ class LeaderFollowerEnv(WorldView, gym.Env):
         require_reset(self._snap, "step")
         require_running(self._ended)
         # The type and shape checked here, the values by the world (one check, one message).
-        self._snap = s = self.world.step(self.check_action(action)[None, None])
+        u = self._scale.physical(self.check_action(action))
+        self._snap = s = self.world.step(u[None, None])
         terminated, truncated = bool(s.terminated[0]), bool(s.truncated[0])
         self._ended = terminated or truncated
+        self._updated()
         return self._obs(), float(s.reward[0, 0]), terminated, truncated, follower_info(s, 0, 0)
 
     def _obs(self) -> np.ndarray:
         return self._snap.obs[0, 0].astype(np.float32)
 
     def close(self) -> None:
+        self._close_window()
         self.world.close()
         super().close()
 
@@ -221,9 +204,23 @@ class LeaderFollowerVectorEnv(WorldView, gym.vector.VectorEnv):
 
     Observations ``[B, 10]``, actions ``[B, 2]``, rewards/terminations/truncations ``[B]``.
     ``infos`` is a dict of arrays with a leading ``[B]`` axis under the same keys as the
-    single env's info (``x_true`` ``[B, 3]``, ``safe`` ``[B]``, ...). Autoreset follows
-    Gymnasium's default next-step mode: the step after an episode ends resets that world
-    (its action is ignored) and returns its first observation.
+    single env's info (``x_true`` ``[B, 3]``, ``safe`` ``[B]``, ...), each with Gymnasium's
+    ``"_key"`` mask.
+
+    Autoreset (``autoreset_mode``, also in ``metadata["autoreset_mode"]``), Gymnasium's
+    three modes:
+
+    * ``NEXT_STEP`` (default): the step after an episode ends resets that world (its
+      action is ignored, its reward 0) and returns its first observation;
+    * ``SAME_STEP``: the step that ends an episode resets that world at once and returns
+      its first observation and info; the final step's observation and info are in
+      ``infos["final_obs"]`` (an object array, None for the other worlds) and
+      ``infos["final_info"]`` (``"_final_obs"``, ``"_final_info"``: the worlds that ended);
+    * ``DISABLED``: an ended world waits for ``reset(options={"reset_mask": mask})``;
+      stepping it first raises :class:`lf_env.ResetNeeded`.
+
+    ``reset(options={"reset_mask": mask})`` resets only the worlds of ``mask`` (the
+    others keep their state, observation and info) in every mode.
 
     Seeding: ``reset(seed=s)`` seeds world b with ``s + b``, so world b equals a single
     ``LeaderFollower-v0`` reset with seed ``s + b``, number for number.
@@ -239,6 +236,9 @@ class LeaderFollowerVectorEnv(WorldView, gym.vector.VectorEnv):
         render_mode: ``None`` or ``"rgb_array"`` (top views of every world, as a list).
         estimator, estimator_kwargs: as for :class:`LeaderFollowerEnv` (one estimator
             serves all B worlds in one batched call).
+        autoreset_mode: A :class:`gymnasium.vector.AutoresetMode` or its value
+            (``"NextStep"``, ``"SameStep"``, ``"Disabled"``).
+        normalize_actions: The symmetric action space of :class:`LeaderFollowerEnv`.
     """
 
     metadata = {
@@ -246,6 +246,7 @@ class LeaderFollowerVectorEnv(WorldView, gym.vector.VectorEnv):
         "autoreset_mode": gym.vector.AutoresetMode.NEXT_STEP,
     }
     _renders_list = True
+    _render_modes = ("rgb_array",)
 
     def __init__(
         self,
@@ -254,17 +255,22 @@ class LeaderFollowerVectorEnv(WorldView, gym.vector.VectorEnv):
         render_mode: str | None = None,
         estimator: Any = "surrogate",
         estimator_kwargs: dict | None = None,
+        autoreset_mode: gym.vector.AutoresetMode | str = gym.vector.AutoresetMode.NEXT_STEP,
+        normalize_actions: bool = False,
         **overrides,
     ) -> None:
         self.num_envs = check.int_at_least("num_envs", num_envs, 1)
+        self.autoreset_mode = _autoreset_mode(autoreset_mode)
+        self.metadata = {**self.metadata, "autoreset_mode": self.autoreset_mode}
         config = one_follower_config(config, overrides)
-        self._open(config, self.num_envs, render_mode, estimator, estimator_kwargs)
+        self._scale = ActionScale(config.follower_limits, normalize_actions)
+        self._open(config, self.num_envs, render_mode, estimator, estimator_kwargs, "scripted",
+                   normalize_actions)  # fmt: skip
         self.single_observation_space = follower_observation_space(config)
-        self.single_action_space = action_box(config.follower_limits)
+        self.single_action_space = self._scale.space
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
         self.action_space = batch_space(self.single_action_space, self.num_envs)
         self._autoreset = np.zeros(self.num_envs, dtype=bool)
-        self._present: np.ndarray | None = None
         self._names = agent_in_world("follower_1")
 
     def reset(self, *, seed: int | list[int | None] | None = None, options: dict | None = None):
@@ -281,7 +287,9 @@ class LeaderFollowerVectorEnv(WorldView, gym.vector.VectorEnv):
         mask = None
         if options is not None and "reset_mask" in options:
             mask = np.asarray(options["reset_mask"], dtype=bool)
-        self._snap = self.world.reset(seeds=seeds, mask=mask)
+        snap = self.world.reset(seeds=seeds, mask=mask)
+        # The worlds outside the mask keep their snapshot (flags of their last step too).
+        self._snap = snap if mask is None or self._snap is None else self._snap.where(mask, snap)
         reset = np.ones(self.num_envs, bool) if mask is None else mask
         self._autoreset = np.where(reset, False, self._autoreset)
         return self._obs(), self._infos()
@@ -293,28 +301,53 @@ class LeaderFollowerVectorEnv(WorldView, gym.vector.VectorEnv):
 
     def step(self, actions):
         require_reset(self._snap, "step")
-        arr = self.check_action(actions)
+        arr = self._scale.physical(self.check_action(actions))
+        mode = self.autoreset_mode
+        if mode == gym.vector.AutoresetMode.DISABLED and self._autoreset.any():
+            raise ResetNeeded(
+                f"the episodes of worlds {np.flatnonzero(self._autoreset).tolist()} have ended "
+                "(autoreset_mode DISABLED): reset them with reset(options={'reset_mask': mask}) "
+                "before step()"
+            )
         reset = self._autoreset
-        self._snap = self.world.step(arr[:, None, :], reset_mask=reset)
-        s = self._snap
+        self._snap = s = self.world.step(arr[:, None, :], reset_mask=reset)
         terminated = s.terminated & ~reset
         truncated = s.truncated & ~reset
         rewards = np.where(reset, 0.0, s.reward[:, 0])
-        self._autoreset = terminated | truncated
-        return self._obs(), rewards, terminated, truncated, self._infos()
+        done = terminated | truncated
+        if mode != gym.vector.AutoresetMode.SAME_STEP or not done.any():
+            self._autoreset = done
+            return self._obs(), rewards, terminated, truncated, self._infos()
+        final_obs, final_info = self._obs(), self._infos(done)
+        self._snap = s.where(done, self.world.reset(mask=done))
+        infos = self._infos()
+        infos["final_obs"] = np.full(self.num_envs, None, dtype=object)
+        for b in np.flatnonzero(done):
+            infos["final_obs"][b] = final_obs[b]
+        infos["final_info"] = final_info
+        infos["_final_obs"], infos["_final_info"] = done, done.copy()
+        return self._obs(), rewards, terminated, truncated, infos
 
     def _obs(self) -> np.ndarray:
         return self._snap.obs[:, 0].astype(np.float32)
 
-    def _infos(self) -> dict[str, np.ndarray]:
+    def _infos(self, present: np.ndarray | None = None) -> dict[str, np.ndarray]:
+        """The infos of every world, ``"_key"`` True where ``present`` (default: all)."""
         infos = follower_infos(self._snap, 0)
-        # Gymnasium's vector-info convention: "_key" marks which worlds carry "key" (all);
-        # one all-True mask, made once, serves every key of every step.
-        present = self._present
-        if present is None or present.shape != (self.num_envs,) or not present.all():
-            present = self._present = np.ones(self.num_envs, dtype=bool)
-        infos.update({f"_{k}": present for k in list(infos)})
+        mask = np.ones(self.num_envs, dtype=bool) if present is None else present
+        infos.update({f"_{k}": mask for k in list(infos)})
         return infos
 
     def close_extras(self, **kwargs) -> None:
         self.world.close()
+
+
+def _autoreset_mode(mode: Any) -> gym.vector.AutoresetMode:
+    try:
+        return gym.vector.AutoresetMode(mode)
+    except ValueError:
+        names = [m.value for m in gym.vector.AutoresetMode]
+        raise ValueError(
+            f"autoreset_mode must be a gymnasium.vector.AutoresetMode or one of {names}, "
+            f"got {mode!r}"
+        ) from None

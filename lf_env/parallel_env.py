@@ -6,15 +6,19 @@ from typing import Any
 
 import numpy as np
 from gymnasium import spaces
+from gymnasium.utils import seeding
 from pettingzoo import ParallelEnv
 
+from lf_env import checks as check
 from lf_env.config import WorldConfig
 from lf_env.core.actions import check_action
-from lf_env.gym_env import follower_info, follower_observation_space
+from lf_env.gym_env import follower_observation_space
 from lf_env.views import (
+    ActionScale,
+    RenderModes,
     WorldView,
-    action_box,
     agent_in_world,
+    follower_info,
     make_config,
     require_reset,
     require_running,
@@ -42,10 +46,12 @@ class LeaderFollowerParallelEnv(WorldView, ParallelEnv):
 
     * followers: ``Box(2,)`` [v, omega] in the follower's limits (clipped and flagged in
       info when outside; anything but two real numbers, and NaN/inf, raise ValueError
-      naming the agent and the world);
+      naming the agent and the world); ``Box(-1, 1, (2,))`` with ``normalize_actions=True``
+      (-1 and 1 the limits, as in :class:`~lf_env.gym_env.LeaderFollowerEnv`);
     * leader, ``leader_mode="scripted"`` (default): ``Discrete(1)``; the scripted leader has
       no choice to make, pass 0 (an int: anything else raises ValueError);
-    * leader, ``leader_mode="controlled"``: ``Box(2,)`` [v, omega] in the leader's limits.
+    * leader, ``leader_mode="controlled"``: ``Box(2,)`` [v, omega] in the leader's limits
+      (normalised like the followers' with ``normalize_actions=True``).
 
     :meth:`check_action` runs the check of one agent's action (without the finiteness test
     of the Box actions), for safety-filter wrappers.
@@ -65,7 +71,8 @@ class LeaderFollowerParallelEnv(WorldView, ParallelEnv):
     ## Episode End
 
     All agents terminate together when any follower's true state leaves the safe set
-    (``terminate_on_violation``), and truncate together at the horizon. ``step()`` after
+    (``terminate_on_violation``), and truncate together at the horizon (``max_cycles``
+    steps, when given). ``step()`` after
     the end, and ``step()``, ``render()`` and ``state()`` before the first ``reset()``
     raise :class:`lf_env.ResetNeeded` (a RuntimeError).
 
@@ -74,24 +81,28 @@ class LeaderFollowerParallelEnv(WorldView, ParallelEnv):
     Followers: the keys of :class:`~lf_env.gym_env.LeaderFollowerEnv`'s info (ground-truth
     relative state, world poses, barrier values, safe, true risk group, ``cost``, ...).
     Leader: ``pose``, ``applied_action``, ``action_clipped``, ``scripted``, ``time_s``.
+    Values are numpy scalars and arrays, the same keys after ``reset()`` and every
+    ``step()``.
 
     ## Arguments
 
     ``num_followers``, ``leader_mode``, ``config`` (a WorldConfig) or keyword overrides of
-    its fields, ``estimator`` and ``estimator_kwargs`` (where the followers' estimates come
-    from, as for :class:`~lf_env.gym_env.LeaderFollowerEnv`), ``render_mode`` (``None``
-    or ``"rgb_array"``).
+    its fields (an unknown keyword raises TypeError), ``max_cycles`` (the horizon in
+    steps, PettingZoo's name; ``horizon_s = max_cycles * dt_s``), ``estimator`` and
+    ``estimator_kwargs`` (where the followers' estimates come from, as for
+    :class:`~lf_env.gym_env.LeaderFollowerEnv`), ``render_mode`` (``None``,
+    ``"rgb_array"`` or ``"human"``, as for :class:`~lf_env.gym_env.LeaderFollowerEnv`),
+    ``normalize_actions``. ``np_random`` is the env's generator, seeded by ``reset(seed)``
+    (the world's own noise has its own counter-based streams).
 
     ## Version History
 
     * v0: initial version.
     """
 
-    metadata = {
-        "render_modes": ["rgb_array"],
-        "name": "leader_follower_v0",
-        "is_parallelizable": True,
-    }
+    metadata = RenderModes(
+        ("rgb_array", "human"), render_fps=20, name="leader_follower_v0", is_parallelizable=True
+    )
 
     def __init__(
         self,
@@ -101,6 +112,8 @@ class LeaderFollowerParallelEnv(WorldView, ParallelEnv):
         render_mode: str | None = None,
         estimator: Any = "surrogate",
         estimator_kwargs: dict | None = None,
+        max_cycles: int | None = None,
+        normalize_actions: bool = False,
         **overrides,
     ) -> None:
         if config is not None and num_followers not in (None, config.num_followers):
@@ -111,17 +124,28 @@ class LeaderFollowerParallelEnv(WorldView, ParallelEnv):
         if num_followers is not None:
             overrides = {**overrides, "num_followers": num_followers}
         config = make_config(config, overrides)
-        self._open(config, 1, render_mode, estimator, estimator_kwargs, leader_mode)
+        if max_cycles is not None:
+            check.int_at_least("max_cycles", max_cycles, 1)
+            if "horizon_s" in overrides:
+                raise ValueError("give max_cycles (steps) or horizon_s (seconds), not both")
+            config = make_config(config, {"horizon_s": max_cycles * config.dt_s})
+        self.max_cycles = max_cycles
+        self._scale = ActionScale(config.follower_limits, normalize_actions)
+        self._leader_scale = ActionScale(config.leader_limits, normalize_actions)
+        self._open(config, 1, render_mode, estimator, estimator_kwargs, leader_mode,
+                   normalize_actions)  # fmt: skip
+        self.metadata = {**self.metadata, "render_fps": int(round(1.0 / config.dt_s))}
         self.leader_mode = leader_mode
+        self.np_random, self.np_random_seed = seeding.np_random()
         n = config.num_followers
         self.followers = [f"follower_{i + 1}" for i in range(n)]
         self.possible_agents = [LEADER, *self.followers]
         self.agents: list[str] = []
-        follower_action = action_box(config.follower_limits)
+        follower_action = self._scale.space
         if leader_mode == "scripted":
             leader_action: spaces.Space = spaces.Discrete(1)
         else:
-            leader_action = action_box(config.leader_limits)
+            leader_action = self._leader_scale.space
         follower_obs = follower_observation_space(config)
         # [x, y, theta, v_cmd, omega_cmd, time_s] with finite, generous bounds.
         high = np.array([1e4, 1e4, np.pi, 100.0, 100.0, 1e6], np.float32)
@@ -177,8 +201,11 @@ class LeaderFollowerParallelEnv(WorldView, ParallelEnv):
         return check_action(action, (2,), "action", agent_in_world(agent), values=False)
 
     def reset(self, seed: int | None = None, options: dict | None = None):
-        self._snap = self.world.reset(seeds=None if seed is None else [seed])
+        self._snap = self.world.reset(seeds=None if seed is None else [seed])  # checks seed
+        if seed is not None:
+            self.np_random, self.np_random_seed = seeding.np_random(seed)
         self.agents = list(self.possible_agents)
+        self._updated()
         return self._observations(), self._infos()
 
     def step(self, actions: dict[str, Any]):
@@ -193,8 +220,10 @@ class LeaderFollowerParallelEnv(WorldView, ParallelEnv):
         # The types and shapes checked here, the values by the world (one check, one message).
         followers = np.stack([self.check_action(name, actions[name]) for name in self.followers])
         leader = self.check_action(LEADER, actions[LEADER])
-        leader_action = leader[None] if self.leader_mode == "controlled" else None
-        self._snap = s = self.world.step(followers[None], leader_action)
+        leader_action = None
+        if self.leader_mode == "controlled":
+            leader_action = self._leader_scale.physical(leader)[None]
+        self._snap = s = self.world.step(self._scale.physical(followers)[None], leader_action)
         rewards = {name: float(s.reward[0, i]) for i, name in enumerate(self.followers)}
         rewards[LEADER] = float(np.mean(s.reward[0]))
         term, trunc = bool(s.terminated[0]), bool(s.truncated[0])
@@ -203,6 +232,7 @@ class LeaderFollowerParallelEnv(WorldView, ParallelEnv):
         obs, infos = self._observations(), self._infos()
         if term or trunc:
             self.agents = []
+        self._updated()
         return obs, {a: rewards[a] for a in terminations}, terminations, truncations, infos
 
     def _observations(self) -> dict[str, np.ndarray]:
@@ -218,9 +248,9 @@ class LeaderFollowerParallelEnv(WorldView, ParallelEnv):
         infos[LEADER] = {
             "pose": s.poses[0, 0].copy(),
             "applied_action": s.applied[0, 0].copy(),
-            "action_clipped": bool(s.leader_action_clipped[0]),
-            "scripted": self.leader_mode == "scripted",
-            "time_s": float(s.time_s[0]),
+            "action_clipped": s.leader_action_clipped[0],
+            "scripted": np.bool_(self.leader_mode == "scripted"),
+            "time_s": s.time_s[0],
         }
         return infos
 
@@ -230,4 +260,5 @@ class LeaderFollowerParallelEnv(WorldView, ParallelEnv):
         return self._snap.poses[0].reshape(-1).astype(np.float32)
 
     def close(self) -> None:
+        self._close_window()
         self.world.close()

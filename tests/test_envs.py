@@ -74,10 +74,10 @@ def test_gym_bad_actions():
     assert info["action_clipped"] and info["applied_action"][0] == env.action_space.high[0]
     with pytest.raises(ValueError, match="one follower"):
         LeaderFollowerEnv(num_followers=2)
-    with pytest.raises(ValueError, match="unknown configuration keys"):
+    with pytest.raises(TypeError, match=r"unexpected keyword arguments \['dtt'\]"):
         LeaderFollowerEnv(dtt=0.1)
     with pytest.raises(ValueError, match="render_mode"):
-        LeaderFollowerEnv(render_mode="human")
+        LeaderFollowerEnv(render_mode="ansi")
 
 
 def test_gym_overrides_reach_the_world():

@@ -101,6 +101,15 @@ class Snapshot:
     terminated: np.ndarray
     truncated: np.ndarray
 
+    def where(self, mask: np.ndarray, other: Snapshot) -> Snapshot:
+        """This snapshot with the worlds of ``mask`` ``[B]`` taken from ``other``."""
+        mask = np.asarray(mask, dtype=bool)
+        out = {}
+        for k, v in self.__dict__.items():
+            w = other.__dict__[k]
+            out[k] = np.where(mask.reshape(mask.shape + (1,) * (v.ndim - 1)), w, v)
+        return Snapshot(**out)
+
     def world(self, b: int) -> Snapshot:
         """The snapshot of world ``b`` alone (leading axis of size 1)."""
         return Snapshot(**{k: v[b : b + 1].copy() for k, v in self.__dict__.items()})

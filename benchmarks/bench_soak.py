@@ -56,6 +56,7 @@ def soak(worlds: int = 1000, steps: int = 1000) -> dict:
     from lf_env.config import FaultConfig, WorldConfig
     from lf_env.gym_env import LeaderFollowerVectorEnv
     from safety_filters import RiskAwareMondrianCP, VectorSafetyFilterWrapper
+    from safety_filters.shield import FALLBACKS
 
     faults = FaultConfig(
         dropout_rate=0.05, dropout_mean_frames=3.0, nan_rate=0.05, imu_drift_radps=0.002,
@@ -80,9 +81,9 @@ def soak(worlds: int = 1000, steps: int = 1000) -> dict:
         if np.isnan(obs).any() or np.isnan(reward).any():
             nan.add("obs/reward")
         nan |= set(_nan_in(info))
-        names, counts = np.unique(info["safety_filter"]["fallback"], return_counts=True)
-        for n, c in zip(names.tolist(), counts.tolist(), strict=True):
-            fallbacks[n] = fallbacks.get(n, 0) + c
+        codes, counts = np.unique(info["shield_fallback"], return_counts=True)
+        for code, c in zip(codes.tolist(), counts.tolist(), strict=True):
+            fallbacks[FALLBACKS[code]] = fallbacks.get(FALLBACKS[code], 0) + c
     gc.collect()
     end = _rss_mib()
     return {

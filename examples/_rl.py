@@ -23,8 +23,7 @@ EVAL_SEED = 1_000_000
 
 
 def _intervention(info: dict) -> float:
-    report = info.get("safety_filter")
-    return 0.0 if report is None else float(np.nan_to_num(report["intervention"]))
+    return float(np.nan_to_num(info.get("shield_intervention", 0.0)))
 
 
 class ShapedCounters(VecEnvWrapper):
@@ -32,10 +31,10 @@ class ShapedCounters(VecEnvWrapper):
 
     Reward: the env's tracking reward, plus ``bonus`` per step, minus ``penalty`` x
     ``|u - u_nom|`` (the shield's intervention). The counters read ``info["cost"]`` (1 on a
-    true violation) and the shield's report in ``info["safety_filter"]``, per entry.
+    true violation) and the shield's intervention ``info["shield_intervention"]``, per entry.
 
     Args:
-        venv: An SB3 VecEnv whose infos carry ``cost`` and ``safety_filter``.
+        venv: An SB3 VecEnv whose infos carry ``cost`` and ``shield_intervention``.
         bonus: Reward per step survived (ending an episode at a violation must not pay).
         penalty: Reward per unit of intervention, subtracted.
         recent: Episodes the means of :meth:`row` are taken over.

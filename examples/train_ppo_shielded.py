@@ -69,7 +69,7 @@ def make_venv(args, worlds: int, method: str, calibration):
     venv = LeaderFollowerVectorEnv(num_envs=worlds, horizon_s=args.horizon_s)
     cal = calibration if method not in ("no_filter", "nominal", "oracle") else None
     shielded = VectorSafetyFilterWrapper(venv, method=method, calibration=cal)
-    return SB3VecEnv(shielded, info_keys=("cost", "safety_filter", "x_true", "setpoint"))
+    return SB3VecEnv(shielded, info_keys=("cost", "shield_intervention", "x_true", "setpoint"))
 
 
 def main(argv=None) -> int:

@@ -19,13 +19,8 @@ __all__ = ["CAUSES", "TrialTable", "summarise", "trial_table", "wilson_interval"
 CAUSES = (
     "violation", "infeasible", "no_certificate", "estimate_lost", "broadcast_lost", "bad_input"
 )  # fmt: skip
-_FALLBACK_CAUSE = {
-    FALLBACKS.index("relaxed"): "infeasible",
-    FALLBACKS.index("stop_no_certificate"): "no_certificate",
-    FALLBACKS.index("stop_estimate_lost"): "estimate_lost",
-    FALLBACKS.index("stop_bad_input"): "bad_input",
-    FALLBACKS.index("stop_broadcast_lost"): "broadcast_lost",
-}
+#: The shield's fallback causes are failure causes of the same names.
+_FALLBACK_CAUSE = {i: name for i, name in enumerate(FALLBACKS) if i}
 
 
 def wilson_interval(successes: int, n: int, z: float = 1.959963984540054) -> tuple[float, float]:

@@ -12,6 +12,7 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
+from pettingzoo.utils.wrappers import BaseParallelWrapper
 
 from lf_env import checks as check
 
@@ -43,7 +44,7 @@ def split_infos(
         keys: The top-level keys to copy (default: all).
 
     Returns:
-        ``B`` dicts: 1-d entries as Python scalars, others as copies of world b's row.
+        ``B`` dicts: 1-d entries as numpy scalars, others as copies of world b's row.
     """
     out: list[dict[str, Any]] = [{} for _ in range(num_envs)]
     names = [k for k in infos if not k.startswith("_")] if keys is None else list(keys)
@@ -54,7 +55,7 @@ def split_infos(
         if isinstance(value, dict):
             column: Sequence[Any] = split_infos(value, num_envs)
         elif isinstance(value, np.ndarray) and value.ndim >= 1 and value.shape[0] == num_envs:
-            column = value.tolist() if value.ndim == 1 else list(value.copy())
+            column = list(value) if value.ndim == 1 else list(value.copy())
         else:
             column = [value] * num_envs
         mask = infos.get(f"_{key}")
@@ -230,6 +231,12 @@ def pettingzoo_vec_env(parallel_env: Any, num_worlds: int) -> VecEnv:
     seeds), and ``infos`` carry ``TimeLimit.truncated`` (True on a truncation that is not a
     termination, so PPO bootstraps the lap's end instead of treating it as a failure).
 
+    The info of an episode's last step is that step's, as SB3's own vector envs give it
+    (with ``terminal_observation``), and the new episode's first info is in
+    ``reset_infos``: SuperSuit merges the reset info over the last step's, which would
+    overwrite its ``cost`` and ``safe`` with the new episode's, so the reset info travels
+    under a key of its own through SuperSuit and is taken out here.
+
     Args:
         parallel_env: A PettingZoo ``ParallelEnv`` whose agents all have the same spaces
             and end their episodes together (e.g. ``FollowersOnly(...)``); it is copied
@@ -250,9 +257,29 @@ def pettingzoo_vec_env(parallel_env: Any, num_worlds: int) -> VecEnv:
             "pip install 'lf-env[rl]'"
         ) from exc
 
-    class SeededSB3VecEnv(SB3VecEnvWrapper):
-        """SuperSuit's SB3 wrapper, with SB3's seeds and truncation flags."""
+    markov = supersuit.pettingzoo_env_to_vec_env_v1(_ResetInfoApart(parallel_env))
+    concat = supersuit.concat_vec_envs_v1(
+        markov, int(num_worlds), num_cpus=0, base_class="gymnasium"
+    )
+    return _SeededSB3VecEnv(concat, num_worlds, SB3VecEnvWrapper)
 
+
+#: The info key under which a reset's info crosses SuperSuit (taken out before SB3 sees it).
+_RESET_INFO = "reset_info"
+
+
+class _ResetInfoApart(BaseParallelWrapper):
+    """A parallel env whose ``reset()`` infos travel under :data:`_RESET_INFO`."""
+
+    def reset(self, seed: int | None = None, options: dict | None = None):
+        obs, infos = self.env.reset(seed=seed, options=options)
+        return obs, {agent: {_RESET_INFO: info} for agent, info in infos.items()}
+
+
+def _SeededSB3VecEnv(venv: Any, num_worlds: int, base: type) -> VecEnv:
+    """SuperSuit's SB3 wrapper with SB3's seeds, truncation flags and reset infos."""
+
+    class SeededSB3VecEnv(base):
         _seed: int | None = None
 
         def seed(self, seed: int | None = None) -> list[int | None]:
@@ -262,19 +289,20 @@ def pettingzoo_vec_env(parallel_env: Any, num_worlds: int) -> VecEnv:
 
         def reset(self):
             seed, self._seed = self._seed, None
-            obs, self.reset_infos = self.venv.reset(seed=seed)
+            obs, infos = self.venv.reset(seed=seed)
+            self.reset_infos = [info.get(_RESET_INFO, info) for info in infos]
             return obs
 
         def step_wait(self):
             obs, rewards, terminated, truncated, infos = self.venv.step_wait()
             terminated = np.asarray(terminated, dtype=bool)
             truncated = np.asarray(truncated, dtype=bool)
-            for info, cut in zip(infos, (truncated & ~terminated).tolist(), strict=True):
+            for i, (info, cut) in enumerate(
+                zip(infos, (truncated & ~terminated).tolist(), strict=True)
+            ):
+                if _RESET_INFO in info:
+                    self.reset_infos[i] = info.pop(_RESET_INFO)
                 info["TimeLimit.truncated"] = cut
             return obs, rewards, terminated | truncated, infos
 
-    markov = supersuit.pettingzoo_env_to_vec_env_v1(parallel_env)
-    concat = supersuit.concat_vec_envs_v1(
-        markov, int(num_worlds), num_cpus=0, base_class="gymnasium"
-    )
-    return SeededSB3VecEnv(concat)
+    return SeededSB3VecEnv(venv)

@@ -196,9 +196,10 @@ def run_closed_loop(
         while (ends < 0).any():
             obs, _, terminated, truncated, info = shielded.step(policy(obs))
             states.append(_read_states(info, safe_key))
-            report = info["safety_filter"]
-            margins.append(np.asarray(report["barrier_margin" if per_barrier else "margin"]))
-            groups.append(np.asarray(report["risk_group"]))
+            margins.append(
+                np.asarray(info["shield_barrier_margin" if per_barrier else "shield_margin"])
+            )
+            groups.append(np.asarray(info["shield_risk_group"]))
             ends = np.where((ends < 0) & (terminated | truncated), len(margins), ends)
         x, x_hat, safe = (np.stack(a, axis=1) for a in zip(*states, strict=True))  # [B, T+1..]
         margin, group = np.stack(margins, axis=1), np.stack(groups, axis=1)  # [B, T, ...]

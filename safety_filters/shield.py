@@ -2,14 +2,15 @@
 
 It tightens the barriers by a calibration's margin, solves the conformal CBF-QP
 (:mod:`safety_filters.cbf`, :mod:`safety_filters.qp`) and answers what the QP cannot (an
-infeasible QP, no certificate, bad or lost input) with a documented fallback
-(:class:`ConformalCBFShield`), reported in a :class:`ShieldReport`.
+infeasible QP, no certificate, bad or lost input) with a fallback the user chooses per
+cause (:class:`ConformalCBFShield`), reported in a :class:`ShieldReport`.
 """
 
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -18,28 +19,72 @@ from safety_filters.cbf import ControlAffineModel, cbf_constraints
 from safety_filters.conformal import MarginSource, ZeroMargin, check_compatible
 from safety_filters.qp import QPResult, available_backends, make_backend, solve_qp
 
-__all__ = ["FALLBACKS", "ConformalCBFShield", "RowMargins", "ShieldReport"]
+__all__ = [
+    "DEFAULT_FALLBACKS",
+    "FALLBACKS",
+    "FALLBACK_ACTIONS",
+    "ConformalCBFShield",
+    "RowMargins",
+    "ShieldReport",
+]
 
-#: The fallbacks by name; ``ShieldReport.fallback`` indexes this tuple.
+#: Why a fallback acted ("none": the conformal QP's solution was applied);
+#: ``ShieldReport.fallback`` indexes this tuple.
 FALLBACKS = (
     "none",
-    "relaxed",
-    "stop_no_certificate",
-    "stop_bad_input",
-    "stop_estimate_lost",
-    "stop_broadcast_lost",
+    "infeasible",
+    "no_certificate",
+    "bad_input",
+    "estimate_lost",
+    "broadcast_lost",
 )
-_NONE, _RELAXED, _NO_CERT, _BAD_INPUT, _LOST, _BROADCAST = range(len(FALLBACKS))
+_NONE, _INFEASIBLE, _NO_CERT, _BAD_INPUT, _LOST, _BROADCAST = range(len(FALLBACKS))
 _FALLBACK_ARRAY = np.array(FALLBACKS)
+
+#: What a fallback does ("none": no fallback acted); ``ShieldReport.fallback_action``
+#: indexes this tuple. See :class:`ConformalCBFShield` for each.
+FALLBACK_ACTIONS = (
+    "none",
+    "relaxed",
+    "stop",
+    "hold",
+    "nominal_cbf",
+    "largest_margin",
+    "callable",
+)
+_A_NONE, _A_RELAXED, _A_STOP, _A_HOLD, _A_NOMINAL, _A_LARGEST, _A_CALLABLE = range(
+    len(FALLBACK_ACTIONS)
+)
+_ACTION_ARRAY = np.array(FALLBACK_ACTIONS)
+
+#: The actions each cause may choose (bad input always stops: NaN has no QP).
+_CHOICES = {
+    "infeasible": ("relaxed", "stop", "hold", "nominal_cbf"),
+    "no_certificate": ("stop", "hold", "nominal_cbf", "largest_margin"),
+    "estimate_lost": ("stop", "hold", "nominal_cbf", "largest_margin"),
+    "broadcast_lost": ("stop", "hold", "nominal_cbf", "largest_margin"),
+}
+
+#: The default fallback of each cause (docs/reliability.md measures them against the others).
+DEFAULT_FALLBACKS: dict[str, str] = {
+    "infeasible": "relaxed",
+    "no_certificate": "stop",
+    "estimate_lost": "stop",
+    "broadcast_lost": "stop",
+}
+
+#: A fallback callable: ``(x_hat [k, n], u_nom [k, m], u_lead [k, m_lead]) -> u [k, m]``.
+FallbackFn = Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]
 
 
 @dataclass
 class ShieldReport:
-    """What the shield did, batched ``[B]`` (``fallback``: see :class:`ConformalCBFShield`).
+    """What the shield did, batched ``[B]`` (fallbacks: see :class:`ConformalCBFShield`).
 
     Attributes:
         feasible: The conformal CBF-QP had a solution and it was applied.
-        fallback: ``[B]`` int index into :data:`FALLBACKS`.
+        fallback: ``[B]`` int index into :data:`FALLBACKS`: why a fallback acted.
+        fallback_action: ``[B]`` int index into :data:`FALLBACK_ACTIONS`: which acted.
         margin: q~(h(x_hat)) (``inf`` where no certificate exists; the largest barrier's
             margin for a source with one margin per barrier).
         barrier_margin: ``[B, n_b]`` each barrier's margin.
@@ -56,6 +101,7 @@ class ShieldReport:
 
     feasible: np.ndarray
     fallback: np.ndarray
+    fallback_action: np.ndarray
     margin: np.ndarray
     barrier_margin: np.ndarray
     risk: np.ndarray
@@ -69,30 +115,12 @@ class ShieldReport:
     solve_time_s: float = 0.0
 
     def fallback_names(self) -> list[str]:
-        """The fallback of each instance by name."""
+        """Why a fallback acted, per instance, by name."""
         return _FALLBACK_ARRAY[self.fallback].tolist()
 
-    def as_dict(self, index: int | None = None) -> dict[str, Any]:
-        """The report as a dict (of arrays, or of one instance's values with ``index``)."""
-        out: dict[str, Any] = {}
-        for name in (
-            "feasible", "margin", "barrier_margin", "risk", "risk_group", "h_tilde", "active",
-            "intervention", "relaxation", "estimate_held", "u_nom",
-        ):  # fmt: skip
-            value = getattr(self, name)
-            out[name] = value if index is None else _item(value[index])
-        if index is None:
-            out["fallback"] = _FALLBACK_ARRAY[self.fallback]
-        else:
-            out["fallback"] = FALLBACKS[int(self.fallback[index])]
-        out["solve_time_s"] = self.solve_time_s
-        return out
-
-
-def _item(value: Any) -> Any:
-    """A Python scalar for a 0-d value, a copy for an array."""
-    arr = np.asarray(value)
-    return arr.item() if arr.ndim == 0 else arr.copy()
+    def fallback_action_names(self) -> list[str]:
+        """Which fallback acted, per instance, by name."""
+        return _ACTION_ARRAY[self.fallback_action].tolist()
 
 
 class ConformalCBFShield:
@@ -104,31 +132,48 @@ class ConformalCBFShield:
     ``h~_l = h_l(x_hat) - L_l q~(h(x_hat))`` (:func:`~safety_filters.cbf.cbf_constraints`).
 
     The shield never raises on the data of a step: a bad input, an infeasible QP or a
-    missing certificate is reported and answered with a documented fallback, never a silent
-    pass of u_nom:
+    missing certificate is reported and answered with a fallback, never a silent pass of
+    u_nom. ``report.fallback`` says why a fallback acted (:data:`FALLBACKS`),
+    ``report.fallback_action`` which one (:data:`FALLBACK_ACTIONS`); ``feasible`` is False
+    wherever one acted. The causes:
 
-    ==========================  ========================================================
-    ``fallback``                what is applied
-    ==========================  ========================================================
-    ``"none"``                  the QP solution (feasible)
-    ``"relaxed"``               QP infeasible: the minimally relaxed QP. All tightened
-                                constraints are relaxed by the same smallest amount s
-                                (in units of the normalised constraint, reported as
-                                ``relaxation``) that makes them feasible in U, then the
-                                closest action to u_nom is taken. It does the least harm
-                                to the constraints; it is NOT certified (``feasible``
-                                False).
-    ``"stop_no_certificate"``   the margin is infinite (a group had too few calibration
-                                data): no finite certificate exists; the robot stops
-                                (``u = clip(0, U)``).
-    ``"stop_bad_input"``        NaN/inf in x_hat, u_nom or u_lead: stop.
-    ``"stop_estimate_lost"``    the estimate has been invalid (leader not detected) for
-                                more than ``max_hold_steps``: stop. Until then the held
-                                estimate is filtered as usual (``estimate_held`` True).
-    ``"stop_broadcast_lost"``   the predecessor's broadcast (its control, used in L_f h)
-                                has not arrived for more than ``max_broadcast_age_steps``:
-                                stop. Until then the last one received is used.
-    ==========================  ========================================================
+    ==================  ==============================================================
+    cause               when
+    ==================  ==============================================================
+    ``infeasible``      the conformal QP has no solution in U
+    ``no_certificate``  the margin is infinite (a group had too few calibration data):
+                        no finite certificate exists
+    ``bad_input``       NaN/inf in x_hat, u_nom or u_lead: always ``stop``
+    ``estimate_lost``   the estimate has been invalid (leader not detected) for more
+                        than ``max_hold_steps``; until then the held estimate is
+                        filtered as usual (``estimate_held`` True)
+    ``broadcast_lost``  the predecessor's broadcast (its control, used in L_f h) has
+                        not arrived for more than ``max_broadcast_age_steps``; until
+                        then the last one received is used
+    ==================  ==============================================================
+
+    and the fallbacks a cause may choose (``fallback={cause: choice}``; defaults
+    :data:`DEFAULT_FALLBACKS`, chosen by the measurements of docs/reliability.md):
+
+    ==================  ==============================================================
+    choice              what is applied
+    ==================  ==============================================================
+    ``"relaxed"``       (infeasible only) the minimally relaxed QP: all tightened
+                        constraints relaxed by the same smallest amount s (in units of
+                        the normalised constraint, reported as ``relaxation``) that
+                        makes them feasible in U, then the action closest to u_nom
+    ``"stop"``          ``u = clip(0, U)``
+    ``"hold"``          the last action of a feasible conformal QP (``last_safe`` of
+                        :meth:`filter`; the wrappers keep it per episode), else stop
+    ``"nominal_cbf"``   the CBF-QP on the raw (or held) estimate with no margin,
+                        relaxed if that is infeasible too
+    ``"largest_margin"`` the CBF-QP with the calibration's largest finite group margin
+                        as a constant margin (relaxed if infeasible); the nominal CBF
+                        where the calibration has no finite margin at all
+    a callable          ``fn(x_hat [k, n], u_nom [k, m], u_lead [k, m_lead]) -> [k, m]``
+                        for the k instances of that cause, clipped to U (a non-finite
+                        answer stops)
+    ==================  ==============================================================
 
     Args:
         model: A :class:`~safety_filters.cbf.ControlAffineModel` (lf_env's
@@ -142,13 +187,16 @@ class ConformalCBFShield:
         backend: QP backend, ``"exact"`` (default), ``"osqp"`` or ``"cvxpy"``. The shield
             builds its own OSQP or cvxpy solver object and reuses it for every step.
         max_hold_steps: Steps an invalid (held) estimate is still filtered before the
-            ``"stop_estimate_lost"`` fallback.
+            ``"estimate_lost"`` fallback.
         max_broadcast_age_steps: Steps a held broadcast is still used before the
-            ``"stop_broadcast_lost"`` fallback.
+            ``"broadcast_lost"`` fallback.
         expected_thresholds: If given, the margin source's thresholds must match them.
+        fallback: ``{cause: choice}`` for some of the causes above (the others keep their
+            default), or one choice for every cause that may choose it.
 
     Raises:
-        ValueError: on an invalid gain, backend, hold time or mismatched calibration.
+        ValueError: on an invalid gain, backend, hold time, fallback or mismatched
+            calibration.
     """
 
     def __init__(
@@ -160,6 +208,7 @@ class ConformalCBFShield:
         max_hold_steps: int = 10,
         expected_thresholds: tuple[float, ...] | None = None,
         max_broadcast_age_steps: int = 10,
+        fallback: str | FallbackFn | Mapping[str, str | FallbackFn] | None = None,
     ) -> None:
         for attr in ("f", "g", "barriers", "barrier_jacobian", "lipschitz", "u_min", "u_max"):
             if not hasattr(model, attr):
@@ -191,6 +240,7 @@ class ConformalCBFShield:
         )
         if expected_thresholds is not None:
             check_compatible(self.margin, expected_thresholds)
+        self.fallback = _check_fallbacks(fallback)
         self.u_min = np.asarray(model.u_min, dtype=float)
         self.u_max = np.asarray(model.u_max, dtype=float)
         self._stop = np.clip(np.zeros_like(self.u_min), self.u_min, self.u_max)
@@ -214,6 +264,7 @@ class ConformalCBFShield:
         steps_since_valid: np.ndarray | None = None,
         margin: MarginSource | None = None,
         broadcast_age: np.ndarray | None = None,
+        last_safe: np.ndarray | None = None,
     ) -> tuple[np.ndarray, ShieldReport]:
         """Filter a batch of nominal actions.
 
@@ -227,6 +278,8 @@ class ConformalCBFShield:
                 that gives each instance its own calibration, :class:`RowMargins`).
             broadcast_age: ``[B]`` steps since the predecessor's broadcast (``u_lead``)
                 last arrived (default 0).
+            last_safe: ``[B, m]`` each instance's last action of a feasible conformal QP
+                (NaN rows: none yet), for the ``"hold"`` fallback; without it, hold stops.
 
         Returns:
             ``(u [B, m], report)``. Never raises for the values in the arrays; raises
@@ -285,6 +338,7 @@ class ConformalCBFShield:
             bad |= ~no_cert & ~(np.all(np.isfinite(con.A), (1, 2)) & np.all(np.isfinite(con.b), 1))
             any_bad = bool(bad.any())
         solvable = ~(bad | no_cert | lost)
+        fb = _Fallbacks(self, xs, un, ul, con, source, last_safe)
 
         if solvable.all():
             # The common case: every instance goes to the QP and its arrays are the result.
@@ -292,29 +346,35 @@ class ConformalCBFShield:
             u, feasible, active = res.u, res.feasible, res.active
             relaxation = np.zeros(bsz)
             fallback = np.full(bsz, _NONE)
+            action = np.full(bsz, _A_NONE)
             if not feasible.all():
                 u, feasible, active = u.copy(), feasible.copy(), active.copy()
-                infeasible = np.flatnonzero(~res.feasible)
-                self._apply_relaxed(infeasible, un, con, u, active, relaxation, fallback)
+                fallback[~res.feasible] = _INFEASIBLE
+                fb.apply(np.flatnonzero(~res.feasible), "infeasible", u, active, relaxation,
+                         action)  # fmt: skip
         else:
             u = np.broadcast_to(self._stop, (bsz, m)).copy()
             feasible = np.zeros(bsz, bool)
             active = np.zeros(con.b.shape, bool)
             relaxation = np.zeros(bsz)
             fallback = np.full(bsz, _NONE)
+            action = np.full(bsz, _A_NONE)
             if solvable.any():
                 idx = np.flatnonzero(solvable)
                 res = self._solve(un[idx], con.A[idx], con.b[idx])
                 u[idx] = res.u
                 feasible[idx] = res.feasible
                 active[idx] = res.active
-                infeasible = idx[~res.feasible]
-                if infeasible.size:
-                    self._apply_relaxed(infeasible, un, con, u, active, relaxation, fallback)
+                fallback[idx[~res.feasible]] = _INFEASIBLE
             fallback[lost] = _LOST
             fallback[stale] = _BROADCAST
             fallback[no_cert] = _NO_CERT
             fallback[bad] = _BAD_INPUT
+            action[bad] = _A_STOP
+            for code in (_INFEASIBLE, _NO_CERT, _LOST, _BROADCAST):
+                rows = np.flatnonzero(fallback == code)
+                if rows.size:
+                    fb.apply(rows, FALLBACKS[code], u, active, relaxation, action)
         group_fn = getattr(source, "group", None)
         if not callable(group_fn):
             groups = np.zeros(bsz, dtype=int)
@@ -339,6 +399,7 @@ class ConformalCBFShield:
         report = ShieldReport(
             feasible=feasible,
             fallback=fallback,
+            fallback_action=action,
             margin=q_row,
             barrier_margin=q_barrier,
             risk=risk,
@@ -353,19 +414,37 @@ class ConformalCBFShield:
         )
         return u, report
 
+    def assess(
+        self,
+        x_hat: np.ndarray,
+        u_lead: np.ndarray,
+        *,
+        estimate_valid: np.ndarray | None = None,
+        steps_since_valid: np.ndarray | None = None,
+        margin: MarginSource | None = None,
+        broadcast_age: np.ndarray | None = None,
+    ) -> ShieldReport:
+        """The report of a step that filtered nothing yet (an episode's first observation):
+        the margin, risk, group and tightened barriers at ``x_hat``, no fallback, zero
+        nominal action and intervention, no active constraint. Arguments as :meth:`filter`.
+        """
+        x_hat = np.atleast_2d(np.asarray(x_hat, dtype=float))
+        bsz, m = x_hat.shape[0], self.u_min.shape[0]
+        _, rep = self.filter(
+            x_hat, np.zeros((bsz, m)), u_lead, estimate_valid=estimate_valid,
+            steps_since_valid=steps_since_valid, margin=margin, broadcast_age=broadcast_age,
+        )  # fmt: skip
+        return replace(
+            rep, feasible=np.ones(bsz, bool), fallback=np.full(bsz, _NONE),
+            fallback_action=np.full(bsz, _A_NONE), active=np.zeros(rep.active.shape, bool),
+            intervention=np.zeros(bsz), relaxation=np.zeros(bsz), solve_time_s=0.0,
+        )  # fmt: skip
+
     def _solve(self, u_nom: np.ndarray, A: np.ndarray, b: np.ndarray, backend=None) -> QPResult:
         """The QP on the shield's backend (or ``backend``), without the validation filter()
         already did."""
         backend = self._qp_backend if backend is None else backend
         return solve_qp(u_nom, A, b, self.u_min, self.u_max, backend, validate=self._validate_qp)
-
-    def _apply_relaxed(self, infeasible, un, con, u, active, relaxation, fallback) -> None:
-        """The relaxed fallback for the rows ``infeasible``, written in place."""
-        u_r, s, act_r = self._relaxed(un[infeasible], con.A[infeasible], con.b[infeasible])
-        u[infeasible] = u_r
-        relaxation[infeasible] = s
-        active[infeasible] = act_r
-        fallback[infeasible] = _RELAXED
 
     def _relaxed(
         self, u_nom: np.ndarray, A: np.ndarray, b: np.ndarray
@@ -390,6 +469,136 @@ class ConformalCBFShield:
                 break
         res = self._solve(u_nom, A, b - hi[:, None] * w, "exact")
         return res.u, hi, res.active
+
+
+class _Fallbacks:
+    """The fallbacks of one :meth:`ConformalCBFShield.filter` call, applied by cause."""
+
+    def __init__(self, shield, x_hat, u_nom, u_lead, con, source, last_safe) -> None:
+        self.shield, self.x_hat, self.u_nom, self.u_lead = shield, x_hat, u_nom, u_lead
+        self.con, self.source, self.last_safe = con, source, last_safe
+
+    def apply(self, rows, cause, u, active, relaxation, action) -> None:
+        """Apply ``cause``'s fallback to ``rows``, writing ``u``, ``active``, ``relaxation``
+        and ``action`` in place."""
+        sh = self.shield
+        choice = sh.fallback[cause]
+        active[rows] = False
+        if callable(choice):
+            out = np.asarray(choice(self.x_hat[rows], self.u_nom[rows], self.u_lead[rows]),
+                             dtype=float)  # fmt: skip
+            if out.shape != (rows.size, sh.u_min.shape[0]):
+                raise ValueError(
+                    f"the {cause} fallback must return shape {(rows.size, sh.u_min.shape[0])} "
+                    f"for {rows.size} instances, got {out.shape}"
+                )
+            ok = np.all(np.isfinite(out), axis=-1)
+            u[rows] = np.where(ok[:, None], np.clip(out, sh.u_min, sh.u_max), sh._stop)
+            action[rows] = np.where(ok, _A_CALLABLE, _A_STOP)
+        elif choice == "stop":
+            u[rows] = sh._stop
+            action[rows] = _A_STOP
+        elif choice == "hold":
+            held = np.full((rows.size, sh.u_min.shape[0]), np.nan)
+            if self.last_safe is not None:
+                held = np.asarray(self.last_safe, dtype=float)[rows]
+            ok = np.all(np.isfinite(held), axis=-1)
+            u[rows] = np.where(ok[:, None], held, sh._stop)
+            action[rows] = np.where(ok, _A_HOLD, _A_STOP)
+        elif choice == "relaxed":
+            con = self.con
+            u_r, s, act_r = sh._relaxed(self.u_nom[rows], con.A[rows], con.b[rows])
+            u[rows], relaxation[rows], active[rows] = u_r, s, act_r
+            action[rows] = _A_RELAXED
+        else:  # "nominal_cbf" or "largest_margin": the QP under another margin
+            n_b = self.con.h.shape[-1]
+            q = np.zeros((rows.size, n_b))
+            code = np.full(rows.size, _A_NOMINAL)
+            if choice == "largest_margin":
+                for k, value in enumerate(self._largest(rows)):
+                    if value is not None:
+                        q[k], code[k] = value, _A_LARGEST
+            con = cbf_constraints(
+                sh.model, self.x_hat[rows], self.u_lead[rows], _ConstantMargin(q), sh.cbf_gain
+            )
+            res = sh._solve(self.u_nom[rows], con.A, con.b)
+            u_f, act_f = res.u.copy(), res.active.copy()
+            bad = np.flatnonzero(~res.feasible)
+            if bad.size:
+                u_r, s, act_r = sh._relaxed(self.u_nom[rows][bad], con.A[bad], con.b[bad])
+                u_f[bad], act_f[bad] = u_r, act_r
+                relaxation[rows[bad]] = s
+            u[rows], active[rows] = u_f, act_f
+            action[rows] = code
+
+    def _largest(self, rows: np.ndarray) -> list[np.ndarray | None]:
+        """Each row's largest finite group margin (None: its source has none)."""
+        src = self.source
+        if isinstance(src, RowMargins):
+            per_source = [_largest_finite_margin(s) for s in src.sources]
+            return [per_source[i] for i in src.index[rows]]
+        return [_largest_finite_margin(src)] * rows.size
+
+
+class _ConstantMargin:
+    """Margins that do not depend on h: ``q`` ``[B, n_b]`` per instance and barrier."""
+
+    def __init__(self, q: np.ndarray) -> None:
+        self.q = q
+
+    def margin(self, h: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return self.q, np.zeros_like(self.q)
+
+
+def _largest_finite_margin(source: Any) -> np.ndarray | None:
+    """The largest finite margin of a source's groups (a scalar, or ``[n_b]`` per barrier;
+    None if no group has one), read from its margin at one risk inside each group, beyond
+    the smoothing buffers."""
+    tau = [float(t) for t in (getattr(source, "thresholds", None) or ())]
+    buffer = float(getattr(source, "buffer", None) or 0.0)
+    if tau:
+        inner = [0.5 * (lo + buffer + hi) for lo, hi in zip(tau[:-1], tau[1:], strict=False)]
+        points = [tau[0] - 1.0, *inner, tau[-1] + buffer + 1.0]
+    else:
+        points = [0.0]
+    q = np.asarray(source.margin(np.array(points))[0], dtype=float)
+    finite = np.isfinite(q) if q.ndim == 1 else np.all(np.isfinite(q), axis=-1)
+    if not finite.any():
+        return None
+    return q[finite].max(axis=0)
+
+
+def _check_fallbacks(fallback: Any) -> dict[str, str | FallbackFn]:
+    """The fallback of every cause: the defaults updated by ``fallback``."""
+    out: dict[str, str | FallbackFn] = dict(DEFAULT_FALLBACKS)
+    if fallback is None:
+        return out
+    if isinstance(fallback, str) or callable(fallback):
+        chosen = {c: fallback for c, allowed in _CHOICES.items() if callable(fallback)
+                  or fallback in allowed}  # fmt: skip
+        if not chosen:
+            raise ValueError(
+                f"fallback {fallback!r} is no choice of any cause; the choices are "
+                f"{ {c: list(a) for c, a in _CHOICES.items()} } or a callable"
+            )
+        fallback = chosen
+    if not isinstance(fallback, Mapping):
+        raise ValueError(
+            f"fallback must be a choice, a callable or a dict {{cause: choice}}, got {fallback!r}"
+        )
+    for cause, choice in fallback.items():
+        if cause not in _CHOICES:
+            raise ValueError(
+                f"unknown fallback cause {cause!r}; the causes that choose are {list(_CHOICES)} "
+                "(bad input always stops)"
+            )
+        if not callable(choice) and choice not in _CHOICES[cause]:
+            raise ValueError(
+                f"fallback for {cause!r} must be one of {list(_CHOICES[cause])} or a callable, "
+                f"got {choice!r}"
+            )
+        out[cause] = choice
+    return out
 
 
 def _check_steps(value: object, name: str) -> int:

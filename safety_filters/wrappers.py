@@ -3,7 +3,8 @@ method (:func:`make_shield`).
 
 A wrapper filters the policy's (nominal) action with a
 :class:`~safety_filters.shield.ConformalCBFShield`, executes the filtered action and puts the
-shield's report into ``info["safety_filter"]``. It reads only documented info keys and env
+shield's report into info as flat numeric entries (:data:`REPORT_KEYS`, each prefixed with
+``"shield_"``), after every reset and step. It reads only documented info keys and env
 attributes (:class:`SafetyFilterWrapper`); safety_filters does not import the environment's
 package.
 """
@@ -12,7 +13,9 @@ from __future__ import annotations
 
 import copy
 import inspect
+import os
 from collections.abc import Callable
+from dataclasses import replace
 from typing import Any, ClassVar
 
 import gymnasium as gym
@@ -21,19 +24,32 @@ from gymnasium.envs.registration import EnvSpec, WrapperSpec
 from pettingzoo.utils.wrappers import BaseParallelWrapper
 
 from safety_filters.cbf import ControlAffineModel
-from safety_filters.conformal import MarginSource, ZeroMargin
+from safety_filters.conformal import MarginSource, ZeroMargin, load_calibration
 from safety_filters.methods import Method, check_calibration, get_method
-from safety_filters.shield import FALLBACKS, ConformalCBFShield
+from safety_filters.shield import FALLBACK_ACTIONS, FALLBACKS, ConformalCBFShield
 
 __all__ = [
+    "PREFIX",
+    "REPORT_KEYS",
     "ParallelSafetyFilterWrapper",
     "SafetyFilterWrapper",
     "VectorSafetyFilterWrapper",
     "make_shield",
 ]
 
-#: Where a wrapper puts the shield's report in info.
-_INFO_KEY = "safety_filter"
+#: The prefix of the report's info keys.
+PREFIX = "shield_"
+#: The :class:`~safety_filters.shield.ShieldReport` fields a wrapper puts in info.
+_REPORT_FIELDS = (
+    "feasible", "fallback", "fallback_action", "margin", "barrier_margin", "risk",
+    "risk_group", "h_tilde", "active", "intervention", "relaxation", "estimate_held", "u_nom",
+)  # fmt: skip
+#: The report's info keys after every reset and step (without the prefix): the fields above,
+#: ``action`` (the executed action, physical units), ``certified`` and ``union_bound`` (the
+#: calibration's closed-loop certificate, False and 0.0 without one). Optional:
+#: ``u_nom_normalized`` and ``action_normalized`` over an env with normalised actions,
+#: ``solve_time_s`` with ``report_timing=True``.
+REPORT_KEYS = (*_REPORT_FIELDS, "action", "certified", "union_bound")
 
 
 def make_shield(
@@ -51,8 +67,8 @@ def make_shield(
         **shield_kwargs: Passed to :class:`ConformalCBFShield` (``cbf_gain``, ``backend``...).
 
     Raises:
-        ValueError: for an unknown method, a calibration of the wrong kind or an unknown
-            shield argument.
+        ValueError: for an unknown method or a calibration of the wrong kind.
+        TypeError: for an unknown shield argument.
     """
     spec = get_method(method)
     check_calibration(spec, calibration)
@@ -70,8 +86,9 @@ _SHIELD_KWARGS = tuple(inspect.signature(ConformalCBFShield).parameters)[2:]
 def _check_shield_kwargs(method: Method, shield_kwargs: dict) -> None:
     unknown = sorted(set(shield_kwargs) - set(_SHIELD_KWARGS))
     if unknown:
-        raise ValueError(
-            f"unknown shield arguments {unknown}; the shield takes {list(_SHIELD_KWARGS)}"
+        raise TypeError(
+            f"unexpected keyword arguments {unknown}: no such shield arguments; the shield "
+            f"takes {list(_SHIELD_KWARGS)}"
         )
     if method.filter == "none" and shield_kwargs:
         raise ValueError(
@@ -142,26 +159,42 @@ def _action_check(env: Any, space: gym.spaces.Box, shape: tuple, *agent: str) ->
     """The check of a nominal action: the env's own (``check_action``), else the space's.
 
     Either returns the action as a float array of ``shape`` (NaN allowed: the shield answers
-    it) or raises ValueError; neither reshapes.
+    it) or raises ValueError; neither reshapes. Picklable, as the wrappers are.
     """
-    own = getattr(getattr(env, "unwrapped", env), "check_action", None)
-    if callable(own):
-        return lambda action: own(*agent, action)
+    target = getattr(env, "unwrapped", env)
+    if callable(getattr(target, "check_action", None)):
+        return _EnvCheck(target, agent)
+    return _SpaceCheck(space, shape, agent)
 
-    def check(action):
+
+class _EnvCheck:
+    """The env's own ``check_action`` (of one agent, for a PettingZoo env)."""
+
+    def __init__(self, env: Any, agent: tuple[str, ...]) -> None:
+        self.env, self.agent = env, agent
+
+    def __call__(self, action: Any) -> np.ndarray:
+        return self.env.check_action(*self.agent, action)
+
+
+class _SpaceCheck:
+    """Real numbers of the action space's shape."""
+
+    def __init__(self, space: gym.spaces.Box, shape: tuple, agent: tuple[str, ...]) -> None:
+        self.space, self.shape, self.agent = space, shape, agent
+
+    def __call__(self, action: Any) -> np.ndarray:
         try:
             arr = np.asarray(action)
         except (TypeError, ValueError):
             arr = np.asarray(None)
-        if arr.shape != shape or arr.dtype.kind not in "iuf":
-            whose = f" of {agent[0]}" if agent else ""
+        if arr.shape != self.shape or arr.dtype.kind not in "iuf":
+            whose = f" of {self.agent[0]}" if self.agent else ""
             raise ValueError(
-                f"the action{whose} must be real numbers of shape {shape} (the action space "
-                f"{space}), got {action!r}"
+                f"the action{whose} must be real numbers of shape {self.shape} (the action "
+                f"space {self.space}), got {action!r}"
             )
         return arr.astype(float, copy=False)
-
-    return check
 
 
 def _read(info: dict, truth: bool, batch: int | None):
@@ -189,42 +222,168 @@ def _read(info: dict, truth: bool, batch: int | None):
     return x, u_pred, valid, since, age
 
 
-def _pass_through_report(action: Any, batch: int | None) -> dict[str, Any]:
-    """The report of ``no_filter`` (after the env accepted the action)."""
-    u_nom = np.array(action, dtype=float)
-    if batch is None:
-        return {"feasible": True, "fallback": FALLBACKS[0], "margin": 0.0,
-                "intervention": 0.0, "u_nom": u_nom}  # fmt: skip
-    return {
-        "feasible": np.ones(batch, bool),
-        "fallback": np.array([FALLBACKS[0]] * batch),
-        "margin": np.zeros(batch),
-        "intervention": np.zeros(batch),
-        "u_nom": u_nom,
-    }
+def _required_info(env: Any, truth: bool) -> None:
+    """Refuse, at construction, an env that declares info without the keys the filter reads
+    (``info_keys``; an env without the attribute is checked at its first step)."""
+    declared = getattr(getattr(env, "unwrapped", env), "info_keys", None)
+    if declared is None:
+        return
+    missing = [k for k in ("x_true" if truth else "x_hat", "u_pred") if k not in declared]
+    if missing:
+        raise ValueError(
+            f"{type(getattr(env, 'unwrapped', env)).__name__} cannot be shielded: the safety "
+            f"filter reads info{missing}, which its info does not have (its info_keys: "
+            f"{sorted(declared)}); an env without a state estimate has nothing to filter on"
+        )
+
+
+def _calibration(calibration: Any) -> Any:
+    """A calibration object, loaded when given as a path to a calibration file."""
+    if isinstance(calibration, (str, os.PathLike)):
+        return load_calibration(calibration)
+    return calibration
+
+
+class _Units:
+    """The env's action units: physical, or normalised to [-1, 1] over the model's box."""
+
+    def __init__(self, env: Any, model: ControlAffineModel) -> None:
+        self.normalized = bool(getattr(getattr(env, "unwrapped", env), "normalize_actions", False))
+        self.low = np.asarray(model.u_min, dtype=float)
+        self.half = 0.5 * (np.asarray(model.u_max, dtype=float) - self.low)
+
+    def physical(self, action: np.ndarray) -> np.ndarray:
+        return self.low + (action + 1.0) * self.half if self.normalized else action
+
+    def of_env(self, u: np.ndarray) -> np.ndarray:
+        return (u - self.low) / self.half - 1.0 if self.normalized else u
 
 
 class _Filter:
-    """One shielded policy: its method's shield (or none) and the check of its actions."""
+    """One shielded policy: its method's shield (or none), the check of its actions, the
+    report's info entries and the state a shield keeps per episode (the last safe action).
+    """
 
-    def __init__(self, spec: Method, model, calibration, shield_kwargs: dict, check_action):
+    def __init__(
+        self, spec: Method, model, calibration, shield_kwargs: dict, check_action, units: _Units,
+        report_timing: bool,
+    ) -> None:  # fmt: skip
         self.spec = spec
         self.method = spec.name
         self.shield = make_shield(self.method, model, calibration, **shield_kwargs)
+        # no_filter filters nothing; its report still reads the estimate (no margin).
+        self._assessor = self.shield or ConformalCBFShield(model, ZeroMargin(), cbf_gain=1.0)
         self.check_action = check_action
+        self.units = units
+        self.report_timing = report_timing
+        self.lipschitz = np.asarray(model.lipschitz, dtype=float)
+        certificate = getattr(calibration, "certificate_", None)
+        matches = getattr(certificate, "matches", None)
+        self.certified = np.bool_(
+            certificate is not None
+            and bool(certificate.certified)
+            and (not callable(matches) or matches(calibration))
+        )
+        self.union_bound = np.float64(certificate.union_bound if self.certified else 0.0)
+        self.last_safe: np.ndarray | None = None
 
     def __call__(self, info: dict, action: Any, batch: int | None):
-        """The action to execute (``[m]``, or ``[B, m]`` if batched) and the report as a
-        dict (of arrays if batched; None for ``no_filter``, whose action passes unchanged)."""
+        """The action to execute (the env's units; ``[m]``, or ``[B, m]`` if batched) and
+        the report's info entries (None for ``no_filter``, whose action passes unchanged
+        and is reported by :meth:`passed`)."""
         if self.shield is None:
             return action, None
-        u_nom = self.check_action(action)
+        u_nom = self.units.physical(self.check_action(action))
         x, u_pred, valid, since, age = _read(info, self.spec.uses_truth, batch)
+        u_nom = u_nom[None] if batch is None else u_nom
+        if self.last_safe is None or self.last_safe.shape != u_nom.shape:
+            self.last_safe = np.full(u_nom.shape, np.nan)
         u, report = self.shield.filter(
-            x, u_nom[None] if batch is None else u_nom, u_pred,
-            estimate_valid=valid, steps_since_valid=since, broadcast_age=age,
+            x, u_nom, u_pred, estimate_valid=valid, steps_since_valid=since,
+            broadcast_age=age, last_safe=self.last_safe,
         )  # fmt: skip
-        return (u[0] if batch is None else u), report.as_dict(0 if batch is None else None)
+        self.last_safe = np.where(report.feasible[:, None], u, self.last_safe)
+        entries = self.entries(report, u, batch)
+        u_env = self.units.of_env(u)
+        return (u_env[0] if batch is None else u_env), entries
+
+    def passed(self, info: dict, action: Any, batch: int | None) -> dict[str, Any]:
+        """The report of ``no_filter`` for an action the env accepted as it was."""
+        u = np.asarray(action, dtype=float)
+        u_phys = self.units.physical(u)
+        report = self.assess(info, batch)
+        u2 = u_phys[None] if batch is None else u_phys
+        return self.entries(replace(report, u_nom=u2), u2, batch)
+
+    def assess(self, info: dict, batch: int | None):
+        """The shield's report of an observation nothing was filtered on yet."""
+        x, u_pred, valid, since, age = _read(info, self.spec.uses_truth, batch)
+        return self._assessor.assess(
+            x, u_pred, estimate_valid=valid, steps_since_valid=since, broadcast_age=age
+        )
+
+    def reset(self, info: dict, batch: int | None, rows: np.ndarray | None = None):
+        """The report entries after a reset of ``rows`` (default all): nothing filtered, no
+        safe action to hold yet."""
+        if self.last_safe is not None:
+            if rows is None:
+                self.last_safe[:] = np.nan
+            else:
+                self.last_safe[rows] = np.nan
+        report = self.assess(info, batch)
+        return self.entries(report, report.u_nom, batch)
+
+    def entries(self, report, u: np.ndarray, batch: int | None) -> dict[str, Any]:
+        """The report as flat info entries: numpy scalars (one instance) or ``[B, ...]``
+        arrays, keys :data:`REPORT_KEYS` (and the optional ones)."""
+        out = {f"{PREFIX}{name}": getattr(report, name) for name in _REPORT_FIELDS}
+        out[f"{PREFIX}action"] = u
+        if self.units.normalized:
+            out[f"{PREFIX}u_nom_normalized"] = self.units.of_env(report.u_nom)
+            out[f"{PREFIX}action_normalized"] = self.units.of_env(u)
+        b = u.shape[0]
+        out[f"{PREFIX}certified"] = np.full(b, self.certified)
+        out[f"{PREFIX}union_bound"] = np.full(b, self.union_bound)
+        if self.report_timing:
+            out[f"{PREFIX}solve_time_s"] = np.full(b, report.solve_time_s)
+        if batch is None:
+            return {k: v[0] if v.ndim == 1 else v[0].copy() for k, v in out.items()}
+        return out
+
+    def overlay(self, entries: dict[str, Any], batch: int | None) -> dict[str, Any]:
+        """What the env draws of a report (:meth:`lf_env.views.WorldView.show_shield`)."""
+        get = {k: np.asarray(entries[f"{PREFIX}{k}"]) for k in
+               ("barrier_margin", "u_nom", "action", "fallback", "fallback_action")}  # fmt: skip
+        if batch is None:
+            get = {k: v[None] for k, v in get.items()}
+        labels = [
+            "" if c == 0 else f"{FALLBACKS[c]} -> {FALLBACK_ACTIONS[a]}"
+            for c, a in zip(
+                get["fallback"].tolist(), get["fallback_action"].tolist(), strict=True
+            )  # fmt: skip
+        ]
+        return {
+            "tightening": get["barrier_margin"] * self.lipschitz,
+            "u_nom": get["u_nom"],
+            "action": get["action"],
+            "label": labels,
+        }
+
+
+def _with_timing(shield_kwargs: dict) -> tuple[dict, bool]:
+    kwargs = dict(shield_kwargs)
+    timing = kwargs.pop("report_timing", False)
+    if not isinstance(timing, bool):
+        raise ValueError(f"report_timing must be True or False, got {timing!r}")
+    return kwargs, timing
+
+
+def _show(env: Any, agent: str, filt: _Filter, entries: dict, batch: int | None) -> None:
+    """Hand the report to the env's render (where it draws one and renders at all)."""
+    target = getattr(env, "unwrapped", env)
+    show = getattr(target, "show_shield", None)
+    if callable(show) and getattr(target, "render_mode", None) is not None:
+        show(agent, filt.overlay(entries, batch))
 
 
 class _ShieldedWrapper:
@@ -237,9 +396,10 @@ class _ShieldedWrapper:
         self,
         env: Any,
         method: str = "risk_aware",
-        calibration: MarginSource | None = None,
+        calibration: MarginSource | str | os.PathLike | None = None,
         model: ControlAffineModel | None = None,
         check_thresholds: bool = True,
+        report_timing: bool = False,
         **shield_kwargs: Any,
     ) -> None:
         if self._batched:
@@ -254,17 +414,23 @@ class _ShieldedWrapper:
             shape = getattr(space, "shape", None)
         if not isinstance(space, gym.spaces.Box):
             raise ValueError(f"{type(self).__name__} needs a Box action space, got {space}")
+        given = calibration
+        calibration = _calibration(calibration)
         spec = _check_method(method, calibration)
+        _required_info(self.env, spec.uses_truth)
         _check_thresholds(self.env, [calibration], check_thresholds)
+        _, timing = _with_timing({"report_timing": report_timing})
         self._space = space
+        found = _model_of(self.env, model)
         self._filter = _Filter(
-            spec, _model_of(self.env, model), calibration, shield_kwargs,
-            _action_check(self.env, space, shape),
+            spec, found, calibration, shield_kwargs, _action_check(self.env, space, shape),
+            _Units(self.env, found), timing,
         )  # fmt: skip
         self._last_info: dict | None = None
+        self._autoreset = None
         gym.utils.RecordConstructorArgs.__init__(
-            self, method=spec.name, calibration=calibration, model=model,
-            check_thresholds=check_thresholds, **shield_kwargs,
+            self, method=spec.name, calibration=given, model=model,
+            check_thresholds=check_thresholds, report_timing=report_timing, **shield_kwargs,
         )  # fmt: skip
 
     @property
@@ -274,32 +440,89 @@ class _ShieldedWrapper:
 
     def reset(self, **kwargs):
         obs, info = self.env.reset(**kwargs)
-        self._last_info = info
+        info = dict(info)
+        batch = self._batch
+        mask = None
+        options = kwargs.get("options") or {}
+        if batch is not None and "reset_mask" in options:
+            mask = np.asarray(options["reset_mask"], dtype=bool)
+        entries = self._filter.reset(info, batch, None if mask is None else np.flatnonzero(mask))
+        if mask is not None and self._last_info is not None:
+            # The worlds outside the mask keep their last step's report.
+            entries = {k: _rows(mask, v, self._last_info[k]) for k, v in entries.items()}
+        if batch is not None:
+            self._autoreset = np.zeros(batch, bool) if mask is None else self._autoreset & ~mask
+        self._publish(info, entries)
         return obs, info
 
     def step(self, action):
         if self._last_info is None:
             raise RuntimeError("call reset() before step()")
-        u, report = self._filter(self._last_info, action, self._batch)
-        applied = u if report is None else u.astype(self._space.dtype)
+        filt = self._filter
+        u, entries = filt(self._last_info, action, self._batch)
+        applied = u if entries is None else u.astype(self._space.dtype)
         obs, reward, terminated, truncated, info = self.env.step(applied)
-        if report is None:
-            report = _pass_through_report(action, self._batch)
-            applied = report["u_nom"]
+        if entries is None:
+            entries = filt.passed(self._last_info, action, self._batch)
         info = dict(info)
-        info[_INFO_KEY] = {**report, "method": self.method, "applied_action": applied}
-        self._last_info = info
+        if self._batch is not None:
+            entries = self._after_vector_step(info, entries, terminated, truncated)
+        self._publish(info, entries)
         return obs, reward, terminated, truncated, info
+
+    def _after_vector_step(self, info, entries, terminated, truncated) -> dict:
+        """The reports of worlds the vector env reset in this step (their entries become
+        the reset reports; with same-step autoreset the step's go to ``final_info``)."""
+        batch, filt = self._batch, self._filter
+        mode = self.autoreset_mode
+        done = np.asarray(terminated, bool) | np.asarray(truncated, bool)
+        reset = None
+        if mode == gym.vector.AutoresetMode.NEXT_STEP:
+            reset, self._autoreset = self._autoreset, done
+        elif mode == gym.vector.AutoresetMode.SAME_STEP and done.any():
+            final = dict(info.get("final_info", {}))
+            for k, v in entries.items():
+                final[k], final[f"_{k}"] = v, done
+            info["final_info"] = final
+            reset = done
+        if reset is not None and reset.any():
+            fresh = filt.reset(info, batch, np.flatnonzero(reset))
+            entries = {k: _rows(reset, fresh[k], v) for k, v in entries.items()}
+        return entries
+
+    def _publish(self, info: dict, entries: dict) -> None:
+        info.update(entries)
+        if self._batch is not None:
+            present = np.ones(self._batch, dtype=bool)
+            info.update({f"_{k}": present for k in entries})
+        self._last_info = info
+        _show(self.env, "follower_1", self._filter, entries, self._batch)
+
+
+def _rows(mask: np.ndarray, new: np.ndarray, old: np.ndarray) -> np.ndarray:
+    """``new`` in the rows of ``mask``, ``old`` elsewhere."""
+    return np.where(mask.reshape(mask.shape + (1,) * (np.ndim(new) - 1)), new, old)
 
 
 class SafetyFilterWrapper(_ShieldedWrapper, gym.Wrapper, gym.utils.RecordConstructorArgs):
     """Shield a single Gymnasium env's actions with a conformal CBF-QP.
 
-    The policy acts as usual; the wrapper executes the filtered action and puts the report
-    into ``info["safety_filter"]`` (``feasible``, ``fallback``, ``margin``, ``risk``,
-    ``risk_group``, ``h_tilde``, ``active``, ``intervention``, ``relaxation``,
-    ``estimate_held``, ``u_nom``, ``solve_time_s``, ``method``, ``applied_action``).
-    stable-baselines3 policies work through it in training and evaluation.
+    The policy acts as usual; the wrapper executes the filtered action and adds the report to
+    info as flat numeric entries, ``"shield_" + key`` for each key of :data:`REPORT_KEYS`:
+    ``shield_feasible``, ``shield_fallback`` (why a fallback acted, an index into
+    :data:`~safety_filters.shield.FALLBACKS`), ``shield_fallback_action`` (which acted, an
+    index into :data:`~safety_filters.shield.FALLBACK_ACTIONS`), ``shield_margin``,
+    ``shield_barrier_margin``, ``shield_risk``, ``shield_risk_group``, ``shield_h_tilde``,
+    ``shield_active``, ``shield_intervention``, ``shield_relaxation``,
+    ``shield_estimate_held``, ``shield_u_nom`` and ``shield_action`` (the nominal and the
+    executed action, in physical units), ``shield_certified`` and ``shield_union_bound``
+    (the calibration's closed-loop certificate, if it carries one in ``certificate_``). The
+    values are numpy scalars and arrays, and ``reset()`` adds the same keys (the report of
+    the first observation: its margin and risk, nothing filtered), so info can become
+    tensors (TorchRL, BenchMARL) and passes the checkers' determinism tests. Wall-clock
+    timing is opt-in (``report_timing=True`` adds ``shield_solve_time_s``). The method is
+    the wrapper's :attr:`method`. stable-baselines3 policies work through it in training
+    and evaluation.
 
     The filter reads the **previous step's info** (lf_env's environments provide it all):
 
@@ -330,36 +553,55 @@ class SafetyFilterWrapper(_ShieldedWrapper, gym.Wrapper, gym.utils.RecordConstru
                                raises the env's own ValueError; without it, the wrapper
                                checks the action against the action space. Never a reshape.
     ``control_affine_agents``  PettingZoo only, optional: the agents to shield by default
+    ``info_keys``              optional: the keys of the env's (a follower's) info; an env
+                               whose info lacks ``x_hat`` (``x_true`` for the oracle) or
+                               ``u_pred`` is refused at construction
+    ``normalize_actions``      optional: True when the env's actions are normalised to
+                               [-1, 1] over the model's box; the shield then converts the
+                               policy's action to physical units, filters it there and
+                               converts back (``shield_u_nom_normalized`` and
+                               ``shield_action_normalized`` report both)
+    ``show_shield``            optional: ``show_shield(agent, overlay)`` draws the report
+                               on the env's rendered frames (a wrapper calls it only when
+                               the env renders)
     =========================  ==========================================================
 
     ``no_filter`` passes the policy's action to the env unchanged (so the env's own checks
-    apply to it: a NaN action raises the env's ValueError) and reports ``fallback="none"``;
-    every other method never raises on the values of a step (NaN in the estimate or the
-    action gets the ``"stop_bad_input"`` fallback of
-    :class:`~safety_filters.shield.ConformalCBFShield`).
+    apply to it: a NaN action raises the env's ValueError) and reports no fallback and no
+    margin; every other method never raises on the values of a step (NaN in the estimate or
+    the action gets the ``bad_input`` cause's stop of
+    :class:`~safety_filters.shield.ConformalCBFShield`, whose ``fallback=`` argument chooses
+    the other causes' fallbacks).
 
     The wrapper records its arguments as Gymnasium's ``RecordConstructorArgs`` does
     (``wrapper._saved_kwargs``, the calibration a deep copy taken at construction), so
     ``env.spec`` lists it among ``additional_wrappers`` and ``gym.make(env.spec)`` rebuilds
     the shielded stack, same seed, same numbers (``model=None`` means the rebuilt env's own
-    model). ``EnvSpec.to_json()`` cannot write a calibration object: save the calibration
-    (``cp.save(path)``) and pass ``load_calibration(path)`` again.
+    model). ``calibration`` may be the path of a calibration file (``cp.save(path)``): the
+    spec then records the path, and ``EnvSpec.to_json()``, ``EnvSpec.from_json()`` and
+    ``gym.make`` round-trip the stack; a calibration object cannot be written as JSON. The
+    wrappers pickle (stdlib ``pickle``) like the envs.
 
     Args:
         env: A Gymnasium env with a ``Box`` action space whose info carries the keys above.
         method: A name of :data:`safety_filters.methods.METHODS`.
-        calibration: The margin source the method needs (None for the methods without one).
+        calibration: The margin source the method needs (None for the methods without one),
+            or the path of its calibration file.
         model: The control-affine model; default ``env.unwrapped.control_affine_model``.
         check_thresholds: Check the calibration's risk thresholds against the env's
             ``risk_thresholds`` (default). False uses a calibration of other groups as is.
+        report_timing: Add ``shield_solve_time_s``, the shield's wall time (which makes
+            info differ between runs of the same seed).
         **shield_kwargs: ``cbf_gain``, ``backend``, ``max_hold_steps``,
-            ``max_broadcast_age_steps``, ``expected_thresholds``
+            ``max_broadcast_age_steps``, ``expected_thresholds``, ``fallback``
             (:class:`~safety_filters.shield.ConformalCBFShield`); none for ``no_filter``.
 
     Raises:
         ValueError: an unknown method, a calibration of the wrong kind or thresholds, an
-            unknown shield argument, or a non-Box action space. At a step, an action of the
-            wrong type or shape (the env's own message where it has ``check_action``).
+            env without the info the filter reads, or a non-Box action space. At a step,
+            an action of the wrong type or shape (the env's own message where it has
+            ``check_action``).
+        TypeError: an unknown shield argument.
     """
 
     _batched = False
@@ -370,7 +612,10 @@ class VectorSafetyFilterWrapper(
 ):
     """Shield a Gymnasium vector env (e.g. lf_env's native one) in one batched call.
 
-    ``infos["safety_filter"]`` holds the report as arrays with a leading ``[B]`` axis.
+    The report's entries are arrays with a leading ``[B]`` axis (with Gymnasium's ``"_key"``
+    masks). In every autoreset mode of the vector env the entries of a world that was just
+    reset are its reset report; with same-step autoreset the ending step's report is in
+    ``infos["final_info"]``. ``autoreset_mode`` is the wrapped env's.
     Gymnasium's ``make_vec`` cannot apply wrappers to a vector entry point, so
     :attr:`spec` lists the wrapper (``make_vec`` refuses it rather than rebuilding an
     unshielded env) and the stack is rebuilt as
@@ -379,11 +624,19 @@ class VectorSafetyFilterWrapper(
     Args:
         env: A vector env whose infos carry the keys of :class:`SafetyFilterWrapper` as
             ``[B, ...]`` arrays.
-        method, calibration, model, check_thresholds, **shield_kwargs: as for
-            :class:`SafetyFilterWrapper`.
+        method, calibration, model, check_thresholds, report_timing, **shield_kwargs: as
+            for :class:`SafetyFilterWrapper`.
     """
 
     _batched = True
+
+    @property
+    def autoreset_mode(self) -> gym.vector.AutoresetMode:
+        """The wrapped vector env's autoreset mode (``metadata["autoreset_mode"]``)."""
+        mode = getattr(self.env, "autoreset_mode", None)
+        if mode is None:
+            mode = self.env.metadata.get("autoreset_mode", gym.vector.AutoresetMode.NEXT_STEP)
+        return gym.vector.AutoresetMode(mode)
 
     @property
     def spec(self) -> EnvSpec | None:
@@ -415,35 +668,46 @@ class ParallelSafetyFilterWrapper(BaseParallelWrapper, gym.utils.RecordConstruct
             it (lf_env's: every follower), else the keys of a dict ``calibration``, else
             every agent whose first info has the state key (found at the first reset; none
             found raises ValueError there).
-        model, check_thresholds, **shield_kwargs: as for :class:`SafetyFilterWrapper`.
+        model, check_thresholds, report_timing, **shield_kwargs: as for
+            :class:`SafetyFilterWrapper`.
+
+    Each shielded agent's info gets the report's entries after every reset and step.
 
     Raises:
         ValueError: at construction, an unknown method, agent or calibration key, an agent
-            without a calibration, a calibration of the wrong kind or thresholds, or an
-            unknown shield argument.
+            without a calibration, a calibration of the wrong kind or thresholds, or an env
+            without the info the filter reads.
+        TypeError: an unknown shield argument.
     """
 
     def __init__(
         self,
         env: Any,
         method: str = "risk_aware",
-        calibration: MarginSource | dict[str, MarginSource] | None = None,
+        calibration: MarginSource | str | os.PathLike | dict[str, Any] | None = None,
         agents: list[str] | None = None,
         model: ControlAffineModel | None = None,
         check_thresholds: bool = True,
+        report_timing: bool = False,
         **shield_kwargs: Any,
     ) -> None:
         method = get_method(method).name
         # Recorded first: BaseParallelWrapper's __init__ would record no arguments.
         gym.utils.RecordConstructorArgs.__init__(
             self, method=method, calibration=calibration, agents=agents, model=model,
-            check_thresholds=check_thresholds, **shield_kwargs,
+            check_thresholds=check_thresholds, report_timing=report_timing, **shield_kwargs,
         )  # fmt: skip
         super().__init__(env)
+        _, self._timing = _with_timing({"report_timing": report_timing})
         per_agent = isinstance(calibration, dict)
+        if per_agent:
+            calibration = {a: _calibration(c) for a, c in calibration.items()}
+        else:
+            calibration = _calibration(calibration)
         self._spec = _check_method(method, None if per_agent else calibration)
         self.method = self._spec.name
         self._model = _model_of(env, model)
+        self._units = _Units(env, self._model)
         self._calibration = calibration
         self._shield_kwargs = shield_kwargs
         possible = list(getattr(env, "possible_agents", None) or [])
@@ -463,6 +727,7 @@ class ParallelSafetyFilterWrapper(BaseParallelWrapper, gym.utils.RecordConstruct
         self._filters: dict[str, _Filter] = {}
         self._last_info: dict | None = None
         if agents is not None:
+            _required_info(env, self._spec.uses_truth)
             self._build(list(agents), possible)
         else:  # a generic env's agents are found at the first reset: check the rest now
             check_calibration(self._spec, calibration)
@@ -501,6 +766,7 @@ class ParallelSafetyFilterWrapper(BaseParallelWrapper, gym.utils.RecordConstruct
             self._filters[agent] = _Filter(
                 self._spec, self._model, cal[agent] if isinstance(cal, dict) else cal,
                 self._shield_kwargs, _action_check(self.env, space, space.shape, agent),
+                self._units, self._timing,
             )  # fmt: skip
 
     def reset(self, seed: int | None = None, options: dict | None = None):
@@ -513,6 +779,10 @@ class ParallelSafetyFilterWrapper(BaseParallelWrapper, gym.utils.RecordConstruct
                     f"no agent's info has {state_key!r}: nothing to shield; pass agents=[...]"
                 )
             self._build(agents, list(self.env.possible_agents))
+        infos = {a: dict(i) for a, i in infos.items()}
+        for agent, filt in self._filters.items():
+            if agent in infos:
+                self._publish(infos[agent], agent, filt.reset(infos[agent], None))
         self._last_info = infos
         return obs, infos
 
@@ -524,19 +794,21 @@ class ParallelSafetyFilterWrapper(BaseParallelWrapper, gym.utils.RecordConstruct
         for agent, filt in self._filters.items():
             if agent not in actions:
                 continue  # the env says whether that is allowed
-            u, report = filt(self._last_info[agent], actions[agent], None)
-            if report is None:
-                reports[agent] = None
-                continue
-            actions[agent] = u.astype(self.env.action_space(agent).dtype)
-            reports[agent] = {**report, "method": self.method, "applied_action": actions[agent]}
+            u, entries = filt(self._last_info[agent], actions[agent], None)
+            if entries is not None:
+                actions[agent] = u.astype(self.env.action_space(agent).dtype)
+            reports[agent] = entries
         obs, rewards, terminations, truncations, infos = self.env.step(actions)
         infos = {a: dict(i) for a, i in infos.items()}
-        for agent, rep in reports.items():
-            if rep is None:
-                rep = _pass_through_report(actions[agent], None)
-                rep.update(method=self.method, applied_action=rep["u_nom"])
+        for agent, entries in reports.items():
+            filt = self._filters[agent]
+            if entries is None:
+                entries = filt.passed(self._last_info[agent], actions[agent], None)
             if agent in infos:
-                infos[agent][_INFO_KEY] = rep
+                self._publish(infos[agent], agent, entries)
         self._last_info = infos
         return obs, rewards, terminations, truncations, infos
+
+    def _publish(self, info: dict, agent: str, entries: dict) -> None:
+        info.update(entries)
+        _show(self.env, agent, self._filters[agent], entries, None)

@@ -99,5 +99,5 @@ def test_shield_runs_on_the_camera_estimate():
     ctrl = FormationController()
     for _ in range(5):
         obs, _, _, _, info = env.step(np.clip(ctrl(obs), -0.5, 2.0).astype(np.float32))
-    assert info["safety_filter"]["feasible"]
+    assert info["shield_feasible"]
     env.close()

@@ -451,7 +451,7 @@ def test_shield_stops_when_the_broadcast_is_too_old():
     x = np.tile([1.5, 0.0, 0.0], (3, 1))
     u, rep = shield.filter(x, np.full((3, 2), 0.5), np.zeros((3, 2)),
                            broadcast_age=np.array([0, 5, 6]))  # fmt: skip
-    assert rep.fallback_names() == ["none", "none", "stop_broadcast_lost"]
+    assert rep.fallback_names() == ["none", "none", "broadcast_lost"]
     np.testing.assert_array_equal(u[2], [0.0, 0.0])
     with pytest.raises(ValueError, match="max_broadcast_age_steps must be an int >= 0"):
         ConformalCBFShield(LeaderFollowerModelForTests(), max_broadcast_age_steps=-1)

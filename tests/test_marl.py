@@ -60,7 +60,7 @@ def test_shielded_chain_as_an_sb3_vec_env_seeds_truncates_and_learns():
     assert dones.all() and all(i["TimeLimit.truncated"] for i in infos)
     assert all("terminal_observation" in i for i in infos)
     # Each follower's shield has its own calibration: the margins differ.
-    margins = [i["safety_filter"]["margin"] for i in infos[:2]]
+    margins = [i["shield_margin"] for i in infos[:2]]
     assert margins[0] == pytest.approx(0.05) and margins[1] == pytest.approx(0.1)
     model = PPO("MlpPolicy", venv, n_steps=8, batch_size=48, n_epochs=1, seed=0, device="cpu")
     model.learn(48)

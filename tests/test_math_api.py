@@ -532,5 +532,5 @@ def test_shield_still_reports_bad_estimates_instead_of_raising():
     x = np.array([[1.5, 0.0, 0.0], [np.nan, 0.0, 0.0], [0.0, 0.0, 0.0], [-1.0, 0.0, 0.0]])
     u = np.tile([0.5, 0.0], (4, 1))
     actions, report = shield.filter(x, u, u)
-    assert report.fallback_names() == ["none"] + ["stop_bad_input"] * 3
+    assert report.fallback_names() == ["none"] + ["bad_input"] * 3
     np.testing.assert_array_equal(actions[1:], 0.0)

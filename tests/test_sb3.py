@@ -61,11 +61,7 @@ def _pair(num: int, shielded: bool, **kw):
 def _same_info(a: dict, b: dict) -> None:
     assert a.keys() == b.keys()
     for key, value in b.items():
-        if key == "safety_filter":
-            for k in ("fallback", "intervention", "feasible", "margin", "u_nom", "method"):
-                np.testing.assert_array_equal(a[key][k], value[k], err_msg=k)
-        else:
-            np.testing.assert_array_equal(a[key], value, err_msg=key)
+        np.testing.assert_array_equal(a[key], value, err_msg=key)
 
 
 @pytest.mark.parametrize("shielded", [False, True], ids=["plain", "shielded"])
@@ -111,7 +107,7 @@ def test_is_an_sb3_vec_env_with_its_api():
     venv.step_async(np.zeros((3, 2), np.float32))
     obs, rewards, dones, infos = venv.step_wait()
     assert rewards.shape == (3,) and dones.dtype == bool and len(infos) == 3
-    assert {"cost", "safe", "x_true", "safety_filter", "TimeLimit.truncated"} <= set(infos[0])
+    assert {"cost", "safe", "x_true", "shield_margin", "TimeLimit.truncated"} <= set(infos[0])
     assert not any(k.startswith("_") for k in infos[0])
     for _ in range(25):  # past the horizon of 20 steps: every world truncates once
         obs, rewards, dones, infos = venv.step(np.zeros((3, 2), np.float32))

@@ -144,7 +144,7 @@ def test_infeasible_gives_minimal_relaxation_not_u_nom():
     shield = ConformalCBFShield(MODEL, big)
     u, rep = shield.filter(x, u_nom, u_lead)
     assert not rep.feasible.any()
-    assert rep.fallback_names() == ["relaxed", "relaxed"]
+    assert rep.fallback_names() == ["infeasible", "infeasible"]
     assert np.all(np.linalg.norm(u - u_nom, axis=-1) > 1e-3)
     con = cbf_constraints(MODEL, x, u_lead, big, 3.0)
     w = np.maximum(np.linalg.norm(con.A, axis=-1), 1e-6)
@@ -161,7 +161,7 @@ def test_bad_inputs_are_flagged_and_stop_without_raising():
     u_nom = np.array([[1.0, 0.0], [1.0, 0.0], [np.inf, 0.0], [1.0, 0.0]])
     u_lead = np.zeros((4, 2))
     u, rep = shield.filter(x, u_nom, u_lead)
-    assert rep.fallback_names() == ["none", "stop_bad_input", "stop_bad_input", "stop_bad_input"]
+    assert rep.fallback_names() == ["none", "bad_input", "bad_input", "bad_input"]
     np.testing.assert_array_equal(u[1:], 0.0)
     assert rep.feasible.tolist() == [True, False, False, False]
 
@@ -177,7 +177,7 @@ def test_infinite_margin_means_no_certificate_and_stop():
         warnings.simplefilter("ignore")
         shield = ConformalCBFShield(MODEL, cp)
     u, rep = shield.filter(x, np.ones((2, 2)), np.zeros((2, 2)))
-    assert rep.fallback_names() == ["stop_no_certificate", "none"]
+    assert rep.fallback_names() == ["no_certificate", "none"]
     np.testing.assert_array_equal(u[0], 0.0)
 
 
@@ -188,7 +188,7 @@ def test_lost_estimate_held_then_stop():
         x, np.ones((3, 2)), np.zeros((3, 2)),
         estimate_valid=np.array([True, False, False]), steps_since_valid=np.array([0, 3, 4]),
     )  # fmt: skip
-    assert rep.fallback_names() == ["none", "none", "stop_estimate_lost"]
+    assert rep.fallback_names() == ["none", "none", "estimate_lost"]
     assert rep.estimate_held.tolist() == [False, True, True]
     np.testing.assert_array_equal(u[2], 0.0)
 
@@ -274,7 +274,7 @@ def test_per_barrier_margin_through_the_shield_and_no_certificate():
     _, rep = shield.filter(x, np.array([[0.5, 0.0], [0.5, 0.0]]), np.zeros((2, 2)))
     # The second estimate is in the high-risk group: the bearing barriers have no finite
     # margin, so the row has no certificate even though the range's margin is 0.
-    assert rep.fallback_names() == ["none", "stop_no_certificate"]
+    assert rep.fallback_names() == ["none", "no_certificate"]
 
 
 def test_margin_argument_of_filter_and_row_margins(rng):

@@ -16,7 +16,8 @@ from safety_filters import (
     SafetyFilterWrapper,
     VectorSafetyFilterWrapper,
 )
-from safety_filters.wrappers import make_shield
+from safety_filters.shield import FALLBACK_ACTIONS, FALLBACKS
+from safety_filters.wrappers import PREFIX, REPORT_KEYS, make_shield
 
 MODEL = LeaderFollowerModel()
 CP = RiskAwareMondrianCP.from_quantiles((0.1, 0.45), (0.01, 0.10, 0.45), [0.2, 0.1, 0.05], 0.12)
@@ -60,14 +61,14 @@ def test_wrapper_executes_the_filtered_action_and_reports():
     # Turning right (omega < 0) moves the leader left in the image: phi = 0.7 leaves the FOV.
     u_nom = np.array([1.0, -2.5], np.float32)
     _, _, _, _, info = env.step(u_nom)
-    rep = info["safety_filter"]
+    rep = info
     expected, _ = ConformalCBFShield(MODEL, CP).filter(
         np.array([[1.5, 0.0, 0.7]]), u_nom[None].astype(float), np.array([[0.5, 0.0]])
     )
     np.testing.assert_allclose(info["executed"], expected[0], rtol=1e-6)
     assert not np.allclose(info["executed"], u_nom)
-    assert rep["feasible"] is True and rep["fallback"] == "none" and rep["method"] == "risk_aware"
-    assert rep["intervention"] > 0.1 and rep["margin"] == pytest.approx(0.2)
+    assert rep["shield_feasible"] and rep["shield_fallback"] == 0 and env.method == "risk_aware"
+    assert rep["shield_intervention"] > 0.1 and rep["shield_margin"] == pytest.approx(0.2)
 
 
 def test_no_filter_passes_and_oracle_reads_truth():
@@ -75,7 +76,8 @@ def test_no_filter_passes_and_oracle_reads_truth():
     env.reset()
     _, _, _, _, info = env.step(np.array([1.0, 2.5], np.float32))
     np.testing.assert_allclose(info["executed"], [1.0, 2.5])
-    assert info["safety_filter"]["method"] == "no_filter"
+    assert env.method == "no_filter" and info["shield_fallback"] == 0
+    np.testing.assert_array_equal(info["shield_action"], [1.0, 2.5])
     # The estimate (phi = 0.7) would make the CBF intervene; the truth (phi = 0) does not.
     oracle = SafetyFilterWrapper(EchoEnv(), method="oracle")
     oracle.reset()
@@ -91,12 +93,13 @@ def test_lost_estimate_stops_in_wrapper_and_nan_policy_output_is_safe():
     env = SafetyFilterWrapper(EchoEnv(valid=False), method="nominal", max_hold_steps=5)
     env.reset()
     _, _, _, _, info = env.step(np.array([1.0, 0.0], np.float32))
-    assert info["safety_filter"]["fallback"] == "stop_estimate_lost"
+    assert FALLBACKS[info["shield_fallback"]] == "estimate_lost"
+    assert FALLBACK_ACTIONS[info["shield_fallback_action"]] == "stop"
     np.testing.assert_array_equal(info["executed"], [0.0, 0.0])
     env = SafetyFilterWrapper(EchoEnv(), method="nominal")
     env.reset()
     _, _, _, _, info = env.step(np.array([np.nan, 0.0], np.float32))
-    assert info["safety_filter"]["fallback"] == "stop_bad_input"
+    assert FALLBACKS[info["shield_fallback"]] == "bad_input"
     np.testing.assert_array_equal(info["executed"], [0.0, 0.0])
 
 
@@ -125,9 +128,8 @@ def test_missing_info_key_is_explained():
             return {"executed": executed}
 
     env = SafetyFilterWrapper(NoKeys(), method="nominal")
-    env.reset()
     with pytest.raises(KeyError, match=r"reads info\['x_hat'\]"):
-        env.step(np.zeros(2, np.float32))
+        env.reset()  # the reset's report reads it first
 
 
 def _shielded_run(env, policy, steps):
@@ -161,17 +163,15 @@ def test_vector_wrapper_equals_single_wrappers():
     vec_actions = []
     for _ in range(80):
         obs, _, _, _, infos = venv.step(pol(obs))
-        vec_actions.append(infos["safety_filter"]["applied_action"])
+        vec_actions.append(infos["shield_action"])
     vec_actions = np.array(vec_actions)
-    assert infos["safety_filter"]["margin"].shape == (3,)
+    assert infos["shield_margin"].shape == (3,)
     for b in range(3):
         single = SafetyFilterWrapper(LeaderFollowerEnv(), method="risk_aware", calibration=CP)
         o, _ = single.reset(seed=10 + b)
         for t in range(80):
             o, _, _, _, info = single.step(pol(o))
-            np.testing.assert_allclose(
-                info["safety_filter"]["applied_action"], vec_actions[t, b], rtol=1e-6
-            )
+            np.testing.assert_allclose(info["shield_action"], vec_actions[t, b], rtol=1e-6)
 
 
 def test_make_vec_then_wrap():
@@ -181,7 +181,7 @@ def test_make_vec_then_wrap():
     venv = VectorSafetyFilterWrapper(venv, method="nominal")
     obs, _ = venv.reset(seed=0)
     obs, *_, infos = venv.step(FormationController()(obs))
-    assert infos["safety_filter"]["feasible"].shape == (4,)
+    assert infos["shield_feasible"].shape == (4,)
 
 
 def test_parallel_wrapper_shields_each_follower_with_its_own_calibration():
@@ -199,10 +199,10 @@ def test_parallel_wrapper_shields_each_follower_with_its_own_calibration():
     for _ in range(30):
         acts = {"leader_0": 0, **{f: pol(obs[f]) for f in ("follower_1", "follower_2")}}
         obs, _, _, _, infos = penv.step(acts)
-    assert infos["follower_1"]["safety_filter"]["margin"] == pytest.approx(
-        float(CP.margin(np.array([infos["follower_1"]["safety_filter"]["risk"]]))[0][0])
+    assert infos["follower_1"]["shield_margin"] == pytest.approx(
+        float(CP.margin(np.array([infos["follower_1"]["shield_risk"]]))[0][0])
     )
-    assert "safety_filter" not in infos["leader_0"]
+    assert "shield_margin" not in infos["leader_0"]
     with pytest.raises(ValueError, match="no calibration given for agent 'follower_2'"):
         ParallelSafetyFilterWrapper(
             leader_follower_v0.parallel_env(num_followers=2), method="risk_aware",
@@ -238,7 +238,7 @@ def test_every_registry_name_resolves_in_the_wrappers():
         assert env.method == name
         obs, info = env.reset()
         *_, info = env.step(np.array([0.5, 0.0], np.float32))
-        assert info["safety_filter"]["method"] == name
+        assert set(info) >= {PREFIX + k for k in REPORT_KEYS}
         assert get_method(name) is spec
     with pytest.raises(ValueError, match=r"low-risk group only \(group=2.*group 0"):
         SafetyFilterWrapper(EchoEnv(), method="global_low", calibration=high)
@@ -325,7 +325,7 @@ def test_no_filter_passes_nan_to_the_env_as_the_readme_says():
     shielded = SafetyFilterWrapper(LeaderFollowerEnv(), method="nominal")
     shielded.reset(seed=0)
     *_, info = shielded.step(np.array([np.nan, 0.0]))
-    assert info["safety_filter"]["fallback"] == "stop_bad_input"
+    assert FALLBACKS[info["shield_fallback"]] == "bad_input"
     # no_filter executes the action exactly as given (no cast, no reshape)
     echo = SafetyFilterWrapper(EchoEnv(), method="no_filter")
     echo.reset()
@@ -362,7 +362,7 @@ def test_unknown_agents_calibration_keys_and_methods_raise_at_construction():
     ):
         with pytest.raises(ValueError, match=r"unknown method 'magic'"):
             make(method="magic")
-        with pytest.raises(ValueError, match=r"unknown shield arguments \['cbf_gainz'\]"):
+        with pytest.raises(TypeError, match=r"unexpected keyword arguments \['cbf_gainz'\]"):
             make(method="nominal", cbf_gainz=1.0)
         with pytest.raises(ValueError, match=r"'no_filter' has no shield.*\['cbf_gain'\]"):
             make(method="no_filter", cbf_gain=1.0)
@@ -376,13 +376,19 @@ def test_the_parallel_wrapper_never_shields_nobody_silently():
     shielded = ParallelSafetyFilterWrapper(leader_follower_v0.parallel_env(num_followers=2),
                                            method="nominal")  # fmt: skip
     assert shielded.shielded_agents == ["follower_1", "follower_2"]  # known at construction
-    # The raw camera env has no estimate: shielding its followers fails loudly at a step.
-    camera = ParallelSafetyFilterWrapper(CameraParallelEnv(), method="nominal")
-    assert camera.shielded_agents == ["follower_1"]
-    camera.reset(seed=0)
-    with pytest.raises(KeyError, match=r"reads info\['x_hat'\]"):
-        camera.step({"leader_0": 0, "follower_1": np.zeros(2, np.float32)})
+    # The raw camera envs have no estimate: shielding them is refused at construction.
+    camera = CameraParallelEnv()
+    with pytest.raises(ValueError, match=r"CameraParallelEnv cannot be shielded.*'x_hat'"):
+        ParallelSafetyFilterWrapper(camera, method="nominal")
     camera.close()
+    single = gym.make("lf_env:LeaderFollowerCamera-v0")
+    with pytest.raises(ValueError, match=r"LeaderFollowerCameraEnv cannot be shielded"):
+        SafetyFilterWrapper(single, method="nominal")
+    single.close()
+    # The oracle reads the truth, which the camera envs have.
+    oracle = ParallelSafetyFilterWrapper(CameraParallelEnv(), method="oracle")
+    assert oracle.shielded_agents == ["follower_1"]
+    oracle.close()
 
     class Generic(EchoEnv):  # a PettingZoo-like env without lf_env's attributes
         possible_agents = ["a"]
@@ -444,7 +450,7 @@ def _applied(env, steps=60, seed=3):
     out = []
     for _ in range(steps):
         obs, *_, info = env.step(pol(obs))
-        out.append(info["safety_filter"]["applied_action"])
+        out.append(info["shield_action"])
     return np.array(out)
 
 

@@ -161,6 +161,15 @@ class CameraView(ProvidesControlAffineModel):
         """The followers' (shared) :class:`~lf_env.bullet.camera.CameraModel`."""
         return self.rig.camera
 
+    @property
+    def info_keys(self) -> tuple[str, ...]:
+        """The keys of a follower's info: the fast view's without the estimate's, and the
+        camera's (so that a safety-filter wrapper refuses this env at construction)."""
+        own = ("camera_intrinsics", "camera_extrinsics", "camera_base_to_camera")
+        mask = ("leader_mask_bbox",) if self.with_mask else ()
+        kept = tuple(k for k in self._inner.info_keys if k not in ESTIMATE_INFO_KEYS)
+        return kept + own + mask
+
     def render(self):
         """The chase view behind follower 1 (``"rgb_array"``, 320 x 240 uint8); ``"human"``
         moves the GUI window's camera and returns None, as does ``render_mode=None``.

@@ -6,6 +6,9 @@
 
 from __future__ import annotations
 
+from importlib.metadata import PackageNotFoundError
+from importlib.metadata import version as _version
+
 from lf_env import paper
 from lf_env.config import (
     CameraConfig,
@@ -29,7 +32,10 @@ register_envs()
 
 from lf_env import leader_follower_v0  # noqa: E402
 
-__version__ = "0.1.0"
+try:
+    __version__ = _version("lf-env")
+except PackageNotFoundError:  # the source tree, not installed
+    __version__ = "0+unknown"
 
 __all__ = [
     "CameraConfig",

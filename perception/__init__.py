@@ -9,6 +9,14 @@ perception``, the colour detector, the range estimator and a pipeline with
 
 from __future__ import annotations
 
+from importlib.metadata import PackageNotFoundError
+from importlib.metadata import version as _version
+
+try:
+    __version__ = _version("lf-env")
+except PackageNotFoundError:  # the source tree, not installed
+    __version__ = "0+unknown"
+
 __all__ = ["PerceptionPipeline", "PipelineConfig"]
 
 

@@ -104,6 +104,14 @@ def keep_freed_memory() -> bool:
 class _Renderer:
     """One scene + pipeline serving a fixed set of worlds (in a worker or in process)."""
 
+    @property
+    def pipeline(self):
+        """The perception pipeline, built at its first use."""
+        if not self._built:
+            self._pipeline = self._pipeline_class(self._camera, self._pipeline)
+            self._built = True
+        return self._pipeline
+
     def __init__(
         self, world: WorldConfig, count: int, render_config, pipeline, threads, own_process
     ) -> None:
@@ -122,9 +130,13 @@ class _Renderer:
             keep_freed_memory()
         self.render = render_config or RenderConfig()
         self.rig = CameraRig(world, self.render)
-        if pipeline is None or isinstance(pipeline, PipelineConfig):
-            pipeline = PerceptionPipeline(world.camera, pipeline)
-        self.pipeline = pipeline
+        # A pipeline to build is built at the first frame, not here: an env made in a process
+        # that then forks (Gymnasium's async vector env makes one to read its spaces) must
+        # not have started torch's thread pools, which deadlock in the forked children.
+        self._camera = world.camera
+        self._pipeline = pipeline
+        self._built = pipeline is not None and not isinstance(pipeline, PipelineConfig)
+        self._pipeline_class = PerceptionPipeline
         self.n = world.num_followers
         self.types = predecessor_types(self.n)
         self.rngs: list[Any] = [None] * count

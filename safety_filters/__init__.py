@@ -10,6 +10,9 @@ names here are those of the README; the rest of the API lives in its modules:
 
 from __future__ import annotations
 
+from importlib.metadata import PackageNotFoundError
+from importlib.metadata import version as _version
+
 from safety_filters.certificate import Certificate
 from safety_filters.certify import certify
 from safety_filters.collect import collect_calibration_data
@@ -27,6 +30,11 @@ from safety_filters.wrappers import (
     SafetyFilterWrapper,
     VectorSafetyFilterWrapper,
 )
+
+try:
+    __version__ = _version("lf-env")
+except PackageNotFoundError:  # the source tree, not installed
+    __version__ = "0+unknown"
 
 __all__ = [
     "BarrierScore",

@@ -372,3 +372,25 @@ def test_record_video_writes_a_shielded_episode(tmp_path):
         done = term or trunc
     env.close()
     assert list(tmp_path.glob("*.mp4"))
+
+
+@pytest.mark.slow
+def test_async_vector_env_with_the_camera_estimator_does_not_hang():
+    """The parent makes an env to read the spaces, then forks: torch must not have started
+    its thread pools there (they deadlock in the children). A subprocess, with a timeout."""
+    import subprocess
+    import sys
+
+    code = (
+        "import gymnasium as gym, numpy as np, lf_env\n"
+        "v = gym.make_vec('lf_env:LeaderFollower-v0', num_envs=2, vectorization_mode='async',"
+        " estimator='camera')\n"
+        "v.reset(seed=0)\n"
+        "obs, *_ = v.step(np.zeros((2, 2), np.float32))\n"
+        "print(obs.shape)\n"
+        "v.close()\n"
+    )
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          timeout=300)  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "(2, 10)" in proc.stdout

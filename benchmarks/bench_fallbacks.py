@@ -154,7 +154,8 @@ def main(argv=None) -> int:
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(results, indent=2))
     for case, r in results.items():
-        print(f"{case}: {r['calibration']}; fallback steps {r['profiles']['stop']['fallback_steps']}")
+        steps = r["profiles"]["stop"]["fallback_steps"]
+        print(f"{case}: {r['calibration']}; fallback steps under stop {steps}")
     return 0
 
 

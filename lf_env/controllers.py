@@ -1,10 +1,11 @@
 """Scripted nominal policies: the feedback-linearising formation controller (eq:controller).
 
 u = g_z(x)^{-1} (K (z_d - z) - f_z(x, u_pred)), z = [L, alpha] (docs/conventions.md §2).
-:func:`formation_control` follows the pure math's argument policy (:mod:`lf_env.geometry`).
-:class:`FormationController` checks its offset and gains once and skips the value checks
-per call, so NaN in an observation gives NaN actions (which the env rejects and a safety
-filter answers with its ``"stop_bad_input"`` fallback), never an exception in a rollout.
+:func:`formation_control` follows the pure math's argument policy (:mod:`lf_env.geometry`),
+and :class:`FormationController` checks its observations like every public function: an
+observation that is not finite, or whose estimate or setpoint has L <= 0, is a ValueError
+that says where (lf_env's envs never produce one: the estimation seam holds the last valid
+estimate).
 """
 
 from __future__ import annotations
@@ -87,8 +88,8 @@ class FormationController:
 
     Raises:
         ValueError: an offset that is not a finite number > 0, or gains that are not
-            :class:`~lf_env.config.ControllerGains`; at a call, an observation whose last
-            axis is not ``OBS_DIM`` long.
+            :class:`~lf_env.config.ControllerGains`; at a call, an observation that is not
+            finite, whose last axis is not ``OBS_DIM`` long, or whose L_hat or L_d is <= 0.
     """
 
     def __init__(
@@ -105,10 +106,18 @@ class FormationController:
         return cls(config.camera.offset_m, config.gains)
 
     def __call__(self, obs: np.ndarray) -> np.ndarray:
-        """Action ``[..., 2]`` for observations ``[..., OBS_DIM]`` (values not checked)."""
+        """Action ``[..., 2]`` for observations ``[..., OBS_DIM]``.
+
+        Raises:
+            ValueError: an observation that is not real numbers with a last axis of
+                ``OBS_DIM``, a NaN or inf entry, or an estimate or setpoint with L <= 0.
+        """
         from lf_env.core import OBS_DIM, OBS_INDEX
 
-        obs = check.array("obs", obs, OBS_DIM, "(layout lf_env.core.OBS_FIELDS)", values=False)
+        obs = check.array("obs", obs, OBS_DIM, "(layout lf_env.core.OBS_FIELDS)")
+        for field, what in (("x_hat", "L_hat, the estimated distance (m)"),
+                            ("setpoint", "L_d, the formation distance (m)")):  # fmt: skip
+            check.positive_entries("obs", obs, OBS_INDEX[field].start, what)
         x_hat = obs[..., OBS_INDEX["x_hat"]]
         u_pred = obs[..., OBS_INDEX["u_pred"]]
         setpoint = obs[..., OBS_INDEX["setpoint"]]

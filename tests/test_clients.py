@@ -394,3 +394,26 @@ def test_async_vector_env_with_the_camera_estimator_does_not_hang():
                           timeout=300)  # fmt: skip
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert "(2, 10)" in proc.stdout
+
+
+# ------------------------------------------------------------ as a new user would
+def test_the_controller_checks_its_observations():
+    from lf_env import FormationController
+
+    ctrl = FormationController()
+    with pytest.raises(ValueError, match=r"L_hat.*must be > 0, got 0.0"):
+        ctrl(np.zeros(10))
+    with pytest.raises(ValueError, match=r"obs must be finite, got nan"):
+        ctrl(np.full(10, np.nan))
+    obs = LeaderFollowerEnv().reset(seed=0)[0]
+    assert np.all(np.isfinite(ctrl(obs)))
+
+
+@pytest.mark.parametrize("layout", ["concatenated", "transposed"])
+def test_calibration_data_of_the_wrong_layout_shows_the_expected_one(layout):
+    x = np.tile([1.5, 0.0, 0.1], (50, 1))
+    data = x if layout == "concatenated" else x.T
+    cp = RiskAwareMondrianCP((0.1, 0.45), (0.01, 0.10, 0.45), 0.12)
+    with pytest.raises(ValueError, match=r"one array of shape .*expected layout is a list of "
+                       r"trajectories, each a \[T_j, n\] array"):  # fmt: skip
+        cp.fit(data, data + 0.01, risk_fn=lambda xh: xh[:, 2])

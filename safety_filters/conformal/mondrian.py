@@ -272,6 +272,18 @@ def _check_score_name(name: object) -> str:
 def _check_pairs(
     true_trajectories: Sequence[ArrayLike], estimated_trajectories: Sequence[ArrayLike]
 ) -> list[tuple[np.ndarray, np.ndarray]]:
+    layout = (
+        "the expected layout is a list of trajectories, each a [T_j, n] array (T_j steps, n "
+        "state components, e.g. [L, alpha, phi]): [x_0, x_1, ...]"
+    )
+    for name, given in (("true_trajectories", true_trajectories),
+                        ("estimated_trajectories", estimated_trajectories)):  # fmt: skip
+        if isinstance(given, np.ndarray) and given.ndim != 3:
+            raise ValueError(
+                f"{name} is one array of shape {given.shape}; {layout}. For one trajectory "
+                "pass [x]; split a concatenation of runs into its runs (scores are taken per "
+                "trajectory); a transposed [n, T] array is x.T"
+            )
     true_list = list(true_trajectories)
     est_list = list(estimated_trajectories)
     if len(true_list) != len(est_list):
@@ -287,7 +299,7 @@ def _check_pairs(
         if x.ndim != 2 or x_hat.ndim != 2:
             raise ValueError(
                 f"trajectory {j}: expected [T, n] arrays, got true shape {x.shape} and "
-                f"estimated shape {x_hat.shape}"
+                f"estimated shape {x_hat.shape}; {layout}"
             )
         if x.shape != x_hat.shape:
             raise ValueError(

@@ -14,6 +14,7 @@ from pathlib import Path
 __all__ = [
     "add_rl_options",
     "check_out",
+    "check_rollouts",
     "non_negative_float",
     "non_negative_int",
     "one_line_warnings",
@@ -129,6 +130,20 @@ def add_rl_options(p, *, timesteps: int, worlds: int, episodes: int, what: str, 
     )
     p.add_argument("--out", type=Path, default=Path(out), help="output folder")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
+
+
+def check_rollouts(parser: argparse.ArgumentParser, timesteps: int, rollout: int) -> None:
+    """PPO learns in whole rollouts of ``rollout`` steps: ``--timesteps`` must be a multiple
+    (a usage error naming the nearest ones, never a silent rounding)."""
+    if timesteps % rollout:
+        near = sorted(
+            {max(rollout, timesteps // rollout * rollout), -(-timesteps // rollout) * rollout}
+        )
+        parser.error(
+            f"--timesteps {timesteps:,} is not a whole number of PPO rollouts of {rollout:,} "
+            f"steps (--worlds x --n-steps, x the agents); use {' or '.join(f'{n:,}' for n in near)}"
+            ", or change --worlds / --n-steps"
+        )
 
 
 def check_out(parser: argparse.ArgumentParser, out: Path) -> None:

@@ -111,10 +111,15 @@ def learn_logged(model, counters: ShapedCounters, timesteps: int, label: str, qu
         )
     bar.close()
     last = rows[-1]
+    recent = (
+        f"recent success {last['success_rate']:.2f}"
+        if last["episodes"]
+        else "no episode finished yet"
+    )
     print(
         f"  {label}: {last['timesteps']:,} steps in {last['wall_s']:.0f} s, "
         f"{last['violations']} violations, {last['interventions']:,} interventions, "
-        f"{last['episodes']} episodes, recent success {last['success_rate']:.2f}"
+        f"{last['episodes']} episodes, {recent}"
     )
     return rows
 
@@ -123,6 +128,7 @@ def train(venv: VecEnv, args, label: str):
     """PPO (``args``' options, SB3's MlpPolicy on CPU) on ``venv`` under the training
     reward, logged; the model and its log rows."""
     from stable_baselines3 import PPO
+    from stable_baselines3.common.logger import Logger
 
     counters = ShapedCounters(venv, args.alive_bonus, args.intervention_penalty, args.worlds)
     counters.seed(args.seed)
@@ -135,6 +141,9 @@ def train(venv: VecEnv, args, label: str):
         seed=args.seed,
         device="cpu",
     )
+    # A logger of no outputs: SB3's default makes a folder in the temporary directory at
+    # every learn() call (one per rollout here), and this script logs on its own.
+    model.set_logger(Logger(None, []))
     rows = learn_logged(model, counters, args.timesteps, label, args.quiet)
     counters.close()
     return model, rows

@@ -47,11 +47,12 @@ import _cli  # noqa: E402
 
 def parse_args(argv=None):
     p = _cli.parser(__doc__)
-    _cli.add_rl_options(p, timesteps=150_000, worlds=16, episodes=8, what="chain",
+    _cli.add_rl_options(p, timesteps=151_552, worlds=16, episodes=8, what="chain",
                         out="results/marl_shielded")  # fmt: skip
     p.add_argument("--followers", type=_cli.positive_int, default=2,
                    help="followers in each chain (the agents)")  # fmt: skip
     args = p.parse_args(argv)
+    _cli.check_rollouts(p, args.timesteps, args.worlds * args.n_steps * args.followers)
     _cli.check_out(p, args.out)
     return p, args
 

@@ -48,13 +48,14 @@ RUNS = ("unshielded", "shielded")
 
 def parse_args(argv=None):
     p = _cli.parser(__doc__)
-    _cli.add_rl_options(p, timesteps=300_000, worlds=64, episodes=64, what="lap",
+    _cli.add_rl_options(p, timesteps=303_104, worlds=64, episodes=64, what="lap",
                         out="results/ppo_shielded")  # fmt: skip
     p.add_argument("--calibration", type=Path, default=None,
                    help="calibration file for --method (default: fitted here)")  # fmt: skip
     args = p.parse_args(argv)
     if args.calibration is not None and not args.calibration.is_file():
         p.error(f"--calibration {args.calibration}: no such file")
+    _cli.check_rollouts(p, args.timesteps, args.worlds * args.n_steps)
     _cli.check_out(p, args.out)
     return p, args
 

@@ -68,9 +68,9 @@ _CHOICES = {
 #: The default fallback of each cause (docs/reliability.md measures them against the others).
 DEFAULT_FALLBACKS: dict[str, str] = {
     "infeasible": "relaxed",
-    "no_certificate": "stop",
+    "no_certificate": "largest_margin",
     "estimate_lost": "stop",
-    "broadcast_lost": "stop",
+    "broadcast_lost": "largest_margin",
 }
 
 #: A fallback callable: ``(x_hat [k, n], u_nom [k, m], u_lead [k, m_lead]) -> u [k, m]``.

@@ -49,14 +49,16 @@ def test_torchrl_pettingzoo_and_gym_wrappers_of_the_shielded_envs():
     info = td["next", "follower", "info"]
     assert info["shield_margin"].shape == (20, 2)
     assert float(info["shield_margin"][-1, 0]) > 0.0 and info["cost"].shape == (20, 2)
-    for mode in ("Disabled", "SameStep"):
-        venv = GymWrapper(_vector(mode))
-        venv.auto_register_info_dict()
-        check_env_specs(venv)
-        td = venv.rollout(20)
-        assert td["next", "shield_margin"].shape[:2] == (3, 20)
-        assert float(td["next", "shield_margin"][0, -1]) > 0.0
-        assert bool(td["next", "safe"][0, 0])  # a numpy bool arrives as a bool tensor
+    venv = GymWrapper(_vector("Disabled"))  # the mode TorchRL prefers (it resets by mask)
+    venv.auto_register_info_dict()
+    check_env_specs(venv)
+    td = venv.rollout(20)
+    assert td["next", "shield_margin"].shape[:2] == (3, 20)
+    assert float(td["next", "shield_margin"][0, -1]) > 0.0
+    assert bool(td["next", "safe"][0, 0])  # a numpy bool arrives as a bool tensor
+    same_step = GymWrapper(_vector("SameStep"))  # TorchRL reads final_obs itself
+    check_env_specs(same_step)
+    assert same_step.rollout(20)["next", "observation"].shape == (3, 20, 10)
 
 
 def test_torchrl_reads_the_env_infos_by_name():

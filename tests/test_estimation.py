@@ -444,14 +444,16 @@ def test_broadcast_loss_holds_the_last_message_and_counts_its_age():
         np.testing.assert_array_equal(b.u_pred[:, 0][~lost[:, 0]], b.leader_command[~lost[:, 0]])
 
 
-def test_shield_stops_when_the_broadcast_is_too_old():
+def test_shield_falls_back_when_the_broadcast_is_too_old():
     from safety_filters import ConformalCBFShield
 
-    shield = ConformalCBFShield(LeaderFollowerModelForTests(), max_broadcast_age_steps=5)
+    shield = ConformalCBFShield(LeaderFollowerModelForTests(), max_broadcast_age_steps=5,
+                                fallback={"broadcast_lost": "stop"})  # fmt: skip
     x = np.tile([1.5, 0.0, 0.0], (3, 1))
     u, rep = shield.filter(x, np.full((3, 2), 0.5), np.zeros((3, 2)),
                            broadcast_age=np.array([0, 5, 6]))  # fmt: skip
     assert rep.fallback_names() == ["none", "none", "broadcast_lost"]
+    assert rep.fallback_action_names() == ["none", "none", "stop"]
     np.testing.assert_array_equal(u[2], [0.0, 0.0])
     with pytest.raises(ValueError, match="max_broadcast_age_steps must be an int >= 0"):
         ConformalCBFShield(LeaderFollowerModelForTests(), max_broadcast_age_steps=-1)

@@ -166,7 +166,7 @@ def test_bad_inputs_are_flagged_and_stop_without_raising():
     assert rep.feasible.tolist() == [True, False, False, False]
 
 
-def test_infinite_margin_means_no_certificate_and_stop():
+def test_infinite_margin_means_no_certificate_and_its_fallback():
     cp = RiskAwareMondrianCP.from_quantiles(
         (0.1, 0.45), (0.01, 0.10, 0.45), [np.inf, 0.1, 0.05], 0.12
     )
@@ -176,8 +176,13 @@ def test_infinite_margin_means_no_certificate_and_stop():
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         shield = ConformalCBFShield(MODEL, cp)
+        stopping = ConformalCBFShield(MODEL, cp, fallback={"no_certificate": "stop"})
     u, rep = shield.filter(x, np.ones((2, 2)), np.zeros((2, 2)))
     assert rep.fallback_names() == ["no_certificate", "none"]
+    assert rep.fallback_action_names() == ["largest_margin", "none"]  # the default
+    assert not rep.feasible[0] and rep.feasible[1]
+    u, rep = stopping.filter(x, np.ones((2, 2)), np.zeros((2, 2)))
+    assert rep.fallback_action_names() == ["stop", "none"]
     np.testing.assert_array_equal(u[0], 0.0)
 
 

@@ -26,14 +26,19 @@ then evaluated with and without the shields on ``--episodes`` fresh chains
 (``evaluation.csv``; rates are per follower). The policy is saved as ``ppo_shared.zip``
 (``lf-bench reproduce --followers N --policy`` takes it).
 
-What it learns with the defaults (2 followers, 16 worlds, 150,000 follower-steps, seed 0;
-3 min 20 s of CPU, 5 min 30 s of wall time here while the 2 cores were shared with a load of
-9): no safety violation in training (0 in 151,552 follower-steps; the shields changed 40,950
-of the actions, 27 %). Evaluated on 8 fresh chains, the shared policy completes 5 of them
-without the shields (78 % of the lap survived on average; after 100,000 steps it completed
-none) and all 8 with them, which then change 2.7 % of its actions. The scripted controller
-fails every chain alone and completes every one under the shields, tracking far closer (RMS
-e_L 0.05 m against the policy's 0.31 m).
+What it learns with the defaults (2 followers, 16 worlds, 151,552 follower-steps = 37 PPO
+rollouts, seed 0; training took 401 s of wall time here, on 2 cores shared with other jobs):
+no safety violation in training, counted from every step's ``info["cost"]``, the last step
+of each episode included (0 in 151,552 follower-steps; ``tests/test_clients.py`` checks that
+a violation of an episode's last step arrives through this route; the shields changed
+41,041 of the actions, 27 %). Evaluated on 8 fresh chains (rates per follower), the shared
+policy alone completes 10 of the 16 follower-laps (0.62; 78 % of the lap survived on
+average) and all 16 under the shields, which then change 2.6 % of its actions. The
+scripted controller fails every lap alone (23 % survived) and completes every one under
+the shields, tracking far closer (RMS e_L 0.052 m against the policy's 0.31 m).
+``lf-bench reproduce --followers 2 --policy ppo_shared.zip --trials 10`` agrees: risk_aware
+succeeds in 10 of 10 trials; global_high and risk_aware_per_barrier fail all 10 on
+``no_certificate``, the policy's calibration runs never visiting the high-risk group.
 """
 
 from __future__ import annotations

@@ -24,9 +24,9 @@ tracking errors, return (the env's reward), intervention rate. ``--out`` gets
 What it learns with the defaults (seed 0; 1 min 45 s here on 2 shared cores, seed 1 gives
 the same picture). A policy that cannot act yet loses the leader within seconds: the
 unshielded agent's first episodes last 65 of the lap's 1,162 steps. It learns by failing,
-with 1,090 safety violations in its 300,000 training steps (984 for seed 1), and its
+with 1,090 safety violations in its 303,104 training steps (984 for seed 1), and its
 deterministic policy then completes all 64 evaluation laps on its own. The shielded agent
-(risk-aware CBF) learns the same without a single violation (0 in 300,000 steps; the shield
+(risk-aware CBF) learns the same without a single violation (0 in 303,104 steps; the shield
 changed 71,506 of its actions, 24 %), and its policy too completes 64 of 64 laps without the
 shield, which no longer needs to intervene under it. Neither tracks the formation as closely
 as the scripted controller under the shield (RMS e_L 0.08 to 0.12 m against 0.056 m; the

@@ -286,6 +286,10 @@ class _Filter:
         )
         self.union_bound = np.float64(certificate.union_bound if self.certified else 0.0)
         self.last_safe: np.ndarray | None = None
+        # The last safe action is kept only for a shield that may hold it.
+        choices = () if self.shield is None else self.shield.fallback.values()
+        self._holds = any(c == "hold" for c in choices)
+        self._constant: dict[int, tuple[np.ndarray, np.ndarray]] = {}
 
     def __call__(self, info: dict, action: Any, batch: int | None):
         """The action to execute (the env's units; ``[m]``, or ``[B, m]`` if batched) and
@@ -296,13 +300,14 @@ class _Filter:
         u_nom = self.units.physical(self.check_action(action))
         x, u_pred, valid, since, age = _read(info, self.spec.uses_truth, batch)
         u_nom = u_nom[None] if batch is None else u_nom
-        if self.last_safe is None or self.last_safe.shape != u_nom.shape:
+        if self._holds and (self.last_safe is None or self.last_safe.shape != u_nom.shape):
             self.last_safe = np.full(u_nom.shape, np.nan)
         u, report = self.shield.filter(
             x, u_nom, u_pred, estimate_valid=valid, steps_since_valid=since,
             broadcast_age=age, last_safe=self.last_safe,
         )  # fmt: skip
-        self.last_safe = np.where(report.feasible[:, None], u, self.last_safe)
+        if self._holds:
+            self.last_safe = np.where(report.feasible[:, None], u, self.last_safe)
         entries = self.entries(report, u, batch)
         u_env = self.units.of_env(u)
         return (u_env[0] if batch is None else u_env), entries
@@ -342,8 +347,9 @@ class _Filter:
             out[f"{PREFIX}u_nom_normalized"] = self.units.of_env(report.u_nom)
             out[f"{PREFIX}action_normalized"] = self.units.of_env(u)
         b = u.shape[0]
-        out[f"{PREFIX}certified"] = np.full(b, self.certified)
-        out[f"{PREFIX}union_bound"] = np.full(b, self.union_bound)
+        if b not in self._constant:  # the same for every step: made once per batch size
+            self._constant[b] = (np.full(b, self.certified), np.full(b, self.union_bound))
+        out[f"{PREFIX}certified"], out[f"{PREFIX}union_bound"] = self._constant[b]
         if self.report_timing:
             out[f"{PREFIX}solve_time_s"] = np.full(b, report.solve_time_s)
         if batch is None:
@@ -493,8 +499,9 @@ class _ShieldedWrapper:
     def _publish(self, info: dict, entries: dict) -> None:
         info.update(entries)
         if self._batch is not None:
-            present = np.ones(self._batch, dtype=bool)
-            info.update({f"_{k}": present for k in entries})
+            if getattr(self, "_present", None) is None:
+                self._present = np.ones(self._batch, dtype=bool)  # made once, never written
+            info.update({f"_{k}": self._present for k in entries})
         self._last_info = info
         _show(self.env, "follower_1", self._filter, entries, self._batch)
 

@@ -38,7 +38,8 @@ def collect_calibration_data(
     :class:`~safety_filters.VectorSafetyFilterWrapper`) runs ``num_envs`` episodes at once:
     round r resets with ``seed + r * num_envs`` (world b gets ``seed + r * num_envs + b``,
     lf_env's convention) and records each world's first episode, so the trajectories are
-    those of ``episodes`` single-env episodes with seeds ``seed .. seed + episodes - 1``.
+    those of ``episodes`` single-env episodes with seeds ``seed .. seed + episodes - 1``, in
+    every autoreset mode (same-step: an episode's last step is read from ``final_info``).
 
     Args:
         env: A Gymnasium env or vector env (possibly wrapped, e.g. by a shield collecting
@@ -95,6 +96,21 @@ def _require(info: dict) -> None:
             )
 
 
+def _final(info: dict) -> dict:
+    """The step's own infos: with same-step autoreset, the ended worlds' from
+    ``final_info`` (their top-level entries are the next episode's first)."""
+    final = info.get("final_info")
+    if final is None:
+        return info
+    ended = np.asarray(info["_final_info"], bool)
+    out = dict(info)
+    for key, value in final.items():
+        if not key.startswith("_") and key in info:
+            arr = np.asarray(value)
+            out[key] = np.where(ended.reshape(ended.shape + (1,) * (arr.ndim - 1)), arr, info[key])
+    return out
+
+
 def _collect_vector(env, policy, episodes: int, seed: int, safe_key: str, bar):
     """The vector-env case: each world's first episode of each round."""
     b = int(env.num_envs)
@@ -108,6 +124,7 @@ def _collect_vector(env, policy, episodes: int, seed: int, safe_key: str, bar):
         while (ends < 0).any():
             obs, _, terminated, truncated, info = env.step(policy(obs))
             t += 1
+            info = _final(info)
             unsafe = ~np.asarray(info.get(safe_key, np.ones(b, bool)), bool)
             xs.append(np.asarray(info["x_true"], float))
             xh.append(np.asarray(info["x_hat"], float))

@@ -51,3 +51,20 @@ def test_a_progress_bar_changes_nothing():
     shown = collect_calibration_data(env, policy, 2, seed=5, progress=True)
     for a, b in zip(quiet[0] + quiet[1], shown[0] + shown[1], strict=True):
         np.testing.assert_array_equal(a, b)
+
+
+def test_vector_collection_is_the_same_in_every_autoreset_mode():
+    import gymnasium as gym
+
+    from lf_env import FormationController
+    from lf_env.gym_env import LeaderFollowerVectorEnv
+    from safety_filters import collect_calibration_data
+
+    policy = FormationController()
+    runs = {}
+    for mode in ("NextStep", "SameStep"):
+        env = LeaderFollowerVectorEnv(3, autoreset_mode=gym.vector.AutoresetMode(mode))
+        runs[mode] = collect_calibration_data(env, policy, 3, seed=7)
+    for a, b in zip(*runs.values(), strict=True):
+        for x, y in zip(a, b, strict=True):
+            np.testing.assert_array_equal(x, y)

@@ -29,7 +29,8 @@ def parallel_env(estimator: str = "surrogate", **kwargs):
             pybullet), as ``LeaderFollowerCamera-v0`` does for Gymnasium.
         **kwargs: Passed to the env class (``num_followers``, ``leader_mode``, ``config``,
             ``render_mode``, world overrides; the estimate-vector env also takes
-            ``estimator_kwargs``, the image env ``render_config`` and ``with_mask``).
+            ``estimator_kwargs``, ``max_cycles`` and ``normalize_actions``, the image env
+            ``render_config`` and ``with_mask``). An unknown keyword raises TypeError.
     """
     if estimator == "none":
         from lf_env.bullet import CameraParallelEnv

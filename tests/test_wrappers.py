@@ -317,7 +317,7 @@ def test_an_env_without_check_action_gets_the_spaces_check():
 
 def test_no_filter_passes_nan_to_the_env_as_the_readme_says():
     """README: no_filter passes the action unchanged, so the env's own check rejects NaN;
-    every other method answers it with the "stop_bad_input" fallback."""
+    every other method answers it with the stop of the "bad_input" cause."""
     env = SafetyFilterWrapper(LeaderFollowerEnv(), method="no_filter")
     env.reset(seed=0)
     with pytest.raises(ValueError, match=r"non-finite action for follower_1 in world 0"):

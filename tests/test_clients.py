@@ -287,6 +287,11 @@ def test_parallel_env_np_random_is_seeded_by_reset():
     a.reset(seed=5)
     b.reset(seed=5)
     assert a.np_random.integers(1 << 30) == b.np_random.integers(1 << 30)
+    supersuit = pytest.importorskip("supersuit")
+    skipping = supersuit.frame_skip_v0(leader_follower_v0.parallel_env(), (2, 4))  # np_random
+    skipping.reset(seed=0)
+    *_, infos = skipping.step({"leader_0": 0, "follower_1": np.zeros(2)})
+    assert np.isclose(infos["follower_1"]["time_s"], [0.1, 0.15, 0.2]).any()  # 2-4 steps
 
 
 def test_normalised_actions_mean_the_box_and_the_shield_reports_both():

@@ -512,7 +512,6 @@ def test_model_checks_shapes_but_passes_bad_values_through():
     with np.errstate(invalid="ignore", divide="ignore"):
         lf, lg = MODEL.lie_derivatives(x, u)
         h = MODEL.barriers(x)
-        actions = POLICY(obs)
         fx, gx = MODEL.f(x, u), MODEL.g(x)
     assert np.all(np.isfinite(lf[0])) and np.all(np.isfinite(lg[0]))
     assert np.isnan(lf[1]).any()
@@ -522,7 +521,11 @@ def test_model_checks_shapes_but_passes_bad_values_through():
     assert np.isnan(h[1]).any()
     np.testing.assert_allclose(h[3], [-1.3, 4.0, 0.76, 0.76])
     np.testing.assert_array_equal(MODEL.barrier_jacobian(x), barrier_gradients(np.ones((4, 3))))
-    assert np.isnan(actions[1]).all() and np.isfinite(actions[0]).all()
+    # The policy is no hot path of the shield: it checks its observations like every
+    # public function (lf_env's envs never give it a NaN estimate).
+    assert np.isfinite(POLICY(obs[0])).all()
+    with pytest.raises(ValueError, match=r"obs must be finite, got nan at index \(1, 0\)"):
+        POLICY(obs)
 
 
 def test_shield_still_reports_bad_estimates_instead_of_raising():

@@ -28,9 +28,17 @@ def _run_example(monkeypatch, tmp_path, name: str, *argv: str) -> None:
 
 def test_train_ppo_example_smoke(monkeypatch, capsys, tmp_path):
     pytest.importorskip("stable_baselines3")
+    import tempfile
+
+    scratch = tmp_path / "system_tmp"
+    scratch.mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", str(scratch))  # where SB3 would log
     args = ("--worlds", "4", "--episodes", "2", "--horizon-s", "3")
-    _run_example(monkeypatch, tmp_path, "train_ppo_shielded.py", *args)
+    _run_example(monkeypatch, tmp_path / "out", "train_ppo_shielded.py", *args)
+    tmp_path = tmp_path / "out"
+    assert not list(scratch.glob("SB3-*"))  # no logger folder left behind
     out = capsys.readouterr().out
+    assert "nan" not in out
     for policy, shield in (("scripted", "no_filter"), ("ppo_shielded", "risk_aware"),
                            ("ppo_unshielded", "no_filter")):  # fmt: skip
         assert f"| {policy} | {shield} |" in out
@@ -71,6 +79,13 @@ def test_every_option_of_every_example_says_its_default(name):
         flag = entry.split()[0]
         if flag not in ("-h,", "--quiet"):
             assert "default" in entry, f"{name} {flag} has no default in --help: {entry!r}"
+
+
+@pytest.mark.parametrize("name", ["train_ppo_shielded.py", "train_marl_shielded.py"])
+def test_timesteps_are_never_rounded_silently(name):
+    proc = _script(name, "--timesteps", "2048")
+    assert proc.returncode == 2
+    assert "--timesteps 2,048 is not a whole number of PPO rollouts" in proc.stderr
 
 
 @pytest.mark.parametrize("name", SCRIPTS)

@@ -145,3 +145,34 @@ def test_the_wrapper_holds_the_last_safe_action_of_the_episode_and_reports_it():
         pytest.fail("never reached the high-risk group")
     _, info = env.reset(seed=1)  # a new episode has nothing to hold yet
     assert env._filter.last_safe is not None and np.isnan(env._filter.last_safe).all()
+
+
+def test_the_new_users_case_stays_safe_with_the_default_fallback():
+    """An aggressive policy, a thin calibration (no certificate in the high-risk group):
+    a stop drives the formation out of the safe set; the default fallback does not."""
+    from lf_env import FormationController, paper
+    from lf_env.config import ControllerGains
+    from lf_env.gym_env import LeaderFollowerVectorEnv
+    from safety_filters import VectorSafetyFilterWrapper
+
+    policy = FormationController(gains=ControllerGains(3 * paper.K_L, 3 * paper.K_ALPHA))
+    thin = RiskAwareMondrianCP.from_quantiles(
+        (0.1, 0.45),
+        (0.01, 0.10, 0.45),
+        [np.inf, 0.141, 0.088],
+        0.12,  # 30 runs' quantiles
+    )
+    violated = {}
+    for name, fallback in (("default", None), ("stop", {"no_certificate": "stop"})):
+        env = VectorSafetyFilterWrapper(
+            LeaderFollowerVectorEnv(8, horizon_s=45.0), method="risk_aware", calibration=thin,
+            fallback=fallback,
+        )  # fmt: skip
+        obs, _ = env.reset(seed=1_000_000)
+        running, bad = np.ones(8, bool), np.zeros(8, bool)
+        while running.any():
+            obs, _, term, trunc, info = env.step(policy(obs))
+            bad |= running & ~info["safe"]
+            running &= ~(term | trunc)
+        violated[name] = int(bad.sum())
+    assert violated == {"default": 0, "stop": 8}

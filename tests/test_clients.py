@@ -422,3 +422,21 @@ def test_calibration_data_of_the_wrong_layout_shows_the_expected_one(layout):
     with pytest.raises(ValueError, match=r"one array of shape .*expected layout is a list of "
                        r"trajectories, each a \[T_j, n\] array"):  # fmt: skip
         cp.fit(data, data + 0.01, risk_fn=lambda xh: xh[:, 2])
+
+
+def test_a_calibrations_certificate_is_reported_in_info():
+    import copy
+
+    class Stub:  # what a Certificate offers the wrappers
+        certified, union_bound = True, 0.9
+
+        def matches(self, calibration):
+            return calibration is cal
+
+    cal = copy.deepcopy(CP)
+    plain = SafetyFilterWrapper(LeaderFollowerEnv(), method="risk_aware", calibration=cal)
+    cal.certificate_ = Stub()
+    certified = SafetyFilterWrapper(LeaderFollowerEnv(), method="risk_aware", calibration=cal)
+    for env, want in ((plain, (False, 0.0)), (certified, (True, 0.9))):
+        _, info = env.reset(seed=0)
+        assert (info[PREFIX + "certified"], info[PREFIX + "union_bound"]) == want

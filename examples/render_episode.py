@@ -43,7 +43,6 @@ def main(argv=None) -> int:
     _cli.one_line_warnings("render_episode")
 
     import gymnasium as gym
-    import numpy as np
     from PIL import Image
 
     import lf_env  # noqa: F401

@@ -14,10 +14,11 @@ import numpy as np
 from lf_env import checks as check
 from lf_env import paper
 from lf_env.config import ControllerGains, WorldConfig
-from lf_env.dynamics import f, g
-from lf_env.geometry import wrap_angle
+from lf_env.dynamics import drift, input_matrix
+from lf_env.geometry import wrap
+from lf_env.jit import as_rows, jit
 
-__all__ = ["formation_control", "FormationController"]
+__all__ = ["formation_control", "formation_law", "FormationController"]
 
 
 def _setpoint(name: str, value: np.ndarray, values: bool = True) -> np.ndarray:
@@ -26,6 +27,27 @@ def _setpoint(name: str, value: np.ndarray, values: bool = True) -> np.ndarray:
     if values:
         check.positive_entries(name, setpoint, 0, "L_d, m")
     return setpoint
+
+
+@jit
+def formation_law(x, u_pred, setpoint, d, k_l, k_alpha):
+    """``(v, omega)`` of eq:controller for one state (the formula of
+    :func:`formation_control`; ``x``, ``u_pred``, ``setpoint`` are rows)."""
+    dist, alpha = x[0], x[1]
+    # z = [L, alpha]: g_z and f_z are the first two rows of g and f.
+    a, b, c, e, _, _ = input_matrix(dist, x[2], d, 1.0)
+    f_l, f_a, _ = drift(dist, alpha, u_pred[0], u_pred[1])
+    rhs_l = k_l * (setpoint[0] - dist) - f_l
+    rhs_a = k_alpha * wrap(setpoint[1] - alpha) - f_a
+    # Closed-form 2x2 inverse: [[a, b], [c, e]]^-1 = [[e, -b], [-c, a]] / det.
+    det = a * e - b * c
+    return (e * rhs_l - b * rhs_a) / det, (a * rhs_a - c * rhs_l) / det
+
+
+@jit
+def _formation_rows(x, u_pred, setpoint, d, k_l, k_alpha, out) -> None:
+    for i in range(out.shape[0]):
+        out[i, 0], out[i, 1] = formation_law(x[i], u_pred[i], setpoint[i], d, k_l, k_alpha)
 
 
 def formation_control(
@@ -60,18 +82,11 @@ def formation_control(
         values=check_values,
     )
     check.instance_of("gains", gains, ControllerGains)
-    # z = [L, alpha]: g_z and f_z are the first two rows of g and f.
-    g_z = g(x, camera_offset_m, check_values=False)[..., :2, :]
-    f_z = f(x, u_pred, check_values=False)[..., :2]
-    rhs_l = gains.k_l * (setpoint[..., 0] - x[..., 0]) - f_z[..., 0]
-    rhs_a = gains.k_alpha * wrap_angle(setpoint[..., 1] - x[..., 1]) - f_z[..., 1]
-    # Closed-form 2x2 inverse: [[a, b], [c, e]]^-1 = [[e, -b], [-c, a]] / det.
-    a, b, c, e = g_z[..., 0, 0], g_z[..., 0, 1], g_z[..., 1, 0], g_z[..., 1, 1]
-    det = a * e - b * c
-    out = np.empty(rhs_l.shape + (2,))
-    out[..., 0] = (e * rhs_l - b * rhs_a) / det
-    out[..., 1] = (a * rhs_a - c * rhs_l) / det
-    return out
+    d = check.positive_real("camera_offset_m", camera_offset_m)
+    lead, (xr, ur, sr) = as_rows(x, u_pred, setpoint)
+    out = np.empty((xr.shape[0], 2))
+    _formation_rows(xr, ur, sr, d, float(gains.k_l), float(gains.k_alpha), out)
+    return out.reshape(lead + (2,))
 
 
 class FormationController:

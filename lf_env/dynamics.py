@@ -7,12 +7,87 @@ Arguments follow the policy :mod:`lf_env.geometry` states.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from lf_env import checks as check
-from lf_env.geometry import wrap_angle
+from lf_env.geometry import wrap
+from lf_env.jit import as_rows, jit
 
-__all__ = ["f", "g", "integrate_unicycle", "relative_dynamics", "unicycle_velocity"]
+__all__ = [
+    "arc",
+    "drift",
+    "f",
+    "g",
+    "input_matrix",
+    "integrate_unicycle",
+    "relative_dynamics",
+    "unicycle_velocity",
+]
+
+
+@jit
+def drift(dist: float, alpha: float, v_l: float, w_l: float):
+    """``(L_dot, alpha_dot, phi_dot)`` of f(x, u_leader) (the formula of :func:`f`)."""
+    phi_dot = math.sin(alpha) / dist * v_l
+    return math.cos(alpha) * v_l, w_l - phi_dot, phi_dot
+
+
+@jit
+def input_matrix(dist: float, phi: float, d: float, omega_phi: float):
+    """``(g00, g01, g10, g11, g20, g21)`` of g(x), row-major (the formula of :func:`g`);
+    ``omega_phi`` is 1 for the corrected third row, 0 for the paper's."""
+    sin_phi, cos_phi = math.sin(phi), math.cos(phi)
+    g20 = sin_phi / dist
+    g11 = d * cos_phi / dist
+    return -cos_phi, -d * sin_phi, -g20, g11, g20, -omega_phi - g11
+
+
+@jit
+def arc(px: float, py: float, theta: float, v: float, omega: float, dt: float):
+    """One unicycle's pose after ``dt`` under a held ``(v, omega)`` (the formula of
+    :func:`integrate_unicycle`)."""
+    dth = omega * dt
+    # (sin(th + dth) - sin th) / dth = cos th S + sin th C and (cos th - cos(th + dth)) / dth
+    # = sin th S - cos th C, with S = sin(dth) / dth and C = (cos(dth) - 1) / dth
+    # = -2 sin^2(dth / 2) / dth (no cancellation); their series for tiny dth.
+    if abs(dth) < 1e-6:
+        big_s = 1.0 - dth * dth / 6.0
+        big_c = -0.5 * dth
+    else:
+        big_s = math.sin(dth) / dth
+        half = math.sin(0.5 * dth)
+        big_c = -2.0 * (half * half) / dth
+    sin_t, cos_t = math.sin(theta), math.cos(theta)
+    step = v * dt
+    return (
+        px + step * (cos_t * big_s + sin_t * big_c),
+        py + step * (sin_t * big_s - cos_t * big_c),
+        wrap(theta + dth),
+    )
+
+
+@jit
+def _drift_rows(x: np.ndarray, u: np.ndarray, out: np.ndarray) -> None:
+    for i in range(out.shape[0]):
+        out[i, 0], out[i, 1], out[i, 2] = drift(x[i, 0], x[i, 1], u[i, 0], u[i, 1])
+
+
+@jit
+def _input_rows(x: np.ndarray, d: float, omega_phi: float, out: np.ndarray) -> None:
+    for i in range(out.shape[0]):
+        row = input_matrix(x[i, 0], x[i, 2], d, omega_phi)
+        for k in range(6):
+            out[i, k] = row[k]
+
+
+@jit
+def _arc_rows(pose: np.ndarray, u: np.ndarray, dt: float, out: np.ndarray) -> None:
+    for i in range(out.shape[0]):
+        out[i, 0], out[i, 1], out[i, 2] = arc(
+            pose[i, 0], pose[i, 1], pose[i, 2], u[i, 0], u[i, 1], dt
+        )
 
 
 def f(x: np.ndarray, u_leader: np.ndarray, *, check_values: bool = True) -> np.ndarray:
@@ -32,13 +107,10 @@ def f(x: np.ndarray, u_leader: np.ndarray, *, check_values: bool = True) -> np.n
     x, u_leader = check.batch(
         ("x", x, check.state), ("u_leader", u_leader, check.control), values=check_values
     )
-    dist, alpha = x[..., 0], x[..., 1]
-    v_l, w_l = u_leader[..., 0], u_leader[..., 1]
-    out = np.empty(np.broadcast_shapes(x.shape, u_leader.shape[:-1] + (3,)))
-    out[..., 0] = np.cos(alpha) * v_l
-    out[..., 2] = np.sin(alpha) / dist * v_l
-    out[..., 1] = w_l - out[..., 2]
-    return out
+    lead, (xr, ur) = as_rows(x, u_leader)
+    out = np.empty((xr.shape[0], 3))
+    _drift_rows(xr, ur, out)
+    return out.reshape(lead + (3,))
 
 
 def g(
@@ -62,15 +134,10 @@ def g(
     x = check.state("x", x, check_values)
     d = check.positive_real("camera_offset_m", camera_offset_m)
     omega_phi = 0.0 if check.flag("paper_phi_row", paper_phi_row) else 1.0
-    dist, sin_phi, cos_phi = x[..., 0], np.sin(x[..., 2]), np.cos(x[..., 2])
-    out = np.empty(x.shape[:-1] + (3, 2))
-    out[..., 0, 0] = -cos_phi
-    out[..., 0, 1] = -d * sin_phi
-    out[..., 2, 0] = sin_phi / dist
-    np.negative(out[..., 2, 0], out=out[..., 1, 0])
-    out[..., 1, 1] = d * cos_phi / dist
-    np.subtract(-omega_phi, out[..., 1, 1], out=out[..., 2, 1])
-    return out
+    lead, (xr,) = as_rows(x)
+    out = np.empty((xr.shape[0], 6))
+    _input_rows(xr, d, omega_phi, out)
+    return out.reshape(lead + (3, 2))
 
 
 def relative_dynamics(
@@ -153,19 +220,7 @@ def integrate_unicycle(
     """
     dt_s = check.positive_real("dt_s", dt_s)
     pose, u = check.batch(("pose", pose, check.pose), ("u", u, check.control), values=check_values)
-    theta = pose[..., 2]
-    v, dth = u[..., 0], u[..., 1] * dt_s
-    # (sin(th + dth) - sin th) / dth = cos th S + sin th C and (cos th - cos(th + dth)) / dth
-    # = sin th S - cos th C, with S = sin(dth) / dth and C = (cos(dth) - 1) / dth
-    # = -2 sin^2(dth / 2) / dth (no cancellation); their series for tiny dth.
-    small = np.abs(dth) < 1e-6
-    safe = np.where(small, 1.0, dth)
-    big_s = np.where(small, 1.0 - dth * dth / 6.0, np.sin(dth) / safe)
-    big_c = np.where(small, -0.5 * dth, -2.0 * np.sin(0.5 * dth) ** 2 / safe)
-    sin_t, cos_t = np.sin(theta), np.cos(theta)
-    step = v * dt_s
-    out = np.empty(np.broadcast_shapes(pose.shape, u.shape[:-1] + (3,)))
-    out[..., 0] = pose[..., 0] + step * (cos_t * big_s + sin_t * big_c)
-    out[..., 1] = pose[..., 1] + step * (sin_t * big_s - cos_t * big_c)
-    out[..., 2] = wrap_angle(theta + dth)
-    return out
+    lead, (pr, ur) = as_rows(pose, u)
+    out = np.empty((pr.shape[0], 3))
+    _arc_rows(pr, ur, dt_s, out)
+    return out.reshape(lead + (3,))

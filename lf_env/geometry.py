@@ -13,13 +13,29 @@ was received. ``check_values=False`` (the world's hot path) checks dtypes and sh
 
 from __future__ import annotations
 
+import math
+
+import numba
 import numpy as np
 
 from lf_env import checks as check
+from lf_env.jit import as_rows, jit
 
-__all__ = ["follower_pose_from_relative", "relative_state", "wrap_angle"]
+__all__ = ["follower_pose_from_relative", "relative", "relative_state", "wrap", "wrap_angle"]
 
 _TWO_PI = 2.0 * np.pi
+
+
+@jit
+def wrap(angle: float) -> float:
+    """One angle wrapped to [-pi, pi) (the kernels' and :func:`wrap_angle`'s formula)."""
+    # floor instead of %: the same result, and a plain elementwise kernel.
+    return angle - _TWO_PI * np.floor((angle + np.pi) * (1.0 / _TWO_PI))
+
+
+@numba.vectorize(["float64(float64)"], cache=True)
+def _wrap_ufunc(angle):
+    return wrap(angle)
 
 
 def wrap_angle(angle: np.ndarray | float) -> np.ndarray:
@@ -34,9 +50,25 @@ def wrap_angle(angle: np.ndarray | float) -> np.ndarray:
     Returns:
         Same shape, float64, rad, in [-pi, pi).
     """
-    angle = np.asarray(angle, dtype=float)
-    # floor instead of %: the same result, an order of magnitude faster on large arrays.
-    return angle - _TWO_PI * np.floor((angle + np.pi) * (1.0 / _TWO_PI))
+    return _wrap_ufunc(np.asarray(angle, dtype=float))
+
+
+@jit
+def relative(lx: float, ly: float, lth: float, fx: float, fy: float, fth: float, d: float):
+    """``(L, alpha, phi)`` of a follower at ``(fx, fy, fth)`` behind a predecessor at
+    ``(lx, ly, lth)`` with camera offset ``d`` (the formula of :func:`relative_state`)."""
+    dx = lx - (fx + d * math.cos(fth))
+    dy = ly - (fy + d * math.sin(fth))
+    beta = math.atan2(dy, dx)
+    return math.hypot(dx, dy), wrap(lth - beta), wrap(beta - fth)
+
+
+@jit
+def _relative_rows(lead: np.ndarray, fol: np.ndarray, d: float, out: np.ndarray) -> None:
+    for i in range(out.shape[0]):
+        out[i, 0], out[i, 1], out[i, 2] = relative(
+            lead[i, 0], lead[i, 1], lead[i, 2], fol[i, 0], fol[i, 1], fol[i, 2], d
+        )
 
 
 def relative_state(
@@ -68,19 +100,18 @@ def relative_state(
         ("follower_pose", follower_pose, check.pose),
         values=check_values,
     )
-    theta_f = follower_pose[..., 2]
-    dx = leader_pose[..., 0] - (follower_pose[..., 0] + d * np.cos(theta_f))
-    dy = leader_pose[..., 1] - (follower_pose[..., 1] + d * np.sin(theta_f))
-    beta = np.arctan2(dy, dx)
-    dist = np.hypot(dx, dy)
+    lead, (lp, fp) = as_rows(leader_pose, follower_pose)
+    out = np.empty((lp.shape[0], 3))
+    _relative_rows(lp, fp, d, out)
+    out = out.reshape(lead + (3,))
+    dist = out[..., 0]
     if check_values and dist.size and not dist.min() > 0.0:
         where = tuple(int(i) for i in np.argwhere(~(dist > 0.0))[0])
         raise ValueError(
             f"the leader's centre is at the follower's camera at index {where} (L = 0): the "
             "bearings alpha and phi are undefined there"
         )
-    alpha = wrap_angle(leader_pose[..., 2] - beta)
-    return np.stack([dist, alpha, wrap_angle(beta - theta_f)], axis=-1)
+    return out
 
 
 def follower_pose_from_relative(

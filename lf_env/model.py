@@ -14,6 +14,7 @@ import numpy as np
 from lf_env import checks as check
 from lf_env import dynamics, paper, safe_set
 from lf_env.config import RobotLimits, SafeSetConfig, WorldConfig
+from lf_env.jit import as_rows, jit
 
 __all__ = ["LeaderFollowerModel", "ProvidesControlAffineModel"]
 
@@ -28,6 +29,23 @@ def _nan_where_not_states(x: np.ndarray, out: np.ndarray, core: int) -> np.ndarr
         bad = ~(dist > 0.0)  # NaN rows are NaN already
         out = np.where(bad.reshape(bad.shape + (1,) * core), np.nan, out)
     return out
+
+
+@jit
+def _lie_rows(x, u_lead, d, omega_phi, lf, lg) -> None:
+    """L_f h ``[R, 4]`` and L_g h ``[R, 4, 2]``: the barriers are +-L and +-phi, so their Lie
+    derivatives are +-rows 0 and 2 of f and g (NaN rows where L <= 0)."""
+    for i in range(lf.shape[0]):
+        dist = x[i, 0]
+        if not dist > 0.0:
+            lf[i] = np.nan
+            lg[i] = np.nan
+            continue
+        f_l, _, f_phi = dynamics.drift(dist, x[i, 1], u_lead[i, 0], u_lead[i, 1])
+        g00, g01, _, _, g20, g21 = dynamics.input_matrix(dist, x[i, 2], d, omega_phi)
+        lf[i, 0], lf[i, 1], lf[i, 2], lf[i, 3] = f_l, -f_l, f_phi, -f_phi
+        lg[i, 0, 0], lg[i, 0, 1], lg[i, 1, 0], lg[i, 1, 1] = g00, g01, -g00, -g01
+        lg[i, 2, 0], lg[i, 2, 1], lg[i, 3, 0], lg[i, 3, 1] = g20, g21, -g20, -g21
 
 
 class LeaderFollowerModel:
@@ -105,15 +123,11 @@ class LeaderFollowerModel:
         x, u_lead = check.batch(
             ("x", x, check.state), ("u_lead", u_lead, check.control), values=False
         )
-        fx = dynamics.f(x, u_lead, check_values=False)
-        gx = dynamics.g(x, self.camera_offset_m, self.paper_phi_row, check_values=False)
-        lf = np.empty(fx.shape[:-1] + (4,))
-        lf[..., 0::2] = fx[..., 0::2]  # [L_dot, phi_dot]
-        np.negative(fx[..., 0::2], out=lf[..., 1::2])
-        lg = np.empty(fx.shape[:-1] + (4, 2))  # batched like fx
-        lg[..., 0::2, :] = gx[..., 0::2, :]
-        np.negative(lg[..., 0::2, :], out=lg[..., 1::2, :])
-        return _nan_where_not_states(x, lf, 1), _nan_where_not_states(x, lg, 2)
+        lead, (xr, ur) = as_rows(x, u_lead)
+        lf = np.empty((xr.shape[0], 4))
+        lg = np.empty((xr.shape[0], 4, 2))
+        _lie_rows(xr, ur, self.camera_offset_m, 0.0 if self.paper_phi_row else 1.0, lf, lg)
+        return lf.reshape(lead + (4,)), lg.reshape(lead + (4, 2))
 
 
 class ProvidesControlAffineModel:

@@ -7,7 +7,12 @@ key sees.
 
 from __future__ import annotations
 
+import math
+
+import numba
 import numpy as np
+
+from lf_env.jit import jit
 
 __all__ = [
     "STREAM_BROADCAST",
@@ -43,26 +48,57 @@ _ELEMENT = np.uint64(0xE7037ED1A0B428DB)
 _MASK64 = (1 << 64) - 1
 
 
-_S30, _S27, _S31 = np.uint64(30), np.uint64(27), np.uint64(31)
+_S11, _S27, _S30, _S31 = np.uint64(11), np.uint64(27), np.uint64(30), np.uint64(31)
 
 
-def _mix(z: np.ndarray) -> np.ndarray:
-    with np.errstate(over="ignore"):
-        z = z + _GOLDEN
-        if not isinstance(z, np.ndarray) or z.ndim == 0:
-            z = (z ^ (z >> _S30)) * _MIX1
-            z = (z ^ (z >> _S27)) * _MIX2
-            return z ^ (z >> _S31)
-        # The same arithmetic in place on the fresh array (no temporaries per operation).
-        t = z >> _S30
-        z ^= t
-        z *= _MIX1
-        np.right_shift(z, _S27, out=t)
-        z ^= t
-        z *= _MIX2
-        np.right_shift(z, _S31, out=t)
-        z ^= t
-        return z
+@jit
+def mix(z: np.uint64) -> np.uint64:
+    """SplitMix64's finaliser of one 64-bit word (wrapping arithmetic)."""
+    z = z + _GOLDEN
+    z = (z ^ (z >> _S30)) * _MIX1
+    z = (z ^ (z >> _S27)) * _MIX2
+    return z ^ (z >> _S31)
+
+
+@numba.vectorize(["uint64(uint64)"], cache=True)
+def _mix(z):
+    return mix(z)
+
+
+@jit
+def _row_base(key: np.uint64, counter: np.uint64, stream: int) -> np.uint64:
+    """The hash of (key, stream, counter) that a row's element hashes start from."""
+    base = mix(key ^ (np.uint64(stream + 1) * _STREAM))
+    return mix(base + counter * _COUNTER)
+
+
+@jit
+def _unit(base: np.uint64, element: int) -> float:
+    """The uniform in (0, 1) of element ``element`` (from 1) of a row: the top 53 bits of
+    its hash, centred in their interval."""
+    bits = mix(base + np.uint64(element) * _ELEMENT) >> _S11
+    return (float(bits) + 0.5) * (1.0 / 9007199254740992.0)
+
+
+@jit
+def _uniform_rows(key, counter, stream, out) -> None:
+    for r in range(out.shape[0]):
+        base = _row_base(key[r], counter[r], stream)
+        for j in range(out.shape[1]):
+            out[r, j] = _unit(base, j + 1)
+
+
+@jit
+def _normal_rows(key, counter, stream, out) -> None:
+    # Box-Muller on uniforms 1..P (radius) and P+1..2P (angle), both outputs used.
+    pairs = out.shape[1] // 2
+    for r in range(out.shape[0]):
+        base = _row_base(key[r], counter[r], stream)
+        for j in range(pairs):
+            radius = math.sqrt(math.log(_unit(base, j + 1)) * -2.0)
+            angle = _unit(base, pairs + j + 1) * (2.0 * np.pi)
+            out[r, j] = radius * math.cos(angle)
+            out[r, pairs + j] = radius * math.sin(angle)
 
 
 def seed_key(seed: int | np.ndarray) -> np.ndarray:
@@ -87,15 +123,6 @@ def episode_key(world_key: np.ndarray, episode: np.ndarray) -> np.ndarray:
         return _mix(world_key ^ (np.asarray(episode, dtype=np.uint64) * _COUNTER))
 
 
-def _bits(key: np.ndarray, counter: np.ndarray, stream: int, size: int) -> np.ndarray:
-    """``[B, size]`` uint64 hashes for keys ``[B]`` at counters ``[B]``."""
-    with np.errstate(over="ignore"):
-        base = _mix(key ^ (np.uint64(stream + 1) * _STREAM))
-        base = _mix(base + np.asarray(counter, dtype=np.uint64) * _COUNTER)
-        elements = np.arange(1, size + 1, dtype=np.uint64) * _ELEMENT
-        return _mix(base[:, None] + elements[None, :])
-
-
 def uniform(key: np.ndarray, counter: np.ndarray, stream: int, size: int) -> np.ndarray:
     """Uniform draws in (0, 1).
 
@@ -108,25 +135,24 @@ def uniform(key: np.ndarray, counter: np.ndarray, stream: int, size: int) -> np.
     Returns:
         ``[B, size]`` float64 in the open interval (0, 1).
     """
-    counter = np.broadcast_to(np.asarray(counter, dtype=np.uint64), key.shape)
-    bits = _bits(key, counter, stream, size)
-    np.right_shift(bits, np.uint64(11), out=bits)
-    out = bits.astype(np.float64)
-    out += 0.5
-    out *= 1.0 / 9007199254740992.0
+    key, counter = _keys(key, counter)
+    out = np.empty((key.shape[0], size))
+    _uniform_rows(key, counter, stream, out)
     return out
 
 
 def normal(key: np.ndarray, counter: np.ndarray, stream: int, size: int) -> np.ndarray:
     """Standard normal draws ``[B, size]`` (Box-Muller, both outputs of each pair used)."""
-    pairs = (size + 1) // 2
-    u = uniform(key, counter, stream, 2 * pairs)
-    radius = np.log(u[:, :pairs])
-    radius *= -2.0
-    np.sqrt(radius, out=radius)
-    angle = u[:, pairs:] * (2.0 * np.pi)
-    out = np.empty((u.shape[0], 2 * pairs))
-    np.multiply(radius, np.cos(angle), out=out[:, :pairs])
-    np.sin(angle, out=angle)
-    np.multiply(radius, angle, out=out[:, pairs:])
-    return out if size == 2 * pairs else out[:, :size]
+    key, counter = _keys(key, counter)
+    out = np.empty((key.shape[0], 2 * ((size + 1) // 2)))
+    _normal_rows(key, counter, stream, out)
+    return out if size == out.shape[1] else out[:, :size]
+
+
+def _keys(key: np.ndarray, counter: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Keys ``[B]`` and counters broadcast to them, as contiguous uint64."""
+    key = np.ascontiguousarray(key, dtype=np.uint64)
+    counter = np.asarray(counter, dtype=np.uint64)
+    if counter.shape != key.shape:
+        counter = np.broadcast_to(counter, key.shape)
+    return key, np.ascontiguousarray(counter)

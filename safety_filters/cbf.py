@@ -10,6 +10,7 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 
 from safety_filters.conformal import MarginSource
+from safety_filters.jit import jit
 
 __all__ = ["CBFConstraints", "ControlAffineModel", "cbf_constraints", "lie_derivatives"]
 
@@ -124,52 +125,73 @@ def cbf_constraints(
     Returns:
         The constraint data; where q~ is infinite, ``h_tilde`` is -inf and ``b`` is +inf.
     """
-    h = model.barriers(x_hat)
+    h = np.ascontiguousarray(model.barriers(x_hat), dtype=float)
     lf_h, lg_h = lie_derivatives(model, x_hat, u_lead)
     bsz, n_b = h.shape
-    argmin = np.argmin(h, axis=-1)
-    # Flat indices of (row, argmin): one 1-D gather instead of 2-D fancy indexing.
-    flat = np.arange(0, bsz * n_b, n_b) + argmin
-    risk = h.reshape(-1)[flat]
+    argmin = np.empty(bsz, dtype=np.intp)
+    risk = np.empty(bsz)
+    _risk_rows(h, argmin, risk)
     q, dq = margin.margin(risk)
     q = np.asarray(q, dtype=float)
     dq = np.asarray(dq, dtype=float)
-    lip = np.asarray(model.lipschitz, dtype=float)
-    if q.ndim == 2:
-        # One margin per barrier (e.g. PerBarrierMondrianCP): h~_l = h_l - L_l q~_l(h). A row
-        # has a certificate only if every barrier's margin is finite.
-        finite = np.all(np.isfinite(q), axis=-1)
-        all_finite = bool(finite.all())
-        q_f = q if all_finite else np.where(finite[:, None], q, 0.0)
-        coef = lip[None, :] * (dq if all_finite else np.where(finite[:, None], dq, 0.0))
-        h_tilde = h - lip[None, :] * q_f
-        q_barrier, q = q, q.max(axis=-1)
-    else:
-        finite = np.isfinite(q)
-        all_finite = bool(finite.all())
-        q_f = q if all_finite else np.where(finite, q, 0.0)
-        coef = lip[None, :] * (dq if all_finite else np.where(finite, dq, 0.0))[:, None]
-        h_tilde = h - lip[None, :] * q_f[:, None]  # [B, n_b]
-        q_barrier = None
-    gamma = np.broadcast_to(np.asarray(cbf_gain, dtype=float), h.shape[-1:])
-    lf_star = lf_h.reshape(-1)[flat]  # [B]
-    lg_star = np.take(lg_h.reshape(bsz * n_b, lg_h.shape[-1]), flat, axis=0)  # [B, m]
-    # Column by column (the same products and differences as the broadcast expressions
-    # lf_h - coef * lf_star[:, None] and lg_h - coef[..., None] * lg_star[:, None, :]): long
-    # 1-D kernels instead of broadcasts over an inner axis of 2 or 4.
+    lip = np.ascontiguousarray(np.broadcast_to(np.asarray(model.lipschitz, dtype=float), (n_b,)))
+    gamma = np.ascontiguousarray(np.broadcast_to(np.asarray(cbf_gain, dtype=float), (n_b,)))
+    lg_h = np.ascontiguousarray(lg_h, dtype=float)
+    h_tilde = np.empty_like(h)
     lf = np.empty_like(h)
     lg = np.empty(lg_h.shape)
     b = np.empty_like(h)
-    for l in range(n_b):
-        c_l = coef[:, l]
-        np.subtract(lf_h[:, l], c_l * lf_star, out=lf[:, l])
-        for k in range(lg.shape[-1]):
-            np.subtract(lg_h[:, l, k], c_l * lg_star[:, k], out=lg[:, l, k])
-        np.add(lf[:, l], gamma[l] * h_tilde[:, l], out=b[:, l])
-    np.negative(b, out=b)
-    if not all_finite:
-        h_tilde = np.where(finite[:, None], h_tilde, -np.inf)
-        b = np.where(finite[:, None], b, np.inf)
-    if q_barrier is None:
+    # A scalar margin is the one column of every barrier.
+    q_cols, dq_cols = (q, dq) if q.ndim == 2 else (q[:, None], dq[:, None])
+    _tighten_rows(
+        h, np.ascontiguousarray(lf_h, dtype=float), lg_h, argmin,
+        np.ascontiguousarray(q_cols), np.ascontiguousarray(dq_cols), lip, gamma,
+        h_tilde, lf, lg, b,
+    )  # fmt: skip
+    if q.ndim == 2:
+        q_barrier, q = q, q.max(axis=-1)
+    else:
         q_barrier = np.broadcast_to(q[:, None], h.shape)
     return CBFConstraints(lg, b, h, h_tilde, lf, q, dq, risk, argmin, q_barrier)
+
+
+@jit
+def _risk_rows(h: np.ndarray, argmin: np.ndarray, risk: np.ndarray) -> None:
+    """h(x_hat) = min_l h_l and the minimising l* of each row (the first of equal ones; a
+    NaN wins, as in ``np.argmin``)."""
+    for r in range(h.shape[0]):
+        best = 0
+        for l in range(1, h.shape[1]):
+            if np.isnan(h[r, best]):
+                break
+            if h[r, l] < h[r, best] or np.isnan(h[r, l]):
+                best = l
+        argmin[r] = best
+        risk[r] = h[r, best]
+
+
+@jit
+def _tighten_rows(h, lf_h, lg_h, argmin, q, dq, lip, gamma, h_tilde, lf, lg, b) -> None:
+    """The rows of the tightened barriers h~_l = h_l - L_l q~_l with the q~' term through
+    l*; a row whose margins are not all finite gets h~ = -inf and b = +inf."""
+    n_b, m = lg_h.shape[1], lg_h.shape[2]
+    per_barrier = q.shape[1] > 1
+    for r in range(h.shape[0]):
+        finite = True
+        for l in range(q.shape[1]):
+            finite = finite and np.isfinite(q[r, l])
+        star = argmin[r]
+        for l in range(n_b):
+            col = l if per_barrier else 0
+            q_f = q[r, col] if finite else 0.0
+            coef = lip[l] * (dq[r, col] if finite else 0.0)
+            tight = h[r, l] - lip[l] * q_f
+            lf[r, l] = lf_h[r, l] - coef * lf_h[r, star]
+            for k in range(m):
+                lg[r, l, k] = lg_h[r, l, k] - coef * lg_h[r, star, k]
+            if finite:
+                h_tilde[r, l] = tight
+                b[r, l] = -(lf[r, l] + gamma[l] * tight)
+            else:
+                h_tilde[r, l] = -np.inf
+                b[r, l] = np.inf

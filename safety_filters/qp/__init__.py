@@ -1,6 +1,6 @@
 """Batched two-input CBF-QP: ``min ½‖u − u_nom‖² s.t. A u ≥ b, u_min ≤ u ≤ u_max``.
 
-:func:`solve_qp` solves a batch with the exact enumeration solver (numpy, no loop over the
+:func:`solve_qp` solves a batch with the exact enumeration solver (a compiled kernel over the
 batch) or with the OSQP / cvxpy reference backends; its docstring states the conventions
 every backend shares. Speeds: ``benchmarks/bench_qp.py``.
 

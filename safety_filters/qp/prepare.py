@@ -9,10 +9,13 @@ infeasible instance and the active set (see :mod:`safety_filters.qp`).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any, NamedTuple
 
 import numpy as np
+
+from safety_filters.jit import jit
 
 __all__ = ["QPData", "QPResult", "cbf_residual", "finish", "prepare_qp"]
 
@@ -94,6 +97,18 @@ class QPData:
     def scale_col(self) -> np.ndarray | float:
         """The scale to broadcast against ``[B, m]`` arrays: ``scale[:, None]`` or a number."""
         return self.scale[:, None] if self.shared_scale is None else self.shared_scale
+
+    @property
+    def normal_components(self) -> np.ndarray:
+        """``[2, B, m]`` the x and y components of the normals (the block they view)."""
+        return self.normals.transpose(2, 0, 1)
+
+    @property
+    def box_rows(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(u_min, u_max)`` as ``[1, 2]`` rows of a shared box, else ``[B, 2]``."""
+        if self.shared_scale is None:
+            return np.ascontiguousarray(self.u_min), np.ascontiguousarray(self.u_max)
+        return self.u_min[:1], self.u_max[:1]
 
 
 def cbf_residual(u: np.ndarray, A: np.ndarray, b: np.ndarray, *, reduce: bool = True) -> np.ndarray:
@@ -222,34 +237,23 @@ def prepare_qp(
         # same value as the per-instance reduction below, at a fraction of its cost).
         shared_scale = 1.0 + max(map(abs, u_min.tolist() + u_max.tolist()))
         scale = np.full(batch, shared_scale)
-        scale_col: np.ndarray | float = shared_scale
     else:
         shared_scale = None
         bound = np.broadcast_to(np.maximum(np.abs(u_min), np.abs(u_max)), (batch, 2))
         scale = 1.0 + bound.max(axis=1, initial=0.0)  # [B]
-        scale_col = scale[:, None]
     lo = np.broadcast_to(u_min, (batch, 2))
     hi = np.broadcast_to(u_max, (batch, 2))
-
-    ax, ay = A[..., 0], A[..., 1]
-    norm = np.hypot(ax, ay)  # [B, m], hypot: no overflow for huge rows
-    zero_rows = norm == 0.0
-    any_zero = bool(zero_rows.any())
-    safe_norm = np.where(zero_rows, 1.0, norm) if any_zero else norm
+    m = A.shape[1]
     # Both components in one [2, B, m] block, so that normals[..., k] is a contiguous
-    # [B, m] array: the exact solver's elementwise kernels read them as they are.
-    components = np.empty((2, *norm.shape))
-    np.divide(ax, safe_norm, out=components[0])
-    np.divide(ay, safe_norm, out=components[1])
-    with np.errstate(over="ignore"):
-        offsets = b / safe_norm
-    cap = _OFFSET_CLIP * scale_col
-    offsets = np.minimum(np.maximum(offsets, -cap, out=offsets), cap, out=offsets)
-    if any_zero:
-        offsets = np.where(zero_rows, -1.0, offsets)
-        zero_ok = ~(zero_rows & (b > tol)).any(axis=1)
-    else:
-        zero_ok = np.ones(batch, dtype=bool)
+    # [B, m] array.
+    components = np.empty((2, batch, m))
+    offsets = np.empty((batch, m))
+    zero_rows = np.empty((batch, m), dtype=bool)
+    zero_ok = np.empty(batch, dtype=bool)
+    _normalise_rows(
+        np.ascontiguousarray(A), np.ascontiguousarray(b), scale, float(tol), components,
+        offsets, zero_rows, zero_ok,
+    )  # fmt: skip
     return QPData(
         u_nom=u_nom,
         normals=components.transpose(1, 2, 0),
@@ -263,6 +267,55 @@ def prepare_qp(
         tol=float(tol),
         shared_scale=shared_scale,
     )
+
+
+@jit
+def _normalise_rows(A, b, scale, tol, normals, offsets, zero_rows, zero_ok) -> None:
+    """Unit normals and normalised offsets (clipped to ``±_OFFSET_CLIP · s``) of every row;
+    a zero row gets the normal (0, 0) and the offset −1, and ``zero_ok`` says whether each
+    instance's zero rows hold (``b ≤ tol``)."""
+    batch, m = offsets.shape
+    for k in range(batch):
+        cap = _OFFSET_CLIP * scale[k]
+        zero_ok[k] = True
+        for i in range(m):
+            ax, ay = A[k, i, 0], A[k, i, 1]
+            norm = math.hypot(ax, ay)  # no overflow for huge rows
+            zero = norm == 0.0
+            zero_rows[k, i] = zero
+            if zero:
+                normals[0, k, i] = ax / 1.0
+                normals[1, k, i] = ay / 1.0
+                offsets[k, i] = -1.0
+                if b[k, i] > tol:
+                    zero_ok[k] = False
+            else:
+                normals[0, k, i] = ax / norm
+                normals[1, k, i] = ay / norm
+                offsets[k, i] = min(max(b[k, i] / norm, -cap), cap)
+
+
+@jit
+def _finish_rows(
+    u, u_nom, lo, hi, feasible, normals, offsets, scale, zero_rows, b_raw, tol, active
+):
+    """Box clip, the fallback of an infeasible instance and the active set, in place."""
+    batch, m = offsets.shape
+    shared_box = lo.shape[0] == 1
+    for k in range(batch):
+        j = 0 if shared_box else k
+        src = u if feasible[k] else u_nom
+        for axis in range(2):
+            u[k, axis] = min(max(src[k, axis], lo[j, axis]), hi[j, axis])
+        for i in range(m):
+            if not feasible[k]:
+                active[k, i] = False
+            elif zero_rows[k, i]:
+                active[k, i] = abs(b_raw[k, i]) <= tol
+            else:
+                c = offsets[k, i]
+                gap = abs(normals[0, k, i] * u[k, 0] + normals[1, k, i] * u[k, 1] - c)
+                active[k, i] = gap <= tol * (scale[k] + abs(c))
 
 
 def finish(
@@ -284,21 +337,13 @@ def finish(
     Returns:
         The :class:`QPResult`.
     """
-    # np.minimum(np.maximum(.)) is np.clip's arithmetic without its Python-level overhead.
-    u = np.minimum(np.maximum(u, data.u_min), data.u_max)
-    all_feasible = bool(np.all(feasible))
-    if not all_feasible:
-        fallback = np.minimum(np.maximum(data.u_nom, data.u_min), data.u_max)
-        u = np.where(feasible[:, None], u, fallback)
-    c = data.offsets
-    # |â · u − b̂| on the contiguous components, in place.
-    gap = data.normals[..., 0] * u[:, 0:1]
-    gap += data.normals[..., 1] * u[:, 1:2]
-    gap -= c
-    np.abs(gap, out=gap)
-    active = gap <= active_tol * (data.scale_col + np.abs(c))
-    if data.zero_rows.any():
-        active = np.where(data.zero_rows, np.abs(data.b_raw) <= active_tol, active)
-    if not all_feasible:
-        active &= feasible[:, None]
-    return QPResult(u=u, feasible=np.asarray(feasible, dtype=bool), active=active, info=info)
+    feasible = np.asarray(feasible, dtype=bool)
+    u = np.array(u, dtype=float, order="C")
+    active = np.empty(data.offsets.shape, dtype=bool)
+    lo, hi = data.box_rows
+    _finish_rows(
+        u, np.ascontiguousarray(data.u_nom), lo, hi, feasible, data.normal_components,
+        data.offsets, data.scale, data.zero_rows, np.ascontiguousarray(data.b_raw),
+        float(active_tol), active,
+    )  # fmt: skip
+    return QPResult(u=u, feasible=feasible, active=active, info=info)

@@ -23,7 +23,7 @@ def available_backends() -> tuple[str, ...]:
     """Names of the backends whose dependencies are installed.
 
     Returns:
-        A subset of :data:`BACKENDS`; ``"exact"`` (numpy only) is always present.
+        A subset of :data:`BACKENDS`; ``"exact"`` (no solver package) is always present.
     """
     names = ["exact"]
     for name, module in (("osqp", "osqp"), ("cvxpy", "cvxpy")):

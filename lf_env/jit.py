@@ -1,0 +1,35 @@
+"""The compiled kernels' common ground: the numba decorator and rows of broadcast arguments.
+
+Each formula of the math core is one scalar function compiled with :data:`jit`; the public
+functions and the world's hot path loop over rows with the same function. Kernels are
+cached on disk (``cache=True``): the first run compiles them, later runs load them. Floats
+follow numpy's error model (a division by zero gives inf or NaN, never an exception) and
+numpy's arithmetic (no fast-math contraction), so a kernel computes what the same numpy
+expression computes.
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+__all__ = ["as_rows", "jit"]
+
+#: The decorator of every kernel of lf_env.
+jit = numba.njit(cache=True, error_model="numpy", nogil=True)
+
+
+def as_rows(*arrays: np.ndarray) -> tuple[tuple[int, ...], list[np.ndarray]]:
+    """Broadcast the leading axes of float arrays ``[..., k_i]`` against each other.
+
+    Returns:
+        ``(leading shape, [array [R, k_i] C-contiguous float64])`` with R the product of
+        the leading shape (views where the arrays already have it).
+    """
+    lead = np.broadcast_shapes(*(a.shape[:-1] for a in arrays))
+    rows = []
+    for a in arrays:
+        if a.shape[:-1] != lead:
+            a = np.broadcast_to(a, lead + a.shape[-1:])
+        rows.append(np.ascontiguousarray(a.reshape(-1, a.shape[-1]), dtype=np.float64))
+    return lead, rows

@@ -33,6 +33,7 @@ from safety_filters.conformal.io import (
     write_calibration_file,
 )
 from safety_filters.conformal.scores import SCORE_NAMES, BarrierScore, NormScore, Score
+from safety_filters.jit import jit
 
 __all__ = [
     "SCALE_FLOOR",
@@ -448,39 +449,38 @@ def _smooth_margin(
     h: np.ndarray, tau: np.ndarray, q: np.ndarray, eps: float | None
 ) -> tuple[np.ndarray, np.ndarray]:
     """:func:`smooth_margin` on checked inputs (the runtime path of the calibrations)."""
-    g = _groups(h, tau)
-    q_active = q[g]
-    if tau.size == 0:
-        return np.array(q_active, dtype=float), np.zeros(h.shape)
-    q_tilde = np.array(q_active, dtype=float)  # an array even for a scalar h (0-d)
-    dq_dh = np.zeros(h.shape)
-    # Buffer I_r = [tau_r, tau_r + eps] sits at the bottom of the lower-risk group g = j + 1,
-    # j the 0-indexed threshold below h. eps < every gap, so a point is in at most one buffer.
-    j = np.maximum(g - 1, 0)
-    offset = h - tau[j]
-    # Interpolate only at the points in a buffer (a small part of a batch); every other
-    # point keeps q_active and slope 0. Flat indices, so that any shape of h works.
-    sel = np.flatnonzero((g >= 1) & (offset <= eps))
-    if not sel.size:
-        return q_tilde, dq_dh
-    j = np.ravel(j)[sel]
-    q_active = np.ravel(q_active)[sel]
-    q_lo, q_hi = q[j], q[j + 1]
-    finite = np.isfinite(q_lo) & np.isfinite(q_hi)
-    lo = np.where(finite, q_lo, 0.0)
-    hi = np.where(finite, q_hi, 0.0)
-    slope = (hi - lo) / eps
-    # eq:smooth_margin in convex-combination form: exact at both buffer ends, and clipped so
-    # rounding never takes it outside [q_lo, q_hi].
-    frac = np.clip(np.ravel(offset)[sel] / eps, 0.0, 1.0)
-    q_interp = np.clip((1.0 - frac) * lo + frac * hi, np.minimum(lo, hi), np.maximum(lo, hi))
-    # Clip from below by the active group's quantile: coverage even for non-monotone q_hat.
-    use_interp = finite & (q_interp >= q_active)
-    # An infinite neighbour keeps the buffer infinite (no inf - inf, derivative 0).
-    q_buffer = np.where(finite, np.where(use_interp, q_interp, q_active), math.inf)
-    q_tilde.put(sel, q_buffer)
-    dq_dh.put(sel, np.where(use_interp, slope, 0.0))
-    return q_tilde, dq_dh
+    flat = np.ascontiguousarray(h, dtype=float).reshape(-1)
+    q_tilde = np.empty(flat.shape)
+    dq_dh = np.empty(flat.shape)
+    _margin_rows(flat, tau, np.ascontiguousarray(q, dtype=float), eps or 0.0, q_tilde, dq_dh)
+    return q_tilde.reshape(np.shape(h)), dq_dh.reshape(np.shape(h))
+
+
+@jit
+def _margin_rows(h, tau, q, eps, q_tilde, dq_dh) -> None:
+    for i in range(h.shape[0]):
+        # The group: thresholds at or below h (a value at tau_r is in the upper group).
+        g = 0
+        while g < tau.shape[0] and tau[g] <= h[i]:
+            g += 1
+        q_active = q[g]
+        q_tilde[i], dq_dh[i] = q_active, 0.0
+        # Buffer I_r = [tau_r, tau_r + eps] sits at the bottom of the lower-risk group g =
+        # j + 1, j the threshold below h. eps < every gap, so a point is in at most one.
+        if g == 0 or not h[i] - tau[g - 1] <= eps:
+            continue
+        q_lo, q_hi = q[g - 1], q[g]
+        if not (np.isfinite(q_lo) and np.isfinite(q_hi)):
+            q_tilde[i] = np.inf  # an infinite neighbour keeps the buffer infinite
+            continue
+        # eq:smooth_margin in convex-combination form: exact at both buffer ends, and
+        # clipped so rounding never takes it outside [q_lo, q_hi].
+        frac = min(max((h[i] - tau[g - 1]) / eps, 0.0), 1.0)
+        q_interp = (1.0 - frac) * q_lo + frac * q_hi
+        q_interp = min(max(q_interp, min(q_lo, q_hi)), max(q_lo, q_hi))
+        # Clip from below by the active group's quantile: coverage even for non-monotone q.
+        if q_interp >= q_active:
+            q_tilde[i], dq_dh[i] = q_interp, (q_hi - q_lo) / eps
 
 
 def smooth_margin(

@@ -6,7 +6,10 @@ Run as ``python benchmarks/bench_env.py [--quick]``; :func:`run` returns the num
   controller at batch 1 and 10,000 worlds;
 * ``shielded``: the same under ``VectorSafetyFilterWrapper(method="risk_aware")``, so the
   ratio shielded / unshielded (measured in the same run) shows the shield's cost;
-* ``lf_bench``: the whole default protocol (450 calibration runs, 7 methods x 100 trials,
+* ``floor``: the irreducible numpy work of one step at 10,000 worlds, written plainly
+  (two exact unicycle arcs, the relative state, four normal draws of estimate noise per
+  follower and the barrier min), so ``env_over_floor`` says how close the env comes to it;
+* ``lf_bench``: the whole default protocol (its calibration runs and every method's trials,
   figures) as one process, against the paper's own runs, which were Gazebo simulations
   in real time.
 """
@@ -21,6 +24,7 @@ import time
 
 import numpy as np
 
+from lf_bench.config import ProtocolConfig
 from lf_env import FormationController
 from lf_env.core import World
 from lf_env.gym_env import LeaderFollowerVectorEnv
@@ -43,6 +47,49 @@ def _rate(env, steps: int, batch: int) -> float:
     return best
 
 
+def _floor_rate(batch: int, steps: int) -> float:
+    """Follower-steps/s of the irreducible numpy work of a step (see the module docstring)."""
+    rng = np.random.default_rng(0)
+    poses = np.zeros((batch, 2, 3))
+    poses[:, 1, 0] = -1.2
+    u = np.broadcast_to([0.5, 0.2], (batch, 2, 2)).copy()
+    dt, d, psi, d_min, d_max = 0.05, 0.254, 0.76, 0.3, 3.0
+    two_pi = 2.0 * np.pi
+
+    def step() -> np.ndarray:
+        th, v, dth = poses[..., 2], u[..., 0], u[..., 1] * dt
+        big_s = np.sin(dth) / dth
+        big_c = -2.0 * np.sin(0.5 * dth) ** 2 / dth
+        sin_t, cos_t, arc = np.sin(th), np.cos(th), v * dt
+        poses[..., 0] += arc * (cos_t * big_s + sin_t * big_c)
+        poses[..., 1] += arc * (sin_t * big_s - cos_t * big_c)
+        poses[..., 2] = th + dth - two_pi * np.floor((th + dth + np.pi) / two_pi)
+        lead, fol = poses[:, 0], poses[:, 1]
+        dx = lead[:, 0] - fol[:, 0] - d * np.cos(fol[:, 2])
+        dy = lead[:, 1] - fol[:, 1] - d * np.sin(fol[:, 2])
+        beta = np.arctan2(dy, dx)
+        dist = np.hypot(dx, dy)
+        alpha = lead[:, 2] - beta
+        alpha -= two_pi * np.floor((alpha + np.pi) / two_pi)
+        phi = beta - fol[:, 2]
+        phi -= two_pi * np.floor((phi + np.pi) / two_pi)
+        noise = rng.standard_normal((4, batch))
+        dist_hat, phi_hat = dist + 0.05 * noise[0], phi + 0.02 * noise[1]
+        alpha_hat = alpha + 0.01 * (noise[2] - noise[3])
+        h = np.minimum(np.minimum(dist - d_min, d_max - dist), psi - np.abs(phi))
+        return h + 0.0 * (dist_hat + phi_hat + alpha_hat)
+
+    for _ in range(3):
+        step()
+    best = 0.0
+    for _ in range(3):
+        t0 = time.perf_counter()
+        for _ in range(steps):
+            step()
+        best = max(best, steps * batch / (time.perf_counter() - t0))
+    return best
+
+
 def run(quick: bool = False, lf_bench: bool = True) -> dict:
     """Measure and return the rates (follower-steps/s) and ratios."""
     out: dict = {}
@@ -59,6 +106,8 @@ def run(quick: bool = False, lf_bench: bool = True) -> dict:
         out[f"env_steps_per_s_b{batch}"] = plain
         out[f"shielded_steps_per_s_b{batch}"] = shielded
         out[f"shield_overhead_ratio_b{batch}"] = plain / shielded
+    out["floor_steps_per_s_b10000"] = _floor_rate(10_000, 20 if quick else 60)
+    out["env_over_floor_b10000"] = out["env_steps_per_s_b10000"] / out["floor_steps_per_s_b10000"]
     out["batching_speedup_shielded"] = (
         out["shielded_steps_per_s_b10000"] / out["shielded_steps_per_s_b1"]
     )
@@ -70,8 +119,9 @@ def run(quick: bool = False, lf_bench: bool = True) -> dict:
                 check=True, capture_output=True,
             )  # fmt: skip
             wall = time.perf_counter() - t0
-        steps = World().horizon_steps
-        real_time_s = (450 + 7 * 100) * steps * World().config.dt_s
+        protocol = ProtocolConfig()
+        runs = protocol.calibration_runs + len(protocol.methods) * protocol.trials
+        real_time_s = runs * World().horizon_steps * World().config.dt_s
         out["lf_bench_wall_s"] = wall
         out["lf_bench_speedup_vs_real_time"] = real_time_s / wall
     return out
@@ -84,9 +134,15 @@ def main() -> None:
     res = run(quick=args.quick)
     for key, value in res.items():
         print(f"{key:40s} {value:14.2f}")
-    goal = res["shielded_steps_per_s_b10000"] >= 1e6
-    verdict = "met" if goal else "NOT met"
-    print(f"\nshielded vector env at 10k worlds >= 1e6 follower-steps/s: {verdict}")
+    verdicts = {
+        "unshielded env at 10k worlds >= 0.30 of the floor": res["env_over_floor_b10000"] >= 0.3,
+        "shielded env at 10k worlds >= 2e6 follower-steps/s or shield overhead <= 1.3x": (
+            res["shielded_steps_per_s_b10000"] >= 2e6 or res["shield_overhead_ratio_b10000"] <= 1.3
+        ),
+    }
+    print()
+    for goal, met in verdicts.items():
+        print(f"{goal}: {'met' if met else 'NOT met'}")
     if "lf_bench_wall_s" in res:
         verdict = "met" if res["lf_bench_wall_s"] < 10 else "NOT met"
         print(f"lf-bench default protocol < 10 s: {verdict}")

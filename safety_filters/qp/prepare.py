@@ -270,6 +270,16 @@ def prepare_qp(
 
 
 @jit
+def _norm(ax: float, ay: float) -> float:
+    """``‖(ax, ay)‖``: the square root of the sum of squares, or ``math.hypot`` (a library
+    call many times slower) where the squares could overflow or underflow."""
+    big = max(abs(ax), abs(ay))
+    if 1e-150 < big < 1e150:
+        return math.sqrt(ax * ax + ay * ay)
+    return math.hypot(ax, ay)
+
+
+@jit
 def _normalise_rows(A, b, scale, tol, normals, offsets, zero_rows, zero_ok) -> None:
     """Unit normals and normalised offsets (clipped to ``±_OFFSET_CLIP · s``) of every row;
     a zero row gets the normal (0, 0) and the offset −1, and ``zero_ok`` says whether each
@@ -280,7 +290,7 @@ def _normalise_rows(A, b, scale, tol, normals, offsets, zero_rows, zero_ok) -> N
         zero_ok[k] = True
         for i in range(m):
             ax, ay = A[k, i, 0], A[k, i, 1]
-            norm = math.hypot(ax, ay)  # no overflow for huge rows
+            norm = _norm(ax, ay)
             zero = norm == 0.0
             zero_rows[k, i] = zero
             if zero:

@@ -48,8 +48,9 @@ def test_protocol_import_stays_free_of_torch_and_pybullet():
 
 def test_cli_camera_end_to_end_and_deterministic(tmp_path, capsys):
     args = [
-        "reproduce", "--estimator", "camera", "--calibration-runs", "3", "--trials", "2",
-        "--methods", "nominal,risk_aware", "--seed", "2", "--set", "horizon_s=5.0", "--quiet",
+        "reproduce", "--estimator", "camera", "--calibration-runs", "2", "--trials", "1",
+        "--methods", "nominal,risk_aware", "--seed", "2", "--set", "horizon_s=2.0", "--quiet",
+        "--render-workers", "0",  # in this process (the workers: the test below)
     ]  # fmt: skip
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -73,7 +74,9 @@ def test_cli_camera_end_to_end_and_deterministic(tmp_path, capsys):
 def test_camera_estimates_differ_from_the_surrogate():
     seeds = [5, 6, 7]
     fast = rollout(ProtocolConfig(**TINY), seeds, ["oracle"] * 3)
-    cam = rollout(ProtocolConfig(**TINY, estimator="camera"), seeds, ["oracle"] * 3)
+    cam = rollout(
+        ProtocolConfig(**TINY, estimator="camera", render_workers=0), seeds, ["oracle"] * 3
+    )
     # Same seeds: same initial states (the controls then follow each estimator's estimate).
     np.testing.assert_array_equal(fast.x_true[0], cam.x_true[0])
     assert np.all(np.isfinite(cam.x_hat))

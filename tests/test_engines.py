@@ -7,8 +7,6 @@ import subprocess
 import sys
 import warnings
 
-import pytest
-
 from lf_bench.conditions import CONDITIONS
 from lf_bench.config import ProtocolConfig
 from lf_bench.report import assemble, calibrate, run_reproduction, run_trials
@@ -35,15 +33,7 @@ def test_per_method_pieces_give_the_whole_batchs_numbers():
     assert _same(pieced.summary, whole.summary)
 
 
-@pytest.fixture(scope="module")
-def ray():
-    ray = pytest.importorskip("ray")
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
-    yield ray
-    ray.shutdown()
-
-
-def test_ray_suite_equals_the_local_suite(ray):
+def test_ray_suite_equals_the_local_suite(local_ray):
     conds = [CONDITIONS["paper"], CONDITIONS["latency_50ms"]]
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -64,7 +54,7 @@ def test_without_ray_the_engine_names_the_extra(tmp_path):
     assert len(err) == 1 and "pip install 'lf-env[distributed]'" in err[0]
 
 
-def test_cli_sweep_on_ray_writes_the_local_sweeps_files(ray, tmp_path):
+def test_cli_sweep_on_ray_writes_the_local_sweeps_files(local_ray, tmp_path):
     from lf_bench import cli
 
     argv = ["sweep", "--seeds", "0", "1", "--trials", "2", "--calibration-runs", "6",

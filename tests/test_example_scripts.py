@@ -1,12 +1,16 @@
 """The example scripts: small runs end to end, and their manners (every option's default in
---help, bad arguments a one-line usage error with exit code 2)."""
+--help, bad arguments a one-line usage error with exit code 2), run in this process as
+``python examples/NAME`` runs them."""
 
 from __future__ import annotations
 
+import contextlib
+import io
 import re
 import runpy
 import subprocess
 import sys
+import warnings
 from pathlib import Path
 
 import pytest
@@ -55,8 +59,21 @@ SCRIPTS = sorted(p.name for p in EXAMPLES.glob("*.py") if not p.name.startswith(
 
 
 def _script(name: str, *argv: str) -> subprocess.CompletedProcess:
-    command = [sys.executable, str(EXAMPLES / name), *argv]
-    return subprocess.run(command, capture_output=True, text=True, timeout=60)
+    """``python examples/NAME ARGV`` run in this process (the imports are paid once), with
+    its exit code and printed output."""
+    out, err = io.StringIO(), io.StringIO()
+    code = 0
+    saved = sys.argv, list(sys.path)
+    sys.argv = [name, *argv]
+    try:
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+            with warnings.catch_warnings():  # the scripts install their one-line warnings
+                runpy.run_path(str(EXAMPLES / name), run_name="__main__")
+    except SystemExit as exc:
+        code = exc.code if isinstance(exc.code, int) else 1
+    finally:
+        sys.argv, sys.path[:] = saved
+    return subprocess.CompletedProcess([name, *argv], code, out.getvalue(), err.getvalue())
 
 
 @pytest.mark.parametrize("name", SCRIPTS)

@@ -8,7 +8,7 @@ import pytest
 
 pytest.importorskip("pybullet")
 pytest.importorskip("torch")
-ray = pytest.importorskip("ray")
+pytest.importorskip("ray")
 
 from lf_bench.config import ProtocolConfig  # noqa: E402
 from lf_bench.rollout import rollout  # noqa: E402
@@ -16,13 +16,6 @@ from lf_env.config import WorldConfig  # noqa: E402
 from perception.estimator import CameraEstimator  # noqa: E402
 
 TINY = dict(calibration_runs=2, trials=2, world=WorldConfig(horizon_s=1.5))
-
-
-@pytest.fixture(scope="module")
-def local_ray():
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
-    yield ray
-    ray.shutdown()
 
 
 def test_ray_actors_give_the_worker_processes_estimates(local_ray):

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import math
 
-import numba
 import numpy as np
 
 from lf_env import checks as check
@@ -33,9 +32,10 @@ def wrap(angle: float) -> float:
     return angle - _TWO_PI * np.floor((angle + np.pi) * (1.0 / _TWO_PI))
 
 
-@numba.vectorize(["float64(float64)"], cache=True)
-def _wrap_ufunc(angle):
-    return wrap(angle)
+@jit
+def _wrap_all(angle: np.ndarray, out: np.ndarray) -> None:
+    for i in range(angle.shape[0]):
+        out[i] = wrap(angle[i])
 
 
 def wrap_angle(angle: np.ndarray | float) -> np.ndarray:
@@ -50,7 +50,10 @@ def wrap_angle(angle: np.ndarray | float) -> np.ndarray:
     Returns:
         Same shape, float64, rad, in [-pi, pi).
     """
-    return _wrap_ufunc(np.asarray(angle, dtype=float))
+    angle = np.asarray(angle, dtype=float)
+    out = np.empty(angle.shape)
+    _wrap_all(np.ascontiguousarray(angle).reshape(-1), out.reshape(-1))
+    return out if out.ndim else out[()]
 
 
 @jit

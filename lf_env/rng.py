@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import math
 
-import numba
 import numpy as np
 
 from lf_env.jit import jit
@@ -60,9 +59,18 @@ def mix(z: np.uint64) -> np.uint64:
     return z ^ (z >> _S31)
 
 
-@numba.vectorize(["uint64(uint64)"], cache=True)
-def _mix(z):
-    return mix(z)
+@jit
+def _mix_all(z: np.ndarray, out: np.ndarray) -> None:
+    for i in range(z.shape[0]):
+        out[i] = mix(z[i])
+
+
+def _mix(z: np.ndarray) -> np.ndarray:
+    """:func:`mix` of every word of a uint64 array of any shape."""
+    z = np.asarray(z, dtype=np.uint64)
+    out = np.empty(z.shape, dtype=np.uint64)
+    _mix_all(np.ascontiguousarray(z).reshape(-1), out.reshape(-1))
+    return out if out.ndim else out[()]
 
 
 @jit

@@ -11,6 +11,7 @@ machine computes them with numpy's baseline kernels.
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import platform
@@ -33,11 +34,13 @@ _SCRIPT = """
 import json, sys, warnings
 from lf_bench.config import ProtocolConfig
 from lf_bench.report import calibration_json, run_reproduction
-protocol, methods = json.loads(sys.argv[1]), tuple(json.loads(sys.argv[2]))
-with warnings.catch_warnings():
-    warnings.simplefilter("ignore")
-    run = run_reproduction(ProtocolConfig(**protocol, methods=methods), progress=False)
-out = {"protocol": protocol, "methods": run.summary, "calibration": calibration_json(run)}
+cases, methods = json.loads(sys.argv[1]), tuple(json.loads(sys.argv[2]))
+out = {}
+for name, protocol in cases.items():
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        run = run_reproduction(ProtocolConfig(**protocol, methods=methods), progress=False)
+    out[name] = {"protocol": protocol, "methods": run.summary, "calibration": calibration_json(run)}
 print(json.dumps(out, sort_keys=True, default=float))
 """
 
@@ -48,11 +51,13 @@ def _dispatch_targets() -> list[str]:
     return list(__cpu_dispatch__)
 
 
-def _result(protocol: dict) -> dict:
-    """The golden record of a protocol, computed with numpy's baseline kernels."""
+@functools.cache
+def _results() -> dict:
+    """The golden record of every case, computed with numpy's baseline kernels (one
+    subprocess for all of them)."""
     env = {**os.environ, "NPY_DISABLE_CPU_FEATURES": " ".join(_dispatch_targets())}
     done = subprocess.run(
-        [sys.executable, "-c", _SCRIPT, json.dumps(protocol), json.dumps(METHODS)],
+        [sys.executable, "-c", _SCRIPT, json.dumps(CASES), json.dumps(METHODS)],
         env=env,
         capture_output=True,
         text=True,
@@ -71,7 +76,7 @@ def _result(protocol: dict) -> dict:
 @pytest.mark.parametrize("name", sorted(CASES))
 def test_defaults_reproduce_the_golden_summary(name):
     path = GOLDEN / f"{name}.json"
-    got = _result(CASES[name])
+    got = _results()[name]
     if os.environ.get("LF_UPDATE_GOLDEN") == "1":
         path.write_text(json.dumps(got, indent=1, sort_keys=True) + "\n")
     want = json.loads(path.read_text())

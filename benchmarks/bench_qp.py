@@ -1,4 +1,4 @@
-"""Per-solve cost of the CBF-QP backends: exact batched numpy vs OSQP and cvxpy loops.
+"""Per-solve cost of the CBF-QP backends: the exact batched kernel vs OSQP and cvxpy loops.
 
 Run as ``python benchmarks/bench_qp.py [--quick]`` for a table, or import and call
 :func:`run`, which returns the numbers as a dict for a top-level benchmark runner.

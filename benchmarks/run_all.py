@@ -31,6 +31,7 @@ def main() -> int:
     names = (
         "bench_qp",
         "bench_env",
+        "bench_jit",
         "bench_rl",
         "bench_suite",
         "bench_soak",

@@ -13,10 +13,22 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-__all__ = ["as_rows", "jit"]
+__all__ = ["as_rows", "jit", "maximum", "minimum"]
 
 #: The decorator of every kernel of lf_env.
 jit = numba.njit(cache=True, error_model="numpy", nogil=True)
+
+
+@jit
+def maximum(a: float, b: float) -> float:
+    """``np.maximum`` of two numbers: NaN if either is NaN, else the larger (``a`` on a tie)."""
+    return a if (a >= b or np.isnan(a)) else b
+
+
+@jit
+def minimum(a: float, b: float) -> float:
+    """``np.minimum`` of two numbers: NaN if either is NaN, else the smaller (``a`` on a tie)."""
+    return a if (a <= b or np.isnan(a)) else b
 
 
 def as_rows(*arrays: np.ndarray) -> tuple[tuple[int, ...], list[np.ndarray]]:

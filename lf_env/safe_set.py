@@ -12,12 +12,15 @@ import numpy as np
 
 from lf_env import checks as check
 from lf_env.config import SafeSetConfig
-from lf_env.geometry import wrap_angle
+from lf_env.geometry import wrap
+from lf_env.jit import as_rows, jit, minimum
 
 __all__ = [
     "BARRIER_NAMES",
     "barrier_gradients",
+    "barrier_values",
     "barriers",
+    "barriers_and_min",
     "is_safe",
     "lipschitz_constants",
     "min_barrier",
@@ -31,6 +34,21 @@ _GRADIENTS = np.array(
     [[1.0, 0.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, 0.0, -1.0]], dtype=float
 )
 _GRADIENTS.setflags(write=False)
+
+
+@jit
+def barrier_values(dist: float, phi: float, d_min: float, d_max: float, psi: float):
+    """``(h_1, h_2, h_3, h_4)`` of one state (the formula of :func:`barriers`; phi wrapped)."""
+    phi = wrap(phi)
+    return dist - d_min, d_max - dist, phi + psi, psi - phi
+
+
+@jit
+def _barrier_rows(x, d_min, d_max, psi, hb, h) -> None:
+    for i in range(h.shape[0]):
+        h1, h2, h3, h4 = barrier_values(x[i, 0], x[i, 2], d_min, d_max, psi)
+        hb[i, 0], hb[i, 1], hb[i, 2], hb[i, 3] = h1, h2, h3, h4
+        h[i] = minimum(minimum(minimum(h1, h2), h3), h4)
 
 
 def barriers(x: np.ndarray, safe_set: SafeSetConfig, *, check_values: bool = True) -> np.ndarray:
@@ -47,21 +65,28 @@ def barriers(x: np.ndarray, safe_set: SafeSetConfig, *, check_values: bool = Tru
     Raises:
         ValueError: see the module docstring.
     """
+    return barriers_and_min(x, safe_set, check_values=check_values)[0]
+
+
+def barriers_and_min(
+    x: np.ndarray, safe_set: SafeSetConfig, *, check_values: bool = True
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`barriers` and their minimum h(x) = min_l h_l(x) in one pass.
+
+    Returns:
+        ``(h_l [..., 4], h [...])``.
+
+    Raises:
+        ValueError: see the module docstring.
+    """
     x = check.state("x", x, check_values)
     check.instance_of("safe_set", safe_set, SafeSetConfig)
-    dist, phi = x[..., 0], x[..., 2]
-    # Already wrapped (the world's states are): no pass over the array beyond the test.
-    if phi.size and not (phi.min() >= -np.pi and phi.max() < np.pi):
-        phi = wrap_angle(phi)
-    return np.stack(
-        [
-            dist - safe_set.d_min_m,
-            safe_set.d_max_m - dist,
-            phi + safe_set.psi_max_rad,
-            safe_set.psi_max_rad - phi,
-        ],
-        axis=-1,
-    )
+    lead, (xr,) = as_rows(x)
+    hb = np.empty((xr.shape[0], 4))
+    h = np.empty(xr.shape[0])
+    d_min, d_max, psi = safe_set.d_min_m, safe_set.d_max_m, safe_set.psi_max_rad
+    _barrier_rows(xr, float(d_min), float(d_max), float(psi), hb, h)
+    return hb.reshape(lead + (4,)), h.reshape(lead)
 
 
 def barrier_gradients(x: np.ndarray, *, check_values: bool = True) -> np.ndarray:

@@ -8,12 +8,14 @@ batched; random draws come in as arguments.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 
 from lf_env.config import SafeSetConfig, SensorConfig
 from lf_env.geometry import wrap_angle
+from lf_env.jit import as_rows, jit, maximum, minimum
 
 __all__ = [
     "NoiseState",
@@ -24,6 +26,7 @@ __all__ = [
     "measure_headings",
     "perceive",
     "visibility",
+    "visible_part",
 ]
 
 
@@ -99,14 +102,31 @@ def visibility(
         angular interval (rad; the true phi when fully visible) and the visible fraction of
         the leader's angular width in [0, 1].
     """
-    phi = x[..., 2]
-    half = np.arctan2(half_width_m, np.maximum(x[..., 0], 1e-6))
-    lo = np.maximum(phi - half, -psi_max_rad)
-    hi = np.minimum(phi + half, psi_max_rad)
-    width = np.maximum(hi - lo, 0.0)
-    frac = np.clip(width / (2.0 * half), 0.0, 1.0)
-    center = np.where(width > 0, 0.5 * (lo + hi), np.clip(phi, -psi_max_rad, psi_max_rad))
-    return center, frac
+    lead, (xr,) = as_rows(np.asarray(x, dtype=float))
+    center = np.empty(xr.shape[0])
+    frac = np.empty(xr.shape[0])
+    _visibility_rows(xr, float(psi_max_rad), float(half_width_m), center, frac)
+    return center.reshape(lead), frac.reshape(lead)
+
+
+@jit
+def visible_part(dist: float, phi: float, psi: float, half_width: float):
+    """``(center, visible_fraction)`` of one leader in the image (the formula of
+    :func:`visibility`)."""
+    half = math.atan2(half_width, maximum(dist, 1e-6))
+    lo = maximum(phi - half, -psi)
+    hi = minimum(phi + half, psi)
+    width = maximum(hi - lo, 0.0)
+    frac = minimum(maximum(width / (2.0 * half), 0.0), 1.0)
+    if width > 0:
+        return 0.5 * (lo + hi), frac
+    return minimum(maximum(phi, -psi), psi), frac
+
+
+@jit
+def _visibility_rows(x, psi, half_width, center, frac) -> None:
+    for i in range(center.shape[0]):
+        center[i], frac[i] = visible_part(x[i, 0], x[i, 2], psi, half_width)
 
 
 def measure_camera(
@@ -132,33 +152,56 @@ def measure_camera(
         False the values are still computed from the clipped geometry (the caller decides
         what to hold).
     """
-    psi = safe_set.psi_max_rad
-    dist = x[..., 0]
-    center, frac = visibility(x, psi, sensor.leader_half_width_m)
-    cut = 1.0 - frac
-    detected = frac >= max(sensor.detect_min_visible, 1e-9)
+    lead, (xr, misclass) = as_rows(np.asarray(x, dtype=float), np.asarray(misclass_uniform))
+    bearing_noise = np.broadcast_to(np.asarray(bearing_noise, dtype=float), lead)
+    range_noise = np.broadcast_to(np.asarray(range_noise, dtype=float), lead)
+    out = np.empty((4, xr.shape[0]))
+    params = np.array(
+        [
+            safe_set.psi_max_rad, sensor.leader_half_width_m,
+            max(sensor.detect_min_visible, 1e-9), sensor.bearing_noise_rad,
+            sensor.bearing_noise_cut_rad, sensor.num_bearing_bins, sensor.misclass_prob,
+            sensor.misclass_prob_cut, sensor.range_noise_m, sensor.range_noise_quad,
+            sensor.range_bias_cut, float(sensor.range_z_depth), sensor.range_bias_m,
+        ],
+        dtype=float,
+    )  # fmt: skip
+    _camera_rows(
+        xr, np.ascontiguousarray(bearing_noise).reshape(-1),
+        np.ascontiguousarray(range_noise).reshape(-1), misclass, params, out,
+    )  # fmt: skip
+    l_hat, phi_hat, detected, cut = (row.reshape(lead) for row in out)
+    return l_hat, phi_hat, detected > 0.5, cut
 
-    # Bearing: visible-box centre + noise, quantised into classes, occasional bin slips.
-    sigma_b = sensor.bearing_noise_rad + sensor.bearing_noise_cut_rad * cut
-    raw = center + sigma_b * bearing_noise
-    k = sensor.num_bearing_bins
+
+@jit
+def _camera_rows(x, bearing_noise, range_noise, misclass, params, out) -> None:
+    psi, half_width, min_visible, sigma_b0, sigma_b_cut = params[0:5]
+    k, p_slip0, p_slip_cut, sigma_l0, sigma_l_quad = params[5:10]
+    bias_cut, z_depth, bias_m = params[10], params[11] > 0.5, params[12]
     width = 2.0 * psi / k
-    idx = np.clip(np.floor((raw + psi) / width), 0, k - 1)
-    p_slip = sensor.misclass_prob + (sensor.misclass_prob_cut - sensor.misclass_prob) * cut
-    slip = misclass_uniform[..., 0] < p_slip
-    direction = np.where(misclass_uniform[..., 1] < 0.5, -1.0, 1.0)
-    idx = np.clip(idx + np.where(slip, direction, 0.0), 0, k - 1)
-    phi_hat = -psi + width * (idx + 0.5)
-
-    # Range: mean depth in the box; noise ~ L^2; background mixes in when the box is cut.
-    sigma_l = sensor.range_noise_m + sensor.range_noise_quad * dist * dist
-    l_hat = dist * (1.0 + sensor.range_bias_cut * cut) + sigma_l * range_noise
-    if sensor.range_z_depth:  # a z-depth, not converted to a distance: short by cos(phi)
-        l_hat = l_hat * np.cos(x[..., 2])
-    if sensor.range_bias_m:
-        l_hat = l_hat + sensor.range_bias_m
-    l_hat = np.maximum(l_hat, 0.05)
-    return l_hat, phi_hat, detected, cut
+    for i in range(x.shape[0]):
+        dist, phi = x[i, 0], x[i, 2]
+        center, frac = visible_part(dist, phi, psi, half_width)
+        cut = 1.0 - frac
+        # Bearing: visible-box centre + noise, quantised into classes, occasional bin slips.
+        raw = center + (sigma_b0 + sigma_b_cut * cut) * bearing_noise[i]
+        idx = minimum(maximum(np.floor((raw + psi) / width), 0.0), k - 1)
+        slip = 0.0
+        if misclass[i, 0] < p_slip0 + (p_slip_cut - p_slip0) * cut:
+            slip = -1.0 if misclass[i, 1] < 0.5 else 1.0
+        idx = minimum(maximum(idx + slip, 0.0), k - 1)
+        # Range: mean depth in the box; noise ~ L^2; background mixes in when the box is cut.
+        sigma_l = sigma_l0 + sigma_l_quad * dist * dist
+        l_hat = dist * (1.0 + bias_cut * cut) + sigma_l * range_noise[i]
+        if z_depth:  # a z-depth, not converted to a distance: short by cos(phi)
+            l_hat = l_hat * math.cos(phi)
+        if bias_m:
+            l_hat = l_hat + bias_m
+        out[0, i] = maximum(l_hat, 0.05)
+        out[1, i] = -psi + width * (idx + 0.5)
+        out[2, i] = 1.0 if frac >= min_visible else 0.0
+        out[3, i] = cut
 
 
 def measure_headings(

@@ -12,7 +12,7 @@ from lf_env.core.observation import OBS_DIM, OBS_INDEX, Snapshot
 from lf_env.dynamics import integrate_unicycle
 from lf_env.estimation import Estimate, Estimator, GroundTruth, make_estimator
 from lf_env.geometry import follower_pose_from_relative, relative_state, wrap_angle
-from lf_env.safe_set import barriers, risk_group
+from lf_env.safe_set import barriers_and_min, risk_group
 from lf_env.scenarios import Script
 
 # The world's own states are finite by construction (validated actions, exact arcs), so the
@@ -327,12 +327,7 @@ class World:
         x, setpoint = truth.x_true, truth.setpoint
         leader_cmd = self._plan if self.leader_mode == "scripted" else self._applied[:, 0].copy()
         u_pred = self._u_pred
-        hb = barriers(x, cfg.safe_set, check_values=False)
-        # min over the 4 barriers as a fold of np.minimum (what the reduction computes, but
-        # a reduction over a short last axis is several times slower).
-        h = np.minimum(hb[..., 0], hb[..., 1])
-        for k in range(2, hb.shape[-1]):
-            np.minimum(h, hb[..., k], out=h)
+        hb, h = barriers_and_min(x, cfg.safe_set, check_values=False)
         safe = h >= 0.0
         e_l = x[..., 0] - setpoint[:, None, 0]
         e_a = wrap_angle(x[..., 1] - setpoint[:, None, 1])

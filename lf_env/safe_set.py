@@ -166,4 +166,16 @@ def risk_group(h: np.ndarray, thresholds) -> np.ndarray:
     h = np.asarray(h)
     if h.dtype.kind not in "iuf" or not np.isfinite(h.sum()):
         raise ValueError(f"h must be real and finite, got dtype {h.dtype} with values {h!r}")
-    return np.searchsorted(tau, h, side="right")
+    out = np.empty(h.shape, dtype=np.intp)
+    _group_rows(np.ascontiguousarray(h, dtype=float).reshape(-1), tau, out.reshape(-1))
+    return out if out.ndim else out[()]
+
+
+@jit
+def _group_rows(h: np.ndarray, tau: np.ndarray, out: np.ndarray) -> None:
+    # The thresholds at or below h: a value at a threshold is in the upper group.
+    for i in range(h.shape[0]):
+        g = 0
+        while g < tau.shape[0] and tau[g] <= h[i]:
+            g += 1
+        out[i] = g

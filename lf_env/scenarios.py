@@ -12,6 +12,7 @@ import math
 import numpy as np
 
 from lf_env.config import ScenarioConfig, Segment
+from lf_env.jit import jit
 
 __all__ = [
     "REGIMES",
@@ -62,9 +63,10 @@ class Script:
 
         After the last segment the last one stays active.
         """
-        t_path = np.asarray(t_s) * np.asarray(speed_scale)
-        idx = np.searchsorted(self.ends_s, t_path, side="right")
-        return np.minimum(idx, len(self.segments) - 1)
+        t_path = np.asarray(np.asarray(t_s) * np.asarray(speed_scale), dtype=float)
+        idx = np.empty(t_path.shape, dtype=np.intp)
+        _segment_rows(np.ascontiguousarray(t_path).reshape(-1), self.ends_s, idx.reshape(-1))
+        return idx if idx.ndim else idx[()]
 
     def leader_command(self, t_s: np.ndarray, speed_scale: np.ndarray) -> np.ndarray:
         """Leader control ``[B, 2]`` = [v, omega] at times ``t_s [B]``."""
@@ -87,6 +89,20 @@ class Script:
     def regime(self, t_s: np.ndarray, speed_scale: np.ndarray) -> np.ndarray:
         """Intended regime index ``[B]`` (0 low, 1 medium, 2 high) at times ``t_s``."""
         return self._regime[self.segment_index(t_s, speed_scale)]
+
+
+@jit
+def _segment_rows(t_path: np.ndarray, ends_s: np.ndarray, out: np.ndarray) -> None:
+    """The segment active at each path time: the segment ends at or before it (the last
+    segment after the end, and for NaN)."""
+    last = ends_s.shape[0] - 1
+    for i in range(t_path.shape[0]):
+        k = last
+        if not np.isnan(t_path[i]):
+            k = 0
+            while k < last and ends_s[k] <= t_path[i]:
+                k += 1
+        out[i] = k
 
 
 def track_centerline(cfg: ScenarioConfig, num: int = 400) -> np.ndarray:

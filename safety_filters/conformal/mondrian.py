@@ -212,9 +212,29 @@ def _check_h(h: ArrayLike) -> np.ndarray:
     return arr
 
 
+@jit
+def _group_of(h: float, tau: np.ndarray) -> int:
+    """The group of one risk value: the thresholds at or below it (a value exactly at tau_r
+    lands in the upper, lower-risk group), ``np.searchsorted(tau, h, "right")``."""
+    if np.isnan(h):
+        return tau.shape[0]  # NaN sorts after every number
+    g = 0
+    while g < tau.shape[0] and tau[g] <= h:
+        g += 1
+    return g
+
+
+@jit
+def _group_rows(h: np.ndarray, tau: np.ndarray, out: np.ndarray) -> None:
+    for i in range(h.shape[0]):
+        out[i] = _group_of(h[i], tau)
+
+
 def _groups(h: np.ndarray, tau: np.ndarray) -> np.ndarray:
-    # side="right": a value exactly at tau_r lands in the upper (lower-risk) group.
-    return np.asarray(np.searchsorted(tau, h, side="right"))
+    flat = np.ascontiguousarray(h, dtype=float).reshape(-1)
+    out = np.empty(flat.shape, dtype=np.intp)
+    _group_rows(flat, np.ascontiguousarray(tau, dtype=float), out)
+    return out.reshape(np.shape(h))
 
 
 def risk_group(h: ArrayLike, thresholds: ArrayLike) -> np.ndarray:
@@ -459,10 +479,7 @@ def _smooth_margin(
 @jit
 def _margin_rows(h, tau, q, eps, q_tilde, dq_dh) -> None:
     for i in range(h.shape[0]):
-        # The group: thresholds at or below h (a value at tau_r is in the upper group).
-        g = 0
-        while g < tau.shape[0] and tau[g] <= h[i]:
-            g += 1
+        g = _group_of(h[i], tau)
         q_active = q[g]
         q_tilde[i], dq_dh[i] = q_active, 0.0
         # Buffer I_r = [tau_r, tau_r + eps] sits at the bottom of the lower-risk group g =

@@ -7,9 +7,9 @@ from typing import Any
 import numpy as np
 
 from safety_filters.jit import jit
-from safety_filters.qp.prepare import QPData
+from safety_filters.qp.prepare import QPData, QPResult, checked_batch, finish_row, normalise_row
 
-__all__ = ["solve_prepared"]
+__all__ = ["solve_exact", "solve_prepared"]
 
 _AXIS_EPS = 1e-12  # |direction component| below this: the line is parallel to that box axis
 
@@ -89,48 +89,109 @@ def _line_point(ux, uy, nx, ny, c, lox, loy, hix, hiy):
 
 
 @jit
+def _solve_row(ux, uy, lox, loy, hix, hiy, nx, ny, c, s, tol, det_tol, shift):
+    """One instance's ``(x, y, candidate)`` from its normalised rows ``nx, ny, c [m]``;
+    candidate −1 if no candidate is feasible (``shift [m]`` is scratch space)."""
+    m = c.shape[0]
+    for i in range(m):
+        shift[i] = tol * (s + abs(c[i])) - c[i]
+    # Candidate 0: no half-plane active, the minimiser over the box alone.
+    x0 = min(max(ux, lox), hix)
+    y0 = min(max(uy, loy), hiy)
+    if _holds(x0, y0, nx, ny, shift):
+        return x0, y0, 0
+    best_k, best_obj, best_x, best_y = -1, np.inf, x0, y0
+    box_tol = 2.0 * tol * s
+    cand = 1
+    for i in range(m + m * (m - 1) // 2):
+        if i < m:  # candidates 1..m: the best point of line i
+            x, y = _line_point(ux, uy, nx[i], ny[i], c[i], lox, loy, hix, hiy)
+        else:  # then the vertex of lines a < b, in np.triu_indices(m, 1) order
+            a, b = _pair(m, i - m)
+            det = nx[a] * ny[b] - ny[a] * nx[b]
+            if not abs(det) > det_tol:
+                cand += 1
+                continue
+            x = (c[a] * ny[b] - c[b] * ny[a]) / det
+            y = (nx[a] * c[b] - nx[b] * c[a]) / det
+        inside = x >= lox - box_tol and x <= hix + box_tol
+        inside = inside and y >= loy - box_tol and y <= hiy + box_tol
+        if inside and _holds(x, y, nx, ny, shift):
+            obj = (x - ux) * (x - ux) + (y - uy) * (y - uy)
+            if obj < best_obj:
+                best_k, best_obj, best_x, best_y = cand, obj, x, y
+        cand += 1
+    return best_x, best_y, best_k
+
+
+@jit
 def _solve_rows(u_nom, lo, hi, normals, offsets, scale, zero_ok, tol, det_tol, u, feasible, best):
     batch, m = offsets.shape
     shared_box = lo.shape[0] == 1
-    shift = np.empty(m)
+    nx, ny, c, shift = np.empty(m), np.empty(m), np.empty(m), np.empty(m)
     for k in range(batch):
         j = 0 if shared_box else k
-        lox, loy, hix, hiy = lo[j, 0], lo[j, 1], hi[j, 0], hi[j, 1]
-        ux, uy = u_nom[k, 0], u_nom[k, 1]
-        nx, ny, c, s = normals[0, k], normals[1, k], offsets[k], scale[k]
         for i in range(m):
-            shift[i] = tol * (s + abs(c[i])) - c[i]
-        # Candidate 0: no half-plane active, the minimiser over the box alone.
-        x0 = min(max(ux, lox), hix)
-        y0 = min(max(uy, loy), hiy)
-        best_k, best_obj, best_x, best_y = 0, np.inf, x0, y0
-        if _holds(x0, y0, nx, ny, shift):
-            best_obj = 0.0
-        else:
-            box_tol = 2.0 * tol * s
-            cand = 1
-            for i in range(m + m * (m - 1) // 2):
-                if i < m:  # candidates 1..m: the best point of line i
-                    x, y = _line_point(ux, uy, nx[i], ny[i], c[i], lox, loy, hix, hiy)
-                else:  # then the vertex of lines a < b, in np.triu_indices(m, 1) order
-                    a, b = _pair(m, i - m)
-                    det = nx[a] * ny[b] - ny[a] * nx[b]
-                    if not abs(det) > det_tol:
-                        cand += 1
-                        continue
-                    x = (c[a] * ny[b] - c[b] * ny[a]) / det
-                    y = (nx[a] * c[b] - nx[b] * c[a]) / det
-                inside = x >= lox - box_tol and x <= hix + box_tol
-                inside = inside and y >= loy - box_tol and y <= hiy + box_tol
-                if inside and _holds(x, y, nx, ny, shift):
-                    obj = (x - ux) * (x - ux) + (y - uy) * (y - uy)
-                    if obj < best_obj:
-                        best_k, best_obj, best_x, best_y = cand, obj, x, y
-                cand += 1
-        ok = best_obj < np.inf and zero_ok[k]
-        u[k, 0], u[k, 1] = best_x, best_y
-        feasible[k] = ok
-        best[k] = best_k if ok else -1
+            nx[i], ny[i], c[i] = normals[0, k, i], normals[1, k, i], offsets[k, i]
+        u[k, 0], u[k, 1], cand = _solve_row(
+            u_nom[k, 0], u_nom[k, 1], lo[j, 0], lo[j, 1], hi[j, 0], hi[j, 1], nx, ny, c,
+            scale[k], tol, det_tol, shift,
+        )  # fmt: skip
+        feasible[k] = cand >= 0 and zero_ok[k]
+        best[k] = cand if feasible[k] else -1
+
+
+@jit
+def _exact_rows(u_nom, A, b, lo, hi, scale, tol, active_tol, det_tol, u, feasible, best, active):
+    """Normalise, solve and finish each instance in one pass (what prepare_qp, solve_prepared
+    and finish do one after the other, row by row)."""
+    shared_box = lo.shape[0] == 1
+    m = b.shape[1]
+    nx, ny, c, shift = np.empty(m), np.empty(m), np.empty(m), np.empty(m)
+    zero = np.empty(m, dtype=np.bool_)
+    for k in range(b.shape[0]):
+        j = 0 if shared_box else k
+        lox, loy, hix, hiy = lo[j, 0], lo[j, 1], hi[j, 0], hi[j, 1]
+        ux, uy, s = u_nom[k, 0], u_nom[k, 1], scale[k]
+        zero_ok = normalise_row(A, b, k, s, tol, nx, ny, c, zero)
+        x, y, cand = _solve_row(ux, uy, lox, loy, hix, hiy, nx, ny, c, s, tol, det_tol, shift)
+        feasible[k] = cand >= 0 and zero_ok
+        best[k] = cand if feasible[k] else -1
+        u[k, 0], u[k, 1] = finish_row(
+            x, y, feasible[k], ux, uy, lox, loy, hix, hiy, nx, ny, c, s, zero, b, k,
+            active_tol, active,
+        )  # fmt: skip
+
+
+def solve_exact(
+    u_nom: np.ndarray,
+    A: np.ndarray,
+    b: np.ndarray,
+    u_min: np.ndarray,
+    u_max: np.ndarray,
+    *,
+    tol: float,
+    active_tol: float,
+    validate: bool,
+    det_tol: float = 1e-12,
+) -> QPResult:
+    """:func:`~safety_filters.qp.solve_qp` on the exact backend: the same checks, numbers
+    and result as :func:`~safety_filters.qp.prepare_qp`, :func:`solve_prepared` and
+    :func:`~safety_filters.qp.prepare.finish` in turn, in one pass over the batch."""
+    u_nom, A, b, u_min, u_max, scale, _ = checked_batch(
+        u_nom, A, b, u_min, u_max, tol=tol, validate=validate
+    )
+    batch = u_nom.shape[0]
+    u = np.empty((batch, 2))
+    feasible = np.empty(batch, dtype=bool)
+    best = np.empty(batch, dtype=np.intp)
+    active = np.empty(b.shape, dtype=bool)
+    _exact_rows(
+        u_nom, A, b, u_min.reshape(-1, 2), u_max.reshape(-1, 2), scale, float(tol),
+        float(active_tol), float(det_tol), u, feasible, best, active,
+    )  # fmt: skip
+    info = {"backend": "exact", "iterations": None, "status": None, "candidate": best}
+    return QPResult(u=u, feasible=feasible, active=active, info=info)
 
 
 @jit

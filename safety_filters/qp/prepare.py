@@ -17,7 +17,16 @@ import numpy as np
 
 from safety_filters.jit import jit
 
-__all__ = ["QPData", "QPResult", "cbf_residual", "finish", "prepare_qp"]
+__all__ = [
+    "QPData",
+    "QPResult",
+    "checked_batch",
+    "cbf_residual",
+    "finish",
+    "finish_row",
+    "normalise_row",
+    "prepare_qp",
+]
 
 _OFFSET_CLIP = 10.0  # normalised offsets are clipped to ±_OFFSET_CLIP · s (see the package doc)
 
@@ -194,6 +203,36 @@ def _validated(
     return u_nom, A, b, lo, hi
 
 
+def checked_batch(
+    u_nom: Any, A: Any, b: Any, u_min: Any, u_max: Any, *, tol: float, validate: bool
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, float | None]:
+    """The arrays of a QP batch, checked as :func:`prepare_qp` says, and the box's scale.
+
+    Returns:
+        ``(u_nom, A, b, u_min, u_max, scale [B], shared_scale)``: C-contiguous float arrays
+        (the box as given, ``[2]`` or ``[B, 2]``); ``shared_scale`` is the one scale of a
+        shared box, else None.
+    """
+    if not np.isfinite(tol) or tol < 0:
+        raise ValueError(f"tol must be a finite number >= 0, got {tol!r}")
+    if validate:
+        u_nom, A, b, u_min, u_max = _validated(u_nom, A, b, u_min, u_max)
+    else:
+        u_min, u_max = np.asarray(u_min, dtype=float), np.asarray(u_max, dtype=float)
+    batch = u_nom.shape[0]
+    if u_min.ndim == 1 and u_max.ndim == 1:
+        # One box for the batch: one scale, broadcast as a number (in Python floats, the
+        # same value as the per-instance reduction below, at a fraction of its cost).
+        shared_scale = 1.0 + max(map(abs, u_min.tolist() + u_max.tolist()))
+        scale = np.full(batch, shared_scale)
+    else:
+        shared_scale = None
+        bound = np.broadcast_to(np.maximum(np.abs(u_min), np.abs(u_max)), (batch, 2))
+        scale = 1.0 + bound.max(axis=1, initial=0.0)  # [B]
+    arrays = (np.ascontiguousarray(a, dtype=float) for a in (u_nom, A, b, u_min, u_max))
+    return (*arrays, scale, shared_scale)
+
+
 def prepare_qp(
     u_nom: np.ndarray,
     A: np.ndarray,
@@ -225,22 +264,10 @@ def prepare_qp(
         ValueError: On a wrong shape, a NaN/inf (naming the argument and the instance),
             ``u_min > u_max`` or a negative ``tol``.
     """
-    if not np.isfinite(tol) or tol < 0:
-        raise ValueError(f"tol must be a finite number >= 0, got {tol!r}")
-    if validate:
-        u_nom, A, b, u_min, u_max = _validated(u_nom, A, b, u_min, u_max)
-    else:
-        u_min, u_max = np.asarray(u_min), np.asarray(u_max)
+    u_nom, A, b, u_min, u_max, scale, shared_scale = checked_batch(
+        u_nom, A, b, u_min, u_max, tol=tol, validate=validate
+    )
     batch = u_nom.shape[0]
-    if u_min.ndim == 1 and u_max.ndim == 1:
-        # One box for the batch: one scale, broadcast as a number (in Python floats, the
-        # same value as the per-instance reduction below, at a fraction of its cost).
-        shared_scale = 1.0 + max(map(abs, u_min.tolist() + u_max.tolist()))
-        scale = np.full(batch, shared_scale)
-    else:
-        shared_scale = None
-        bound = np.broadcast_to(np.maximum(np.abs(u_min), np.abs(u_max)), (batch, 2))
-        scale = 1.0 + bound.max(axis=1, initial=0.0)  # [B]
     lo = np.broadcast_to(u_min, (batch, 2))
     hi = np.broadcast_to(u_max, (batch, 2))
     m = A.shape[1]
@@ -250,10 +277,7 @@ def prepare_qp(
     offsets = np.empty((batch, m))
     zero_rows = np.empty((batch, m), dtype=bool)
     zero_ok = np.empty(batch, dtype=bool)
-    _normalise_rows(
-        np.ascontiguousarray(A), np.ascontiguousarray(b), scale, float(tol), components,
-        offsets, zero_rows, zero_ok,
-    )  # fmt: skip
+    _normalise_rows(A, b, scale, float(tol), components, offsets, zero_rows, zero_ok)
     return QPData(
         u_nom=u_nom,
         normals=components.transpose(1, 2, 0),
@@ -279,30 +303,59 @@ def _norm(ax: float, ay: float) -> float:
     return math.hypot(ax, ay)
 
 
+# The row functions take whole arrays and an instance index: a slice in a kernel costs a
+# reference count, many times the arithmetic of a row.
+
+
+@jit
+def normalise_row(A, b, k, s, tol, nx, ny, c, zero) -> bool:
+    """Instance ``k``'s rows ``A[k] [m, 2]``, ``b[k] [m]``: unit normals ``nx, ny``, offsets
+    ``c`` clipped to ``±_OFFSET_CLIP · s`` and the zero rows ``zero`` (normal (0, 0), offset
+    −1), written to these ``[m]`` arrays; returns whether every zero row holds
+    (``b ≤ tol``)."""
+    cap = _OFFSET_CLIP * s
+    zero_ok = True
+    for i in range(b.shape[1]):
+        ax, ay = A[k, i, 0], A[k, i, 1]
+        norm = _norm(ax, ay)
+        zero[i] = norm == 0.0
+        if zero[i]:
+            nx[i], ny[i], c[i] = ax / 1.0, ay / 1.0, -1.0
+            zero_ok = zero_ok and not b[k, i] > tol
+        else:
+            nx[i], ny[i] = ax / norm, ay / norm
+            c[i] = min(max(b[k, i] / norm, -cap), cap)
+    return zero_ok
+
+
 @jit
 def _normalise_rows(A, b, scale, tol, normals, offsets, zero_rows, zero_ok) -> None:
-    """Unit normals and normalised offsets (clipped to ``±_OFFSET_CLIP · s``) of every row;
-    a zero row gets the normal (0, 0) and the offset −1, and ``zero_ok`` says whether each
-    instance's zero rows hold (``b ≤ tol``)."""
-    batch, m = offsets.shape
-    for k in range(batch):
-        cap = _OFFSET_CLIP * scale[k]
-        zero_ok[k] = True
+    m = b.shape[1]
+    nx, ny, c, zero = np.empty(m), np.empty(m), np.empty(m), np.empty(m, dtype=np.bool_)
+    for k in range(b.shape[0]):
+        zero_ok[k] = normalise_row(A, b, k, scale[k], tol, nx, ny, c, zero)
         for i in range(m):
-            ax, ay = A[k, i, 0], A[k, i, 1]
-            norm = _norm(ax, ay)
-            zero = norm == 0.0
-            zero_rows[k, i] = zero
-            if zero:
-                normals[0, k, i] = ax / 1.0
-                normals[1, k, i] = ay / 1.0
-                offsets[k, i] = -1.0
-                if b[k, i] > tol:
-                    zero_ok[k] = False
-            else:
-                normals[0, k, i] = ax / norm
-                normals[1, k, i] = ay / norm
-                offsets[k, i] = min(max(b[k, i] / norm, -cap), cap)
+            normals[0, k, i], normals[1, k, i] = nx[i], ny[i]
+            offsets[k, i], zero_rows[k, i] = c[i], zero[i]
+
+
+@jit
+def finish_row(x, y, feasible, ux, uy, lox, loy, hix, hiy, nx, ny, c, s, zero, b, k, tol, active):
+    """Instance ``k``'s applied ``u``: the raw solution ``(x, y)`` clipped to the box, or
+    ``u_nom = (ux, uy)`` clipped if infeasible; its active rows are written to
+    ``active[k]`` (``nx, ny, c, zero`` its normalised rows, ``b[k]`` its bounds)."""
+    if not feasible:
+        x, y = ux, uy
+    x = min(max(x, lox), hix)
+    y = min(max(y, loy), hiy)
+    for i in range(c.shape[0]):
+        if not feasible:
+            active[k, i] = False
+        elif zero[i]:
+            active[k, i] = abs(b[k, i]) <= tol
+        else:
+            active[k, i] = abs(nx[i] * x + ny[i] * y - c[i]) <= tol * (s + abs(c[i]))
+    return x, y
 
 
 @jit
@@ -312,20 +365,20 @@ def _finish_rows(
     """Box clip, the fallback of an infeasible instance and the active set, in place."""
     batch, m = offsets.shape
     shared_box = lo.shape[0] == 1
+    nx, ny, c, zero = np.empty(m), np.empty(m), np.empty(m), np.empty(m, dtype=np.bool_)
     for k in range(batch):
         j = 0 if shared_box else k
-        src = u if feasible[k] else u_nom
-        for axis in range(2):
-            u[k, axis] = min(max(src[k, axis], lo[j, axis]), hi[j, axis])
         for i in range(m):
-            if not feasible[k]:
-                active[k, i] = False
-            elif zero_rows[k, i]:
-                active[k, i] = abs(b_raw[k, i]) <= tol
-            else:
-                c = offsets[k, i]
-                gap = abs(normals[0, k, i] * u[k, 0] + normals[1, k, i] * u[k, 1] - c)
-                active[k, i] = gap <= tol * (scale[k] + abs(c))
+            nx[i], ny[i], c[i], zero[i] = (
+                normals[0, k, i],
+                normals[1, k, i],
+                offsets[k, i],
+                zero_rows[k, i],
+            )
+        u[k, 0], u[k, 1] = finish_row(
+            u[k, 0], u[k, 1], feasible[k], u_nom[k, 0], u_nom[k, 1], lo[j, 0], lo[j, 1],
+            hi[j, 0], hi[j, 1], nx, ny, c, scale[k], zero, b_raw, k, tol, active,
+        )  # fmt: skip
 
 
 def finish(

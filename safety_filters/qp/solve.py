@@ -9,7 +9,7 @@ import numpy as np
 
 from safety_filters.qp.backend import QPBackend
 from safety_filters.qp.cvxpy import CvxpyBackend
-from safety_filters.qp.exact import solve_prepared
+from safety_filters.qp.exact import solve_exact
 from safety_filters.qp.osqp import OSQPBackend
 from safety_filters.qp.prepare import QPResult, finish, prepare_qp
 
@@ -122,18 +122,19 @@ def solve_qp(
         raise ValueError(f"active_tol must be a finite number >= 0, got {active_tol!r}")
     if isinstance(backend, str):
         _check_backend_name(backend)
-    data = prepare_qp(u_nom, A, b, u_min, u_max, tol=tol, validate=validate)
     if backend == "exact":
-        u, feasible, info = solve_prepared(data, **opts)
+        return solve_exact(
+            u_nom, A, b, u_min, u_max, tol=tol, active_tol=active_tol, validate=validate, **opts
+        )
+    data = prepare_qp(u_nom, A, b, u_min, u_max, tol=tol, validate=validate)
+    if isinstance(backend, str):
+        solver = make_backend(backend, **opts)
+    elif opts:
+        raise ValueError(
+            f"options {sorted(opts)} cannot be applied to a backend instance; set them "
+            "in its constructor"
+        )
     else:
-        if isinstance(backend, str):
-            solver = make_backend(backend, **opts)
-        elif opts:
-            raise ValueError(
-                f"options {sorted(opts)} cannot be applied to a backend instance; set them "
-                "in its constructor"
-            )
-        else:
-            solver = backend
-        u, feasible, info = solver.solve_prepared(data)
+        solver = backend
+    u, feasible, info = solver.solve_prepared(data)
     return finish(data, u, feasible, info, active_tol)

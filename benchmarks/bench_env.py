@@ -9,6 +9,8 @@ Run as ``python benchmarks/bench_env.py [--quick]``; :func:`run` returns the num
 * ``floor``: the irreducible numpy work of one step at 10,000 worlds, written plainly
   (two exact unicycle arcs, the relative state, four normal draws of estimate noise per
   follower and the barrier min), so ``env_over_floor`` says how close the env comes to it;
+* rates are follower-steps per CPU second of this process (best of three): the machine is
+  shared, and the env and the shield run on one core either way;
 * ``lf_bench``: the whole default protocol (its calibration runs and every method's trials,
   figures) as one process, against the paper's own runs, which were Gazebo simulations
   in real time.
@@ -40,10 +42,10 @@ def _rate(env, steps: int, batch: int) -> float:
         obs, *_ = env.step(policy(obs))
     best = 0.0
     for _ in range(3):  # best of three: the machine is shared
-        t0 = time.perf_counter()
+        t0 = time.process_time()
         for _ in range(steps):
             obs, *_ = env.step(policy(obs))
-        best = max(best, steps * batch / (time.perf_counter() - t0))
+        best = max(best, steps * batch / (time.process_time() - t0))
     return best
 
 
@@ -83,10 +85,10 @@ def _floor_rate(batch: int, steps: int) -> float:
         step()
     best = 0.0
     for _ in range(3):
-        t0 = time.perf_counter()
+        t0 = time.process_time()
         for _ in range(steps):
             step()
-        best = max(best, steps * batch / (time.perf_counter() - t0))
+        best = max(best, steps * batch / (time.process_time() - t0))
     return best
 
 

@@ -22,7 +22,8 @@ def test_ray_actors_give_the_worker_processes_estimates(local_ray):
     seeds = [5, 6, 7]
     runs = {
         engine: rollout(
-            ProtocolConfig(**TINY, estimator="camera", render_workers=2, render_engine=engine),
+            # One worker each: dealing worlds to two is test_stats_count_every_rendered_frame's.
+            ProtocolConfig(**TINY, estimator="camera", render_workers=1, render_engine=engine),
             seeds,
             ["nominal"] * 3,
         )

@@ -239,6 +239,9 @@ def batch(*named: tuple[str, Any, Checker], values: bool = True) -> tuple[np.nda
             argument's shape).
     """
     arrays = tuple(checker(name, value, values) for name, value, checker in named)
+    lead = arrays[0].shape[:-1]
+    if all(arr.shape[:-1] == lead for arr in arrays[1:]):
+        return arrays  # the common case, without broadcast_shapes' cost
     try:
         np.broadcast_shapes(*(arr.shape[:-1] for arr in arrays))
     except ValueError:

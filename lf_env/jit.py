@@ -38,10 +38,15 @@ def as_rows(*arrays: np.ndarray) -> tuple[tuple[int, ...], list[np.ndarray]]:
         ``(leading shape, [array [R, k_i] C-contiguous float64])`` with R the product of
         the leading shape (views where the arrays already have it).
     """
-    lead = np.broadcast_shapes(*(a.shape[:-1] for a in arrays))
+    lead = arrays[0].shape[:-1]
+    if any(a.shape[:-1] != lead for a in arrays[1:]):  # (broadcast_shapes costs microseconds)
+        lead = np.broadcast_shapes(*(a.shape[:-1] for a in arrays))
     rows = []
     for a in arrays:
         if a.shape[:-1] != lead:
             a = np.broadcast_to(a, lead + a.shape[-1:])
-        rows.append(np.ascontiguousarray(a.reshape(-1, a.shape[-1]), dtype=np.float64))
+        row = a.reshape(-1, a.shape[-1])
+        if row.dtype != np.float64 or not row.flags.c_contiguous:
+            row = np.ascontiguousarray(row, dtype=np.float64)
+        rows.append(row)
     return lead, rows

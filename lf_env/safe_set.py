@@ -139,7 +139,7 @@ def is_safe(x: np.ndarray, safe_set: SafeSetConfig) -> np.ndarray:
     return np.all(barriers(x, safe_set) >= 0.0, axis=-1)
 
 
-def risk_group(h: np.ndarray, thresholds) -> np.ndarray:
+def risk_group(h: np.ndarray, thresholds, *, check_values: bool = True) -> np.ndarray:
     """The Mondrian risk group of the scalar risk h (docs/conventions.md §4).
 
     Group 0 is ``h < tau_1`` (highest risk; an estimate outside the safe set included),
@@ -149,6 +149,8 @@ def risk_group(h: np.ndarray, thresholds) -> np.ndarray:
     Args:
         h: Risk values of any shape (a scalar included), as from :func:`min_barrier`.
         thresholds: ``[R-1]`` strictly increasing finite thresholds tau.
+        check_values: False: trust the thresholds and h (a float array), as the world does
+            with its own checked thresholds and finite states.
 
     Returns:
         Integer groups in ``0 .. R-1``, the shape of ``h``.
@@ -158,6 +160,8 @@ def risk_group(h: np.ndarray, thresholds) -> np.ndarray:
             finite numbers, or an ``h`` that is not real and finite.
     """
     tau = np.asarray(thresholds, dtype=float)
+    if not check_values:
+        return _groups(np.asarray(h, dtype=float), tau)
     if tau.ndim != 1 or tau.size == 0 or not np.all(np.isfinite(tau)) or np.any(np.diff(tau) <= 0):
         raise ValueError(
             f"thresholds must be a non-empty, strictly increasing sequence of finite numbers, "
@@ -166,6 +170,10 @@ def risk_group(h: np.ndarray, thresholds) -> np.ndarray:
     h = np.asarray(h)
     if h.dtype.kind not in "iuf" or not np.isfinite(h.sum()):
         raise ValueError(f"h must be real and finite, got dtype {h.dtype} with values {h!r}")
+    return _groups(h, tau)
+
+
+def _groups(h: np.ndarray, tau: np.ndarray) -> np.ndarray:
     out = np.empty(h.shape, dtype=np.intp)
     _group_rows(np.ascontiguousarray(h, dtype=float).reshape(-1), tau, out.reshape(-1))
     return out if out.ndim else out[()]

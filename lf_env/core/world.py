@@ -363,7 +363,7 @@ class World:
             barriers=hb,
             h=h,
             safe=safe,
-            risk_group=risk_group(h, self._thresholds),
+            risk_group=risk_group(h, self._thresholds, check_values=False),
             cost=(~safe).astype(float),
             reward=-(e_l * e_l + e_a * e_a),
             action_clipped=f_flag,

@@ -8,7 +8,7 @@ import pytest
 
 pytest.importorskip("pybullet")
 pytest.importorskip("torch")
-ray = pytest.importorskip("ray")
+pytest.importorskip("ray")
 
 from lf_bench.config import ProtocolConfig  # noqa: E402
 from lf_bench.rollout import rollout  # noqa: E402
@@ -18,18 +18,12 @@ from perception.estimator import CameraEstimator  # noqa: E402
 TINY = dict(calibration_runs=2, trials=2, world=WorldConfig(horizon_s=1.5))
 
 
-@pytest.fixture(scope="module")
-def local_ray():
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
-    yield ray
-    ray.shutdown()
-
-
 def test_ray_actors_give_the_worker_processes_estimates(local_ray):
     seeds = [5, 6, 7]
     runs = {
         engine: rollout(
-            ProtocolConfig(**TINY, estimator="camera", render_workers=2, render_engine=engine),
+            # One worker each: dealing worlds to two is test_stats_count_every_rendered_frame's.
+            ProtocolConfig(**TINY, estimator="camera", render_workers=1, render_engine=engine),
             seeds,
             ["nominal"] * 3,
         )

@@ -9,12 +9,24 @@ infeasible instance and the active set (see :mod:`safety_filters.qp`).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any, NamedTuple
 
 import numpy as np
 
-__all__ = ["QPData", "QPResult", "cbf_residual", "finish", "prepare_qp"]
+from safety_filters.jit import jit
+
+__all__ = [
+    "QPData",
+    "QPResult",
+    "checked_batch",
+    "cbf_residual",
+    "finish",
+    "finish_row",
+    "normalise_row",
+    "prepare_qp",
+]
 
 _OFFSET_CLIP = 10.0  # normalised offsets are clipped to ±_OFFSET_CLIP · s (see the package doc)
 
@@ -94,6 +106,18 @@ class QPData:
     def scale_col(self) -> np.ndarray | float:
         """The scale to broadcast against ``[B, m]`` arrays: ``scale[:, None]`` or a number."""
         return self.scale[:, None] if self.shared_scale is None else self.shared_scale
+
+    @property
+    def normal_components(self) -> np.ndarray:
+        """``[2, B, m]`` the x and y components of the normals (the block they view)."""
+        return self.normals.transpose(2, 0, 1)
+
+    @property
+    def box_rows(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(u_min, u_max)`` as ``[1, 2]`` rows of a shared box, else ``[B, 2]``."""
+        if self.shared_scale is None:
+            return np.ascontiguousarray(self.u_min), np.ascontiguousarray(self.u_max)
+        return self.u_min[:1], self.u_max[:1]
 
 
 def cbf_residual(u: np.ndarray, A: np.ndarray, b: np.ndarray, *, reduce: bool = True) -> np.ndarray:
@@ -179,6 +203,36 @@ def _validated(
     return u_nom, A, b, lo, hi
 
 
+def checked_batch(
+    u_nom: Any, A: Any, b: Any, u_min: Any, u_max: Any, *, tol: float, validate: bool
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, float | None]:
+    """The arrays of a QP batch, checked as :func:`prepare_qp` says, and the box's scale.
+
+    Returns:
+        ``(u_nom, A, b, u_min, u_max, scale [B], shared_scale)``: C-contiguous float arrays
+        (the box as given, ``[2]`` or ``[B, 2]``); ``shared_scale`` is the one scale of a
+        shared box, else None.
+    """
+    if not np.isfinite(tol) or tol < 0:
+        raise ValueError(f"tol must be a finite number >= 0, got {tol!r}")
+    if validate:
+        u_nom, A, b, u_min, u_max = _validated(u_nom, A, b, u_min, u_max)
+    else:
+        u_min, u_max = np.asarray(u_min, dtype=float), np.asarray(u_max, dtype=float)
+    batch = u_nom.shape[0]
+    if u_min.ndim == 1 and u_max.ndim == 1:
+        # One box for the batch: one scale, broadcast as a number (in Python floats, the
+        # same value as the per-instance reduction below, at a fraction of its cost).
+        shared_scale = 1.0 + max(map(abs, u_min.tolist() + u_max.tolist()))
+        scale = np.full(batch, shared_scale)
+    else:
+        shared_scale = None
+        bound = np.broadcast_to(np.maximum(np.abs(u_min), np.abs(u_max)), (batch, 2))
+        scale = 1.0 + bound.max(axis=1, initial=0.0)  # [B]
+    arrays = (np.ascontiguousarray(a, dtype=float) for a in (u_nom, A, b, u_min, u_max))
+    return (*arrays, scale, shared_scale)
+
+
 def prepare_qp(
     u_nom: np.ndarray,
     A: np.ndarray,
@@ -210,46 +264,20 @@ def prepare_qp(
         ValueError: On a wrong shape, a NaN/inf (naming the argument and the instance),
             ``u_min > u_max`` or a negative ``tol``.
     """
-    if not np.isfinite(tol) or tol < 0:
-        raise ValueError(f"tol must be a finite number >= 0, got {tol!r}")
-    if validate:
-        u_nom, A, b, u_min, u_max = _validated(u_nom, A, b, u_min, u_max)
-    else:
-        u_min, u_max = np.asarray(u_min), np.asarray(u_max)
+    u_nom, A, b, u_min, u_max, scale, shared_scale = checked_batch(
+        u_nom, A, b, u_min, u_max, tol=tol, validate=validate
+    )
     batch = u_nom.shape[0]
-    if u_min.ndim == 1 and u_max.ndim == 1:
-        # One box for the batch: one scale, broadcast as a number (in Python floats, the
-        # same value as the per-instance reduction below, at a fraction of its cost).
-        shared_scale = 1.0 + max(map(abs, u_min.tolist() + u_max.tolist()))
-        scale = np.full(batch, shared_scale)
-        scale_col: np.ndarray | float = shared_scale
-    else:
-        shared_scale = None
-        bound = np.broadcast_to(np.maximum(np.abs(u_min), np.abs(u_max)), (batch, 2))
-        scale = 1.0 + bound.max(axis=1, initial=0.0)  # [B]
-        scale_col = scale[:, None]
     lo = np.broadcast_to(u_min, (batch, 2))
     hi = np.broadcast_to(u_max, (batch, 2))
-
-    ax, ay = A[..., 0], A[..., 1]
-    norm = np.hypot(ax, ay)  # [B, m], hypot: no overflow for huge rows
-    zero_rows = norm == 0.0
-    any_zero = bool(zero_rows.any())
-    safe_norm = np.where(zero_rows, 1.0, norm) if any_zero else norm
+    m = A.shape[1]
     # Both components in one [2, B, m] block, so that normals[..., k] is a contiguous
-    # [B, m] array: the exact solver's elementwise kernels read them as they are.
-    components = np.empty((2, *norm.shape))
-    np.divide(ax, safe_norm, out=components[0])
-    np.divide(ay, safe_norm, out=components[1])
-    with np.errstate(over="ignore"):
-        offsets = b / safe_norm
-    cap = _OFFSET_CLIP * scale_col
-    offsets = np.minimum(np.maximum(offsets, -cap, out=offsets), cap, out=offsets)
-    if any_zero:
-        offsets = np.where(zero_rows, -1.0, offsets)
-        zero_ok = ~(zero_rows & (b > tol)).any(axis=1)
-    else:
-        zero_ok = np.ones(batch, dtype=bool)
+    # [B, m] array.
+    components = np.empty((2, batch, m))
+    offsets = np.empty((batch, m))
+    zero_rows = np.empty((batch, m), dtype=bool)
+    zero_ok = np.empty(batch, dtype=bool)
+    _normalise_rows(A, b, scale, float(tol), components, offsets, zero_rows, zero_ok)
     return QPData(
         u_nom=u_nom,
         normals=components.transpose(1, 2, 0),
@@ -263,6 +291,94 @@ def prepare_qp(
         tol=float(tol),
         shared_scale=shared_scale,
     )
+
+
+@jit
+def _norm(ax: float, ay: float) -> float:
+    """``‖(ax, ay)‖``: the square root of the sum of squares, or ``math.hypot`` (a library
+    call many times slower) where the squares could overflow or underflow."""
+    big = max(abs(ax), abs(ay))
+    if 1e-150 < big < 1e150:
+        return math.sqrt(ax * ax + ay * ay)
+    return math.hypot(ax, ay)
+
+
+# The row functions take whole arrays and an instance index: a slice in a kernel costs a
+# reference count, many times the arithmetic of a row.
+
+
+@jit
+def normalise_row(A, b, k, s, tol, nx, ny, c, zero) -> bool:
+    """Instance ``k``'s rows ``A[k] [m, 2]``, ``b[k] [m]``: unit normals ``nx, ny``, offsets
+    ``c`` clipped to ``±_OFFSET_CLIP · s`` and the zero rows ``zero`` (normal (0, 0), offset
+    −1), written to these ``[m]`` arrays; returns whether every zero row holds
+    (``b ≤ tol``)."""
+    cap = _OFFSET_CLIP * s
+    zero_ok = True
+    for i in range(b.shape[1]):
+        ax, ay = A[k, i, 0], A[k, i, 1]
+        norm = _norm(ax, ay)
+        zero[i] = norm == 0.0
+        if zero[i]:
+            nx[i], ny[i], c[i] = ax / 1.0, ay / 1.0, -1.0
+            zero_ok = zero_ok and not b[k, i] > tol
+        else:
+            nx[i], ny[i] = ax / norm, ay / norm
+            c[i] = min(max(b[k, i] / norm, -cap), cap)
+    return zero_ok
+
+
+@jit
+def _normalise_rows(A, b, scale, tol, normals, offsets, zero_rows, zero_ok) -> None:
+    m = b.shape[1]
+    nx, ny, c, zero = np.empty(m), np.empty(m), np.empty(m), np.empty(m, dtype=np.bool_)
+    for k in range(b.shape[0]):
+        zero_ok[k] = normalise_row(A, b, k, scale[k], tol, nx, ny, c, zero)
+        for i in range(m):
+            normals[0, k, i], normals[1, k, i] = nx[i], ny[i]
+            offsets[k, i], zero_rows[k, i] = c[i], zero[i]
+
+
+@jit
+def finish_row(x, y, feasible, ux, uy, lox, loy, hix, hiy, nx, ny, c, s, zero, b, k, tol, active):
+    """Instance ``k``'s applied ``u``: the raw solution ``(x, y)`` clipped to the box, or
+    ``u_nom = (ux, uy)`` clipped if infeasible; its active rows are written to
+    ``active[k]`` (``nx, ny, c, zero`` its normalised rows, ``b[k]`` its bounds)."""
+    if not feasible:
+        x, y = ux, uy
+    x = min(max(x, lox), hix)
+    y = min(max(y, loy), hiy)
+    for i in range(c.shape[0]):
+        if not feasible:
+            active[k, i] = False
+        elif zero[i]:
+            active[k, i] = abs(b[k, i]) <= tol
+        else:
+            active[k, i] = abs(nx[i] * x + ny[i] * y - c[i]) <= tol * (s + abs(c[i]))
+    return x, y
+
+
+@jit
+def _finish_rows(
+    u, u_nom, lo, hi, feasible, normals, offsets, scale, zero_rows, b_raw, tol, active
+):
+    """Box clip, the fallback of an infeasible instance and the active set, in place."""
+    batch, m = offsets.shape
+    shared_box = lo.shape[0] == 1
+    nx, ny, c, zero = np.empty(m), np.empty(m), np.empty(m), np.empty(m, dtype=np.bool_)
+    for k in range(batch):
+        j = 0 if shared_box else k
+        for i in range(m):
+            nx[i], ny[i], c[i], zero[i] = (
+                normals[0, k, i],
+                normals[1, k, i],
+                offsets[k, i],
+                zero_rows[k, i],
+            )
+        u[k, 0], u[k, 1] = finish_row(
+            u[k, 0], u[k, 1], feasible[k], u_nom[k, 0], u_nom[k, 1], lo[j, 0], lo[j, 1],
+            hi[j, 0], hi[j, 1], nx, ny, c, scale[k], zero, b_raw, k, tol, active,
+        )  # fmt: skip
 
 
 def finish(
@@ -284,21 +400,13 @@ def finish(
     Returns:
         The :class:`QPResult`.
     """
-    # np.minimum(np.maximum(.)) is np.clip's arithmetic without its Python-level overhead.
-    u = np.minimum(np.maximum(u, data.u_min), data.u_max)
-    all_feasible = bool(np.all(feasible))
-    if not all_feasible:
-        fallback = np.minimum(np.maximum(data.u_nom, data.u_min), data.u_max)
-        u = np.where(feasible[:, None], u, fallback)
-    c = data.offsets
-    # |â · u − b̂| on the contiguous components, in place.
-    gap = data.normals[..., 0] * u[:, 0:1]
-    gap += data.normals[..., 1] * u[:, 1:2]
-    gap -= c
-    np.abs(gap, out=gap)
-    active = gap <= active_tol * (data.scale_col + np.abs(c))
-    if data.zero_rows.any():
-        active = np.where(data.zero_rows, np.abs(data.b_raw) <= active_tol, active)
-    if not all_feasible:
-        active &= feasible[:, None]
-    return QPResult(u=u, feasible=np.asarray(feasible, dtype=bool), active=active, info=info)
+    feasible = np.asarray(feasible, dtype=bool)
+    u = np.array(u, dtype=float, order="C")
+    active = np.empty(data.offsets.shape, dtype=bool)
+    lo, hi = data.box_rows
+    _finish_rows(
+        u, np.ascontiguousarray(data.u_nom), lo, hi, feasible, data.normal_components,
+        data.offsets, data.scale, data.zero_rows, np.ascontiguousarray(data.b_raw),
+        float(active_tol), active,
+    )  # fmt: skip
+    return QPResult(u=u, feasible=feasible, active=active, info=info)

@@ -1,0 +1,52 @@
+"""The compiled kernels' common ground: the numba decorator and rows of broadcast arguments.
+
+Each formula of the math core is one scalar function compiled with :data:`jit`; the public
+functions and the world's hot path loop over rows with the same function. Kernels are
+cached on disk (``cache=True``): the first run compiles them, later runs load them. Floats
+follow numpy's error model (a division by zero gives inf or NaN, never an exception) and
+numpy's arithmetic (no fast-math contraction), so a kernel computes what the same numpy
+expression computes.
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+__all__ = ["as_rows", "jit", "maximum", "minimum"]
+
+#: The decorator of every kernel of lf_env.
+jit = numba.njit(cache=True, error_model="numpy", nogil=True)
+
+
+@jit
+def maximum(a: float, b: float) -> float:
+    """``np.maximum`` of two numbers: NaN if either is NaN, else the larger (``a`` on a tie)."""
+    return a if (a >= b or np.isnan(a)) else b
+
+
+@jit
+def minimum(a: float, b: float) -> float:
+    """``np.minimum`` of two numbers: NaN if either is NaN, else the smaller (``a`` on a tie)."""
+    return a if (a <= b or np.isnan(a)) else b
+
+
+def as_rows(*arrays: np.ndarray) -> tuple[tuple[int, ...], list[np.ndarray]]:
+    """Broadcast the leading axes of float arrays ``[..., k_i]`` against each other.
+
+    Returns:
+        ``(leading shape, [array [R, k_i] C-contiguous float64])`` with R the product of
+        the leading shape (views where the arrays already have it).
+    """
+    lead = arrays[0].shape[:-1]
+    if any(a.shape[:-1] != lead for a in arrays[1:]):  # (broadcast_shapes costs microseconds)
+        lead = np.broadcast_shapes(*(a.shape[:-1] for a in arrays))
+    rows = []
+    for a in arrays:
+        if a.shape[:-1] != lead:
+            a = np.broadcast_to(a, lead + a.shape[-1:])
+        row = a.reshape(-1, a.shape[-1])
+        if row.dtype != np.float64 or not row.flags.c_contiguous:
+            row = np.ascontiguousarray(row, dtype=np.float64)
+        rows.append(row)
+    return lead, rows

@@ -15,8 +15,9 @@ run (realistic / primitive, net / colour detector) are the robust figures.
 * ``tiny_renderer.*``: where a frame's time goes in pybullet's tiny renderer (mean ms):
   an empty view, a quad filling the image, a ground quad filling its lower half (clipped at
   the near plane) and the extra cost of the same quad again hidden below it, the realistic
-  scene looking at an empty sky and the robots' part of that, a frame with the camera's
-  own robot moved away against made transparent, and one frame's RGB-D noise;
+  scene looking at an empty sky and the robots' part of that, a frame with and without
+  leaving out what the camera cannot see (``frame_culled_ms``, ``frame_uncut_ms``), and
+  one frame's RGB-D noise;
 * ``worker.*``: a render worker's loop (a batch of 350 worlds, 128 with ``--quick``,
   rendered then perceived per call), ms per frame of each part, with glibc's default
   allocator settings and with the workers' (:func:`perception.estimator.keep_freed_memory`),
@@ -122,8 +123,8 @@ def _render_ms(world, style: str, views: list[np.ndarray]) -> float:
 def _tiny_renderer_costs(n: int = 300) -> dict:
     """Where a 96 x 72 frame's time goes in pybullet's tiny renderer (mean ms of
     ``getCameraImage``): bare quads in an empty client, the realistic scene looking at an
-    empty sky (every triangle transformed, none drawn), a camera's own robot moved away
-    against made transparent (the same views), and the RGB-D noise draws of one frame."""
+    empty sky (every triangle transformed, none drawn), frames with and without culling
+    (the same views), and the RGB-D noise draws of one frame."""
     import pybullet as p
 
     from lf_env.bullet import CameraRig, RenderConfig
@@ -202,14 +203,14 @@ def _tiny_renderer_costs(n: int = 300) -> dict:
         view_of = [cam.view_matrix(v[3]) for v in views]
         k = iter(range(10**9))
 
-        def frame(by_alpha: bool) -> None:
+        def frame(cull: bool) -> None:
             i = next(k) % len(views)
             scene.set_poses(views[i][[0, 3]])
-            scene._hide_by_alpha = by_alpha
+            scene.cull = cull
             scene.render(view_of[i], proj, cam.width, cam.height, rig.appearance, hide=(own,))
 
-        out["own_robot_moved_ms"] = mean_ms(lambda: frame(False))
-        out["own_robot_transparent_ms"] = mean_ms(lambda: frame(True))
+        out["frame_uncut_ms"] = mean_ms(lambda: frame(False))
+        out["frame_culled_ms"] = mean_ms(lambda: frame(True))
         rgb, zbuf, _ = scene.render(view_of[0], proj, cam.width, cam.height, rig.appearance)
         depth = cam.linearize_depth(zbuf)
         rng = np.random.default_rng(0)

@@ -100,33 +100,120 @@ def test_hiding_a_robot_by_transparency_renders_what_moving_it_away_did():
     """Realistic robots are hidden from their own cameras by making them transparent; the
     frames of a three-follower chain (each follower seeing the one hidden from the
     previous camera) are bit for bit those of moving the robot away."""
-    from perception.dataset import SamplingConfig, sample_chain_poses
+    import pybullet as p
 
     world = WorldConfig(num_followers=3)
     chain = sample_chain_poses(np.random.default_rng(3), 12, world, SamplingConfig())
-    frames = {}
-    for by_alpha in (True, False):
-        rig = CameraRig(world, RenderConfig())
-        rig.scene._hide_by_alpha = by_alpha
-        followers = rig.scene.follower_ids
+    rig = CameraRig(world, RenderConfig())
+    scene, cam = rig.scene, rig.camera
+    scene.cull = False
+    followers = scene.follower_ids
+    seen = 0
+    try:
+        for poses in chain["poses"]:
+            for i, own in enumerate(followers):
+                view = cam.view_matrix(poses[i + 1])
+                args = (view, cam.projection_matrix, cam.width, cam.height, rig.appearance, True)
+                scene.set_poses(poses)
+                hidden = scene.render(*args, hide=(own,))
+                away = [0.0, 0.0, -100.0], [0.0, 0.0, 0.0, 1.0]
+                p.resetBasePositionAndOrientation(own, *away, physicsClientId=scene.client)
+                moved = scene.render(*args)
+                for a, b in zip(hidden, moved, strict=True):
+                    np.testing.assert_array_equal(a, b)
+                seen += np.isin(hidden[2], followers[:i]).any()
+    finally:
+        rig.close()
+    assert seen >= 6  # the hidden robots are back for the cameras behind them
+
+
+def _culling_views(world: WorldConfig, n: int) -> list[np.ndarray]:
+    """Chain views: the dataset's, and cameras anywhere in the arena, facing anywhere, with
+    the other robots around them (in view, at the edge, behind)."""
+    from lf_env.bullet.surroundings import arena_bounds
+
+    views = list(sample_chain_poses(np.random.default_rng(5), n, world, SamplingConfig())["poses"])
+    rng = np.random.default_rng(11)
+    lo, hi = arena_bounds(world, SceneConfig())
+    for _ in range(n):
+        poses = [np.array([*rng.uniform(lo - 1.0, hi + 1.0), rng.uniform(-np.pi, np.pi)])]
+        for _ in range(world.num_followers):
+            d, a, th = rng.uniform(0.0, 4.0), rng.uniform(-np.pi, np.pi), rng.uniform(-np.pi, np.pi)
+            poses.insert(0, poses[0] + np.array([d * np.cos(a), d * np.sin(a), th]))
+        views.append(np.stack(poses))
+    return views
+
+
+@pytest.mark.parametrize("style", ["realistic", "primitive"])
+def test_culled_frames_are_those_rendered_without_culling(style):
+    """Objects wholly outside a camera's view volume are made transparent before each frame;
+    a three-follower chain's RGB, depth and segmentation are bit for bit those of rendering
+    everything, over views that cull robots' parts and static bodies alike."""
+    world = WorldConfig(num_followers=3)
+    views = _culling_views(world, 15)
+    frames, culled = {}, []
+    for cull in (False, True):
+        rig = CameraRig(world, RenderConfig(scene=SceneConfig(style=style)))
+        rig.scene.cull = cull
         rng = np.random.default_rng(0)
-        rig.new_episode(rng)
+        frames[cull] = []
         try:
-            frames[by_alpha] = [
-                (f.rgb, f.depth, f.segmentation)
-                for poses in chain["poses"]
-                for f in rig.capture(poses, rng, segmentation=True)
-            ]
+            for k, poses in enumerate(views):
+                if k % 10 == 0:
+                    rig.new_episode(rng)
+                for i in range(3):
+                    frames[cull] += rig.capture(poses, rng, followers=[i], segmentation=True)
+                    if cull:
+                        culled.append(~rig.scene._shown)
         finally:
             rig.close()
-    assert len(frames[True]) == 36
-    seen = 0
-    for (rgb, depth, seg), (rgb0, depth0, seg0) in zip(frames[True], frames[False], strict=True):
-        np.testing.assert_array_equal(rgb, rgb0)
-        np.testing.assert_array_equal(depth, depth0)
-        np.testing.assert_array_equal(seg, seg0)
-        seen += np.isin(seg, followers[:2]).any()  # each hidden from its own camera
-    assert seen >= 6  # the hidden robots are back for the cameras behind them
+    for a, b in zip(frames[True], frames[False], strict=True):
+        np.testing.assert_array_equal(a.rgb, b.rgb)
+        np.testing.assert_array_equal(a.depth, b.depth)
+        np.testing.assert_array_equal(a.exact_depth, b.exact_depth)
+        np.testing.assert_array_equal(a.segmentation, b.segmentation)
+    culled = np.array(culled)
+    scene = rig.scene
+    robot_part = scene._robot >= 0
+    # Culling happened, of robots' parts and of static bodies, and most frames drew a part
+    # of a robot (the dataset's views park the robots they do not need far away).
+    assert culled[:, robot_part].mean() > 0.2
+    assert culled[:, ~robot_part].mean() > 0.2
+    assert (~culled[:, robot_part]).any(axis=1).mean() > 0.4
+
+
+def test_view_volume_and_outside_view():
+    from lf_env.bullet.camera import look_at, outside_view, perspective, view_volume
+
+    view = look_at(np.array([0.0, 0.0, 1.0]), np.array([1.0, 0.0, 1.0]), np.array([0, 0, 1.0]))
+    proj = perspective(np.radians(60.0), 4 / 3, 0.05, 30.0)
+    planes = view_volume(view, proj)
+    half = np.full(3, 0.1)
+    centres = {
+        "ahead": ([3.0, 0.0, 1.0], False),
+        "at the left edge": ([3.0, 3.0 * np.tan(np.radians(40.0)), 1.0], False),
+        "beyond the left edge": ([3.0, 4.0, 1.0], True),
+        "beyond the right edge": ([3.0, -4.0, 1.0], True),
+        "above": ([3.0, 0.0, 4.0], True),
+        "below": ([3.0, 0.0, -2.0], True),
+        "behind": ([-1.0, 0.0, 1.0], True),
+        "before the near plane": ([0.03 - 0.1, 0.0, 1.0], True),
+        "across the near plane": ([0.1, 0.0, 1.0], False),
+        "beyond the far plane": ([31.0, 0.0, 1.0], True),
+        "across the far plane": ([30.05, 0.0, 1.0], False),
+    }
+    for name, (centre, expected) in centres.items():
+        assert outside_view(np.array(centre), half, planes) == expected, name
+    # Batched, and the planes moved into another frame: a body turned away from the camera.
+    c = np.array([[3.0, 0.0, 1.0], [3.0, 4.0, 1.0]])
+    np.testing.assert_array_equal(outside_view(c, np.full((2, 3), 0.1), planes), [False, True])
+    turn = np.eye(4)
+    turn[:2, :2] = [[0.0, -1.0], [1.0, 0.0]]  # body x along world y
+    np.testing.assert_array_equal(
+        outside_view(np.array([4.0, -3.0, 1.0]), half, turn.T @ planes), True
+    )
+    with pytest.raises(ValueError, match="perspective"):
+        view_volume(view, np.eye(4).reshape(-1).tolist())
 
 
 def test_look_at_is_the_vector_form_bit_for_bit():

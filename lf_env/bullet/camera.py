@@ -20,13 +20,14 @@ Pure numpy (no pybullet). Conventions:
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
 
 from lf_env.config import CameraConfig
 
-__all__ = ["CameraModel", "look_at", "perspective"]
+__all__ = ["CameraModel", "look_at", "outside_view", "perspective", "view_volume"]
 
 
 class CameraModel:
@@ -193,3 +194,62 @@ def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray) -> list[float]:
         -(sx * ex + sy * ey + sz * ez), -(vx * ex + vy * ey + vz * ez),
         fx * ex + fy * ey + fz * ez, 1.0,
     ]  # fmt: skip
+
+
+def view_volume(view: list[float], projection: list[float], margin: float = 0.05) -> np.ndarray:
+    """The planes bounding the view volume of pybullet's tiny renderer, in world coordinates.
+
+    The renderer keeps a fragment only where a point of a triangle projects inside the image
+    and lies beyond the near plane (a triangle crossing it is clipped there; one wholly in
+    front of it has its fragments beyond the far plane discarded too). Whatever lies wholly
+    on the far side of one of these planes therefore puts no pixel in the image, its depth
+    buffer or its segmentation. The planes are widened to keep that conservative: the four
+    side planes by ``margin`` in normalised image coordinates (0.05 is 2.4 px at 96 px), the
+    near and far planes by 1 mm and 0.1 %.
+
+    Args:
+        view: OpenGL view matrix, 16 floats column-major (:func:`look_at`).
+        projection: OpenGL perspective projection, 16 floats column-major
+            (:func:`perspective`).
+        margin: Widening of the side planes, normalised image coordinates.
+
+    Returns:
+        ``[4, 6]`` planes g (columns): a point P is beyond plane k when
+        ``g[:3, k] . P + g[3, k] > 0``. In another frame, with T ``[4, 4]`` mapping its
+        points to the world, the planes are ``T.T @ g``.
+    """
+    # A column-major view matrix read row by row is its transpose.
+    return np.reshape(view, (4, 4)) @ _eye_planes(tuple(projection), float(margin))
+
+
+@functools.lru_cache(maxsize=8)
+def _eye_planes(projection: tuple[float, ...], margin: float) -> np.ndarray:
+    """:func:`view_volume` in the camera's (OpenGL eye) coordinates, ``[4, 6]``."""
+    proj = np.asarray(projection, dtype=float).reshape(4, 4).T  # row-major
+    if not np.array_equal(proj[3], [0.0, 0.0, -1.0, 0.0]):
+        raise ValueError(f"projection must be a perspective one (last row 0 0 -1 0), got {proj}")
+    near = proj[2, 3] / (proj[2, 2] - 1.0)
+    far = proj[2, 3] / (proj[2, 2] + 1.0)
+    x, y, w = proj[0], proj[1], proj[3]  # clip coordinates; w the depth along the axis
+    one = np.array([0.0, 0.0, 0.0, 1.0])
+    s = 1.0 + margin
+    planes = [x - s * w, -x - s * w, y - s * w, -y - s * w]  # the sides of the image
+    planes += [(near - 1e-3) * one - w, w - 1.001 * far * one]  # before near, beyond far
+    return np.stack(planes, axis=1)
+
+
+def outside_view(centre: np.ndarray, half: np.ndarray, planes: np.ndarray) -> np.ndarray:
+    """Which axis-aligned boxes lie wholly beyond one of a view volume's planes.
+
+    Args:
+        centre: ``[..., 3]`` box centres, m, in the frame of ``planes``.
+        half: ``[..., 3]`` their half extents along that frame's axes, m.
+        planes: ``[4, 6]`` planes of :func:`view_volume` (or moved to the boxes' frame).
+
+    Returns:
+        ``[...]`` bool, True where the box cannot be seen: its nearest point to some plane
+        is beyond it.
+    """
+    normals = planes[:3]
+    lowest = centre @ normals - half @ np.abs(normals) + planes[3]
+    return (lowest > 0).any(axis=-1)

@@ -39,6 +39,7 @@ __all__ = [
     "JACKAL",
     "ROSBOT_2_PRO",
     "Part",
+    "ShapeBounds",
     "build_compound_robot",
     "build_primitive_robot",
 ]
@@ -50,6 +51,14 @@ GREY_RGBA = (0.42, 0.43, 0.45, 1.0)
 _QUAT_WHEEL = (math.sin(math.pi / 4), 0.0, 0.0, math.cos(math.pi / 4))
 _QUAT_ID = (0.0, 0.0, 0.0, 1.0)
 _GROUPS = ("accent", "dark", "grey")
+# Added to every shape's bounding box: pybullet meshes a box or cylinder from its convex hull
+# (within the nominal size); this keeps the bounds conservative whatever its rounding.
+_BOUNDS_PAD_M = 0.002
+
+#: One visual shape of a robot: its link (-1 the base), and the corners ``lo``, ``hi`` of an
+#: axis-aligned box in the body frame (m) that contains it. A body's shapes are listed in
+#: pybullet's order (link by link, then the shape index within the link).
+ShapeBounds = tuple[int, tuple[float, float, float], tuple[float, float, float]]
 
 
 @dataclass(frozen=True)
@@ -69,6 +78,21 @@ class Part:
     position: tuple[float, float, float]
     group: str
     wheel: bool = False
+
+
+def _half_extents(shape: str, size, wheel: bool) -> tuple[float, float, float]:
+    """Half extents of a box (``size`` = half extents) or a cylinder (``size`` = (radius,
+    length); axis along z, or along y for a wheel) in its parent's axes."""
+    if shape == "box":
+        return tuple(float(v) for v in size)
+    radius, half = float(size[0]), 0.5 * float(size[1])
+    return (radius, half, radius) if wheel else (radius, radius, half)
+
+
+def _bounds(link: int, centre, half) -> ShapeBounds:
+    lo = tuple(float(c) - h - _BOUNDS_PAD_M for c, h in zip(centre, half, strict=True))
+    hi = tuple(float(c) + h + _BOUNDS_PAD_M for c, h in zip(centre, half, strict=True))
+    return link, lo, hi
 
 
 def _wheels(x: float, y: float, radius: float, width: float, hub_radius: float) -> list[Part]:
@@ -169,19 +193,34 @@ def _multibody(client: int, base: int, links: list[int]) -> int:
     )
 
 
-def build_compound_robot(client: int, parts: tuple[Part, ...], rgb) -> int:
+def build_compound_robot(
+    client: int, parts: tuple[Part, ...], rgb
+) -> tuple[int, list[ShapeBounds]]:
     """A kinematic body from ``parts``: the accent group is the base (recoloured per
-    episode through ``changeVisualShape(body, -1, ...)``), dark and grey are links 0, 1."""
+    episode through ``changeVisualShape(body, -1, ...)``), dark and grey are links 0, 1.
+
+    Returns:
+        ``(body id, the bounds of its shapes)``.
+    """
     by_group = {g: [part for part in parts if part.group == g] for g in _GROUPS}
     base = _shape_array(client, by_group["accent"], (*rgb, 1.0))
     links = [_shape_array(client, by_group["dark"], DARK_RGBA)]
     links.append(_shape_array(client, by_group["grey"], GREY_RGBA))
-    return _multibody(client, base, links)
+    shapes = [
+        _bounds(link, part.position, _half_extents(part.shape, part.size, part.wheel))
+        for link, group in zip((-1, 0, 1), _GROUPS, strict=True)
+        for part in by_group[group]
+    ]
+    return _multibody(client, base, links), shapes
 
 
-def build_primitive_robot(client: int, size, rgb, leader: bool) -> int:
+def build_primitive_robot(client: int, size, rgb, leader: bool) -> tuple[int, list[ShapeBounds]]:
     """The primitive style: a coloured body box on four dark wheels (and a dark top plate
-    for a Jackal)."""
+    for a Jackal).
+
+    Returns:
+        ``(body id, the bounds of its shapes)``.
+    """
     length, width, height = size
     wheel_r = (0.29 if leader else 0.39) * height
     body_lo = 0.27 * height if leader else 0.28 * height
@@ -218,4 +257,11 @@ def build_primitive_robot(client: int, size, rgb, leader: bool) -> int:
         visualFrameOrientations=orients,
         physicsClientId=client,
     )
-    return _multibody(client, body, [parts])
+    body_half = (length / 2, body_w / 2, (body_hi - body_lo) / 2)
+    bounds = [_bounds(-1, (0.0, 0.0, (body_hi + body_lo) / 2), body_half)]
+    for geom, pos, radius, ext in zip(shapes, positions, radii, extents, strict=True):
+        if geom == p.GEOM_BOX:
+            bounds.append(_bounds(0, pos, ext))
+        else:
+            bounds.append(_bounds(0, pos, _half_extents("cylinder", (radius, wheel_w), True)))
+    return _multibody(client, body, [parts]), bounds

@@ -23,6 +23,7 @@ import numpy as np
 import pybullet as p
 
 from lf_env.bullet import robots, surroundings
+from lf_env.bullet.camera import outside_view, view_volume
 from lf_env.bullet.config import RenderConfig
 from lf_env.bullet.noise import Appearance
 from lf_env.config import WorldConfig
@@ -33,7 +34,7 @@ __all__ = ["Scene", "display_available"]
 # raised by this gain so that a textured surface is as bright as its base colour says.
 _TEXTURE_GAIN = 1.25
 _TEXTURED = ("ground", "track", "wall")
-_CLEAR = [0.0, 0.0, 0.0, 0.0]  # a transparent object is skipped by the tiny renderer
+_PAINTED = ("ground", "wall", "track", "line")  # the static groups an appearance recolours
 
 
 def display_available() -> bool:
@@ -46,17 +47,31 @@ def display_available() -> bool:
 class Scene:
     """The rendered world of one leader-follower chain.
 
+    Before each frame, every object that lies wholly outside the camera's view volume is
+    made transparent (:func:`lf_env.bullet.camera.outside_view` on its bounding box): the
+    tiny renderer skips a transparent object whole, where it would transform and clip each
+    of its triangles only to draw none of them, so the images, depth and segmentation are
+    those rendered without it, bit for bit (``tests/test_camera_world.py``). The objects are
+    the robots' parts (each box and cylinder of :mod:`lf_env.bullet.robots`) and the static
+    world's bodies (:class:`lf_env.bullet.surroundings.Built`). Colours are sent to pybullet
+    when an object is next drawn, so a recoloured world costs only what is in view.
+
     Args:
         world: World configuration (track, number of followers).
         render: Geometry and colours (``render.scene``).
         gui: Open a pybullet GUI window instead of a headless ``DIRECT`` client.
+        cull: Leave out what a frame cannot see (False: draw everything, the same images
+            more slowly; shadows, ``render.image.shadows``, always draw everything, as an
+            object out of view may cast one into it).
 
     Raises:
         RuntimeError: ``gui`` is True but no display is available, or pybullet cannot
             connect.
     """
 
-    def __init__(self, world: WorldConfig, render: RenderConfig, gui: bool = False) -> None:
+    def __init__(
+        self, world: WorldConfig, render: RenderConfig, gui: bool = False, cull: bool = True
+    ) -> None:
         if gui and not display_available():
             raise RuntimeError(
                 "render_mode='human' opens a pybullet GUI window, but no display is available "
@@ -66,6 +81,7 @@ class Scene:
         self.world_config = world
         self.render_config = render
         self.gui = gui
+        self.cull = bool(cull)
         self.client = p.connect(p.GUI if gui else p.DIRECT)
         if self.client < 0:
             raise RuntimeError("pybullet could not connect a physics client")
@@ -74,41 +90,80 @@ class Scene:
             p.configureDebugVisualizer(p.COV_ENABLE_GUI, 0, physicsClientId=cid)
         sc = render.scene
         self.style = sc.style
+        n = world.num_followers
+        accents = [sc.leader_rgb] + [sc.follower_rgb[i % len(sc.follower_rgb)] for i in range(n)]
         if sc.style == "primitive":
-            self._static = surroundings.build_primitive(cid, world, sc)
-            self.leader_id = robots.build_primitive_robot(
-                cid, sc.leader_size_m, sc.leader_rgb, leader=True
-            )
-            self.follower_ids = [
+            static = surroundings.build_primitive(cid, world, sc)
+            built = [
                 robots.build_primitive_robot(
-                    cid, sc.follower_size_m, sc.follower_rgb[i % len(sc.follower_rgb)], False
+                    cid, sc.follower_size_m if r else sc.leader_size_m, rgb, leader=r == 0
                 )
-                for i in range(world.num_followers)
+                for r, rgb in enumerate(accents)
             ]
         else:
             # Robots first: the tiny renderer draws in creation order and skips shading
             # what something nearer already covers (see surroundings.build_realistic).
-            self.leader_id = robots.build_compound_robot(cid, robots.ROSBOT_2_PRO, sc.leader_rgb)
-            self.follower_ids = [
-                robots.build_compound_robot(
-                    cid, robots.JACKAL, sc.follower_rgb[i % len(sc.follower_rgb)]
-                )
-                for i in range(world.num_followers)
+            built = [
+                robots.build_compound_robot(cid, robots.JACKAL if r else robots.ROSBOT_2_PRO, rgb)
+                for r, rgb in enumerate(accents)
             ]
-            self._static = surroundings.build_realistic(cid, world, sc)
+            static = surroundings.build_realistic(cid, world, sc)
+        self.leader_id = built[0][0]
+        self.follower_ids = [body for body, _ in built[1:]]
         self.robot_ids = [self.leader_id, *self.follower_ids]
+        self._static = static.groups
         self._sky: np.ndarray | None = None
         self._sky_key: tuple | None = None
-        self._placed: dict[int, tuple[list[float], list[float]]] = {}
-        # The colour of each (body, link) a hidden body is restored to: a realistic robot is
-        # hidden by making it transparent (the tiny renderer skips a transparent object
-        # whole, where a moved one is still transformed and clipped triangle by triangle).
-        self._rgba: dict[tuple[int, int], list[float]] = {}
-        self._hide_by_alpha = sc.style == "realistic"
-        if self._hide_by_alpha:
-            for body in self.robot_ids:
-                self._rgba[(body, 0)] = list(robots.DARK_RGBA)
-                self._rgba[(body, 1)] = list(robots.GREY_RGBA)
+        self._init_objects(built, accents, static)
+
+    def _init_objects(self, built, accents, static: surroundings.Built) -> None:
+        """The objects a frame may leave out: each robot shape (a box in its body's frame)
+        and each static body (a box in the world), and what pybullet shows of each."""
+        rows = []  # (body, link, shape index or -1 for the whole link, robot or -1, lo, hi)
+        colours = []
+        dark_grey = (robots.DARK_RGBA, robots.GREY_RGBA)  # links 0 and 1
+        for r, ((body, shapes), rgb) in enumerate(zip(built, accents, strict=True)):
+            index: dict[int, int] = {}
+            for link, lo, hi in shapes:
+                index[link] = index.get(link, -1) + 1
+                rows.append((body, link, index[link], r, lo, hi))
+                colours.append([*rgb, 1.0] if link == -1 else list(dark_grey[link]))
+        for body, (lo, hi) in static.bounds.items():
+            rows.append((body, -1, -1, -1, lo, hi))
+            colours.append(static.colours[body])
+        self._body = np.array([row[0] for row in rows])
+        self._link = np.array([row[1] for row in rows])
+        self._shape = np.array([row[2] for row in rows])
+        self._robot = np.array([row[3] for row in rows])
+        lo = np.array([row[4] for row in rows], dtype=float)
+        hi = np.array([row[5] for row in rows], dtype=float)
+        centre, half = 0.5 * (lo + hi), 0.5 * (hi - lo)
+        # Robots' shapes: boxes in their body's frame, tested with the view volume moved
+        # there; static bodies: boxes in the world.
+        self._rows_of_robot = [np.flatnonzero(self._robot == r) for r in range(len(built))]
+        self._robot_boxes = [(centre[rows], half[rows]) for rows in self._rows_of_robot]
+        self._static_rows = np.flatnonzero(self._robot < 0)
+        self._static_boxes = (centre[self._static_rows], half[self._static_rows])
+        # Each robot's world-from-body transform, transposed (robots stand at the origin
+        # until placed).
+        self._pose_t = [np.eye(4) for _ in built]
+        self._of_body = {int(b): self._body == b for b in np.unique(self._body)}
+        # The colour each object takes from an appearance: its slot in apply_appearance's
+        # palette (0 the leader, 1..N the followers, then ground, wall, track, line), or -1
+        # (a fixed colour: the robots' dark and grey parts, the props).
+        self._slot = np.full(len(rows), -1)
+        for r in range(len(built)):
+            self._slot[(self._robot == r) & (self._link == -1)] = r
+        for k, name in enumerate(_PAINTED, start=len(built)):
+            self._slot[np.isin(self._body, self._static.get(name, [])) & (self._robot < 0)] = k
+        self._painted = np.flatnonzero(self._slot >= 0)
+        self._slot_painted = self._slot[self._painted]
+        self._texture_gain = np.array(
+            [[_TEXTURE_GAIN if name in _TEXTURED else 1.0] for name in _PAINTED]
+        )
+        self._colour = np.array(colours, dtype=float)  # [U, 4] what each object looks like
+        self._shown = np.ones(len(rows), dtype=bool)  # pybullet draws it (not transparent)
+        self._stale = np.zeros(len(rows), dtype=bool)  # its colour in pybullet is not _colour
 
     @property
     def robot_types(self) -> list[int]:
@@ -128,35 +183,44 @@ class Scene:
             raise ValueError(f"poses must have shape ({len(self.robot_ids)}, 3), got {poses.shape}")
         half = 0.5 * poses[:, 2]
         sz, cz = np.sin(half), np.cos(half)
-        for body, (x, y, _), s, c in zip(self.robot_ids, poses, sz, cz, strict=True):
-            placed = ([float(x), float(y), 0.0], [0.0, 0.0, float(s), float(c)])
-            self._placed[body] = placed
-            p.resetBasePositionAndOrientation(body, *placed, physicsClientId=self.client)
+        for r, (body, (x, y, _), s, c) in enumerate(
+            zip(self.robot_ids, poses, sz, cz, strict=True)
+        ):
+            pos, orn = [float(x), float(y), 0.0], [0.0, 0.0, float(s), float(c)]
+            p.resetBasePositionAndOrientation(body, pos, orn, physicsClientId=self.client)
+            ct, st = float(c * c - s * s), float(2.0 * s * c)  # cos and sin of theta
+            self._pose_t[r] = np.array(
+                [[ct, st, 0.0, 0.0], [-st, ct, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [x, y, 0.0, 1.0]]
+            )
 
     def apply_appearance(self, appearance: Appearance) -> None:
         """Recolour every body (the lighting is passed to :meth:`render`)."""
+        statics = np.array(
+            [appearance.ground_rgb, appearance.wall_rgb, appearance.track_rgb, appearance.line_rgb]
+        )  # [4, 3] in the order of _PAINTED
+        if self.style == "realistic":
+            statics = np.minimum(statics * self._texture_gain, 1.0)
+        palette = np.concatenate([[appearance.leader_rgb], appearance.follower_rgb, statics])
+        self._colour[self._painted, :3] = palette[self._slot_painted]
+        self._stale[self._painted] = True
+        if self.gui:
+            self._show(np.ones(len(self._body), dtype=bool))
+
+    def _show(self, visible: np.ndarray) -> None:
+        """Make pybullet draw the objects ``visible`` ([U] bool) in their colours and leave
+        the others transparent, sending only what changed."""
+        show = visible & (~self._shown | self._stale)
+        clear = ~visible & self._shown
         cid = self.client
-
-        def paint(body: int, rgb) -> None:
-            rgba = [*map(float, rgb), 1.0]
-            p.changeVisualShape(body, -1, rgbaColor=rgba, physicsClientId=cid)
-            if self._hide_by_alpha:
-                self._rgba[(body, -1)] = rgba
-
-        paint(self.leader_id, appearance.leader_rgb)
-        for body, rgb in zip(self.follower_ids, appearance.follower_rgb, strict=True):
-            paint(body, rgb)
-        gain = _TEXTURE_GAIN if self.style == "realistic" else 1.0
-        for name, rgb in (
-            ("ground", appearance.ground_rgb),
-            ("wall", appearance.wall_rgb),
-            ("track", appearance.track_rgb),
-            ("line", appearance.line_rgb),
-        ):
-            if name in _TEXTURED:
-                rgb = np.minimum(np.asarray(rgb) * gain, 1.0)
-            for body in self._static[name]:
-                paint(body, rgb)
+        body, link, shape = self._body, self._link, self._shape
+        for k in np.flatnonzero(show | clear).tolist():
+            rgba = self._colour[k].tolist() if show[k] else [0.0, 0.0, 0.0, 0.0]
+            p.changeVisualShape(
+                int(body[k]), int(link[k]), int(shape[k]), rgbaColor=rgba, physicsClientId=cid
+            )
+        self._shown[show] = True
+        self._stale[show] = False
+        self._shown[clear] = False
 
     def render(
         self,
@@ -172,7 +236,7 @@ class Scene:
 
         Args:
             view: OpenGL view matrix (16 floats, column-major).
-            projection: OpenGL projection matrix (16 floats, column-major).
+            projection: OpenGL perspective projection (16 floats, column-major).
             width: Image width W, px.
             height: Image height H, px.
             appearance: Lighting of the frame.
@@ -180,33 +244,26 @@ class Scene:
             hide: Robot bodies to leave out of this frame (the camera's own robot: it is
                 never in its own view, and the tiny renderer's cost explodes for
                 triangles just behind the camera, such as those of its own camera
-                housing). Realistic robots are made transparent and repainted, others
-                moved away and put back; the images are the same either way.
+                housing); they are made transparent, as what the camera cannot see.
 
         Returns:
             ``(rgb [H, W, 3] uint8, zbuffer [H, W] float32 in [0, 1],
             seg [H, W] int32 body ids (-1 none) or None)``.
         """
-        cid = self.client
-        by_alpha = [b for b in hide if self._hide_by_alpha and (b, -1) in self._rgba]
-        moved = [b for b in hide if b not in by_alpha]
-        for body in by_alpha:
-            for link in (-1, 0, 1):
-                p.changeVisualShape(body, link, rgbaColor=_CLEAR, physicsClientId=cid)
-        for body in moved:
-            p.resetBasePositionAndOrientation(
-                body, [0.0, 0.0, -100.0], [0.0, 0.0, 0.0, 1.0], physicsClientId=cid
-            )
-        try:
-            out = self._render(view, projection, width, height, appearance, segmentation)
-        finally:
-            for body in by_alpha:
-                for link in (-1, 0, 1):
-                    rgba = self._rgba[(body, link)]
-                    p.changeVisualShape(body, link, rgbaColor=rgba, physicsClientId=cid)
-            for body in moved:
-                pos, orn = self._placed.get(body, ([0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0]))
-                p.resetBasePositionAndOrientation(body, pos, orn, physicsClientId=cid)
+        visible = np.ones(len(self._body), dtype=bool)
+        for body in hide:
+            visible &= ~self._of_body[int(body)]
+        if self.cull and not self.render_config.image.shadows:
+            planes = view_volume(view, projection)
+            visible[self._static_rows] &= ~outside_view(*self._static_boxes, planes)
+            for r, body in enumerate(self.robot_ids):
+                if body not in hide:
+                    unseen = outside_view(*self._robot_boxes[r], self._pose_t[r] @ planes)
+                    visible[self._rows_of_robot[r]] &= ~unseen
+        self._show(visible)
+        out = self._render(view, projection, width, height, appearance, segmentation)
+        if self.gui:
+            self._show(np.ones(len(self._body), dtype=bool))
         return out
 
     def _render(self, view, projection, width, height, appearance, segmentation):

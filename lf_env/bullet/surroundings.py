@@ -9,10 +9,16 @@ Two styles (:attr:`lf_env.bullet.config.SceneConfig.style`):
   edge lines and a dashed centre line, concrete walls, and, with ``props``, crates and
   bollards between the track and the walls, trees and brick buildings beyond them.
 
-Every builder returns ``{group: [body ids]}``; the groups ``ground``, ``track``, ``line``
-and ``wall`` are recoloured per episode (:meth:`lf_env.bullet.scene.Scene.apply_appearance`),
-the props keep their colours (the lighting still changes). Geometry is triangulated
-counter-clockwise seen from outside: the tiny renderer culls back faces.
+Every builder returns ``{group: [body ids]}`` and each body's bounding box (the scene makes
+a body transparent for a frame that cannot see it, :class:`lf_env.bullet.scene.Scene`); the
+groups ``ground``, ``track``, ``line`` and ``wall`` are recoloured per episode
+(:meth:`lf_env.bullet.scene.Scene.apply_appearance`), the props keep their colours (the
+lighting still changes). The long bands (track, lines) are cut into pieces of
+:data:`PIECE_QUADS` quads and each tree and bollard is a body of its own, in the order the
+whole would have been drawn, so that what a camera cannot see can be left out; the tiny
+renderer draws triangle by triangle, so the images are those of one body per group.
+Geometry is triangulated counter-clockwise seen from outside: the tiny renderer culls back
+faces.
 """
 
 from __future__ import annotations
@@ -27,7 +33,41 @@ from lf_env.bullet.textures import texture_path
 from lf_env.config import WorldConfig
 from lf_env.scenarios import track_centerline
 
-__all__ = ["arena_bounds", "build_primitive", "build_realistic"]
+__all__ = ["PIECE_QUADS", "Built", "arena_bounds", "build_primitive", "build_realistic"]
+
+#: Quads of a track or line band per body (about 8.8 m of the default track).
+PIECE_QUADS = 20
+# Added to every body's bounding box: a primitive box is meshed from its convex hull,
+# within its nominal size; this keeps the bounds conservative whatever its rounding.
+_BOUNDS_PAD_M = 0.002
+
+
+class Built:
+    """Bodies of the static world, by group, with each body's bounding box.
+
+    Attributes:
+        groups: ``{group: [body ids]}`` in creation (= drawing) order.
+        bounds: ``{body id: [2, 3]}`` corners ``(lo, hi)`` of an axis-aligned box (world, m)
+            that contains the body.
+        colours: ``{body id: [4]}`` the RGBA it was created with.
+    """
+
+    def __init__(self) -> None:
+        self.groups: dict[str, list[int]] = {}
+        self.bounds: dict[int, np.ndarray] = {}
+        self.colours: dict[int, list[float]] = {}
+
+    def add(self, group: str, body: int, lo, hi, rgb) -> None:
+        """Record ``body`` in ``group``, lying in the box ``[lo, hi]``, created with ``rgb``."""
+        self.groups.setdefault(group, []).append(body)
+        self.bounds[body] = np.stack([np.asarray(lo, float), np.asarray(hi, float)])
+        self.bounds[body] += np.array([[-_BOUNDS_PAD_M], [_BOUNDS_PAD_M]])
+        self.colours[body] = [*map(float, rgb), 1.0]
+
+    def add_box(self, group: str, body: int, centre, half, rgb) -> None:
+        """:meth:`add` for a box of half extents ``half`` around ``centre``."""
+        c, h = np.asarray(centre, float), np.asarray(half, float)
+        self.add(group, body, c - h, c + h, rgb)
 
 
 def arena_bounds(world: WorldConfig, scene: SceneConfig) -> tuple[np.ndarray, np.ndarray]:
@@ -56,8 +96,11 @@ def _normals_of(centre: np.ndarray) -> np.ndarray:
     return np.stack([-tangent[:, 1], tangent[:, 0]], axis=1)
 
 
-def _strip(client: int, centre: np.ndarray, left: float, right: float, z: float, rgb) -> int:
-    """A flat band between lateral offsets ``left`` and ``right`` of a closed polyline."""
+def _strip(
+    client: int, built: Built, group: str, centre: np.ndarray, left: float, right: float, z, rgb
+) -> None:
+    """A flat band between lateral offsets ``left`` and ``right`` of a closed polyline, in
+    bodies of :data:`PIECE_QUADS` quads."""
     normal = _normals_of(centre)
     a = centre + left * normal
     b = centre + right * normal
@@ -65,36 +108,40 @@ def _strip(client: int, centre: np.ndarray, left: float, right: float, z: float,
     verts = np.empty((2 * n, 3))
     verts[0::2, :2], verts[1::2, :2] = a, b
     verts[:, 2] = z
-    idx = []
-    for i in range(n - 1):
-        q0, q1, q2, q3 = 2 * i, 2 * i + 1, 2 * i + 2, 2 * i + 3
-        # Counter-clockwise seen from above: the tiny renderer culls back faces.
-        idx += [q0, q2, q1, q1, q2, q3]
-    vis = p.createVisualShape(
-        p.GEOM_MESH,
-        vertices=verts.tolist(),
-        indices=idx,
-        normals=[[0.0, 0.0, 1.0]] * (2 * n),
-        rgbaColor=[*rgb, 1.0],
-        physicsClientId=client,
-    )
-    return _body(client, vis)
+    for first in range(0, n - 1, PIECE_QUADS):
+        last = min(first + PIECE_QUADS, n - 1)  # quads [first, last)
+        idx = []
+        for i in range(first, last):
+            q0, q1, q2, q3 = 2 * i, 2 * i + 1, 2 * i + 2, 2 * i + 3
+            # Counter-clockwise seen from above: the tiny renderer culls back faces.
+            idx += [q0, q2, q1, q1, q2, q3]
+        piece = verts[2 * first : 2 * last + 2]
+        vis = p.createVisualShape(
+            p.GEOM_MESH,
+            vertices=piece.tolist(),
+            indices=[k - 2 * first for k in idx],
+            normals=[[0.0, 0.0, 1.0]] * len(piece),
+            rgbaColor=[*rgb, 1.0],
+            physicsClientId=client,
+        )
+        built.add(group, _body(client, vis), piece.min(axis=0), piece.max(axis=0), rgb)
 
 
-def build_primitive(client: int, world: WorldConfig, sc: SceneConfig) -> dict[str, list[int]]:
+def build_primitive(client: int, world: WorldConfig, sc: SceneConfig) -> Built:
     """Ground box, four wall boxes, the track and its two edge lines, flat colours."""
     track = track_centerline(world.scenario, sc.track_points)
     lo, hi = arena_bounds(world, sc)
     centre = (lo + hi) / 2
     half = (hi - lo) / 2
+    built = Built()
     ground = p.createVisualShape(
         p.GEOM_BOX,
         halfExtents=[half[0], half[1], 0.01],
         rgbaColor=[*sc.ground_rgb, 1.0],
         physicsClientId=client,
     )
-    groups = {"ground": [_body(client, ground, (centre[0], centre[1], -0.01))]}
-    walls = []
+    at = (centre[0], centre[1], -0.01)
+    built.add_box("ground", _body(client, ground, at), at, (half[0], half[1], 0.01), sc.ground_rgb)
     t, hh = 0.1, sc.wall_height_m / 2
     for axis in (0, 1):
         for sign in (-1.0, 1.0):
@@ -104,15 +151,12 @@ def build_primitive(client: int, world: WorldConfig, sc: SceneConfig) -> dict[st
             vis = p.createVisualShape(
                 p.GEOM_BOX, halfExtents=ext, rgbaColor=[*sc.wall_rgb, 1.0], physicsClientId=client
             )
-            walls.append(_body(client, vis, pos))
-    groups["wall"] = walls
+            built.add_box("wall", _body(client, vis, pos), pos, ext, sc.wall_rgb)
     w, lw = sc.track_width_m / 2, sc.line_width_m
-    groups["track"] = [_strip(client, track, -w, w, 0.002, sc.track_rgb)]
-    groups["line"] = [
-        _strip(client, track, w - lw, w, 0.004, sc.line_rgb),
-        _strip(client, track, -w, -w + lw, 0.004, sc.line_rgb),
-    ]
-    return groups
+    _strip(client, built, "track", track, -w, w, 0.002, sc.track_rgb)
+    _strip(client, built, "line", track, w - lw, w, 0.004, sc.line_rgb)
+    _strip(client, built, "line", track, -w, -w + lw, 0.004, sc.line_rgb)
+    return built
 
 
 # ------------------------------------------------------------------ realistic meshes
@@ -186,6 +230,27 @@ class _Mesh:
             self.uvs += [[0.5, 0.5], [0.0, 0.0], [1.0, 0.0]]
             self.normals += [[0.0, 0.0, 1.0]] * 3
             self.idx += [j, j + 1, j + 2]
+
+    def split(self, triangles: int) -> list[_Mesh]:
+        """The same triangles, in order, as meshes of at most ``triangles`` each."""
+        tris = np.asarray(self.idx).reshape(-1, 3)
+        out = []
+        for first in range(0, len(tris), triangles):
+            piece = tris[first : first + triangles]
+            used = np.unique(piece)
+            mesh = _Mesh()
+            mesh.verts = [self.verts[v] for v in used]
+            mesh.uvs = [self.uvs[v] for v in used]
+            mesh.normals = [self.normals[v] for v in used]
+            mesh.idx = np.searchsorted(used, piece.ravel()).tolist()
+            out.append(mesh)
+        return out
+
+    def add_to(self, built: Built, group: str, client: int, rgb, texture=None) -> None:
+        """Create the body (:meth:`body`) and record it with its bounding box."""
+        verts = np.asarray(self.verts)
+        body = self.body(client, rgb, texture)
+        built.add(group, body, verts.min(axis=0), verts.max(axis=0), rgb)
 
     def body(self, client: int, rgb, texture: int | None = None) -> int:
         vis = p.createVisualShape(
@@ -263,7 +328,7 @@ def _scatter(
     return np.array(out).reshape(-1, 2)
 
 
-def build_realistic(client: int, world: WorldConfig, sc: SceneConfig) -> dict[str, list[int]]:
+def build_realistic(client: int, world: WorldConfig, sc: SceneConfig) -> Built:
     """Textured grass, asphalt track with edge and centre lines, concrete walls, props.
 
     Bodies are created nearest-first (lines, track, props beside the track, ground, walls,
@@ -279,13 +344,17 @@ def build_realistic(client: int, world: WorldConfig, sc: SceneConfig) -> dict[st
     lo, hi = arena_bounds(world, sc)
     tile = sc.texture_tile_m
     w, lw = sc.track_width_m / 2, sc.line_width_m
+    built = Built()
     lines = [_band(track, w - lw, w, 0.004, tile), _band(track, -w, -w + lw, 0.004, tile)]
     lines.append(_dashes(track, 1.2, 0.6, 0.05))
-    groups = {"line": [m.body(client, sc.line_rgb) for m in lines]}
-    groups["track"] = [_band(track, -w, w, 0.002, tile).body(client, sc.track_rgb, tex["asphalt"])]
+    for mesh in lines:
+        for piece in mesh.split(2 * PIECE_QUADS):
+            piece.add_to(built, "line", client, sc.line_rgb)
+    for piece in _band(track, -w, w, 0.002, tile).split(2 * PIECE_QUADS):
+        piece.add_to(built, "track", client, sc.track_rgb, tex["asphalt"])
     rng = np.random.default_rng(sc.props_seed)
     if sc.props:
-        groups.update(_props_inside(client, sc, track, lo, hi, tex, rng))
+        _props_inside(client, built, sc, track, lo, hi, tex, rng)
     ground = _Mesh()
     # A grid of cells (the tiny renderer interpolates uvs per triangle, so small cells
     # keep the texture's scale right in perspective).
@@ -297,7 +366,7 @@ def build_realistic(client: int, world: WorldConfig, sc: SceneConfig) -> dict[st
             x0, x1, y0, y1 = xs[i], xs[i + 1], ys[j], ys[j + 1]
             corners = np.array([[x0, y0, 0.0], [x1, y0, 0.0], [x1, y1, 0.0], [x0, y1, 0.0]])
             ground.quad(corners, corners[:, :2] / tile, (0.0, 0.0, 1.0))
-    groups["ground"] = [ground.body(client, sc.ground_rgb, tex["grass"])]
+    ground.add_to(built, "ground", client, sc.ground_rgb, tex["grass"])
     walls = _Mesh()
     t, hh = 0.1, sc.wall_height_m / 2
     centre, half = (lo + hi) / 2, (hi - lo) / 2
@@ -307,55 +376,58 @@ def build_realistic(client: int, world: WorldConfig, sc: SceneConfig) -> dict[st
             pos = [centre[0], centre[1], hh]
             pos[axis] += sign * (half[axis] + t)
             walls.box(pos, ext, tile)
-    groups["wall"] = [walls.body(client, sc.wall_rgb, tex["concrete"])]
+    walls.add_to(built, "wall", client, sc.wall_rgb, tex["concrete"])
     if sc.props:
-        groups.update(_props_outside(client, sc, lo, hi, tex, rng))
-    return groups
+        _props_outside(client, built, sc, lo, hi, tex, rng)
+    return built
 
 
-def _props_inside(client, sc, track, lo, hi, tex, rng) -> dict[str, list[int]]:
-    """Crates and bollards between the track (at least 1 m off its edge) and the walls."""
+def _props_inside(client, built, sc, track, lo, hi, tex, rng) -> None:
+    """Crates and bollards between the track (at least 1 m off its edge) and the walls, a
+    body each."""
     clear = sc.track_width_m / 2 + 1.0
 
     def off_track(q) -> bool:
         return bool(np.min(np.linalg.norm(track - q, axis=1)) > clear)
 
     inner_lo, inner_hi = lo + 0.6, hi - 0.6
-    crates, bollards = _Mesh(), _Mesh()
     for q in _scatter(rng, sc.num_crates, inner_lo, inner_hi, off_track, 1.5):
         s = float(rng.uniform(0.2, 0.3))
-        crates.box((q[0], q[1], s), (s, s, s), 2 * s)
+        crate = _Mesh()
+        crate.box((q[0], q[1], s), (s, s, s), 2 * s)
+        crate.add_to(built, "crate", client, (0.62, 0.55, 0.45), tex["wood"])
     for q in _scatter(rng, sc.num_bollards, inner_lo, inner_hi, off_track, 1.0):
-        bollards.prism((q[0], q[1], 0.0), 0.06, 0.75)
-    return {
-        "crate": [crates.body(client, (0.62, 0.55, 0.45), tex["wood"])],
-        "bollard": [bollards.body(client, (0.30, 0.31, 0.33))],
-    }
+        bollard = _Mesh()
+        bollard.prism((q[0], q[1], 0.0), 0.06, 0.75)
+        bollard.add_to(built, "bollard", client, (0.30, 0.31, 0.33))
 
 
-def _props_outside(client, sc, lo, hi, tex, rng) -> dict[str, list[int]]:
-    """Trees beyond the walls, brick buildings beyond the trees."""
+def _props_outside(client, built, sc, lo, hi, tex, rng) -> None:
+    """Trees beyond the walls, brick buildings beyond the trees, a body each (a tree's
+    trunk and crown two: all trunks are drawn before all crowns)."""
 
     def outside(q) -> bool:
         return bool(np.any(q < lo - 0.8) or np.any(q > hi + 0.8))
 
-    trunks, crowns = _Mesh(), _Mesh()
+    trunks, crowns = [], []
     for q in _scatter(rng, sc.num_trees, lo - 5.0, hi + 5.0, outside, 2.5):
         height = float(rng.uniform(2.5, 4.5))
-        trunks.prism((q[0], q[1], 0.0), 0.12, 0.35 * height, sides=6)
-        crowns.cone((q[0], q[1], 0.3 * height), 0.35 * height, 0.55 * height)
-        crowns.cone((q[0], q[1], 0.55 * height), 0.25 * height, 0.45 * height)
-    groups = {
-        "trunk": [trunks.body(client, (0.36, 0.30, 0.24))],
-        "crown": [crowns.body(client, (0.18, 0.36, 0.17))],
-    }
+        trunk, crown = _Mesh(), _Mesh()
+        trunk.prism((q[0], q[1], 0.0), 0.12, 0.35 * height, sides=6)
+        crown.cone((q[0], q[1], 0.3 * height), 0.35 * height, 0.55 * height)
+        crown.cone((q[0], q[1], 0.55 * height), 0.25 * height, 0.45 * height)
+        trunks.append(trunk)
+        crowns.append(crown)
+    for trunk in trunks:
+        trunk.add_to(built, "trunk", client, (0.36, 0.30, 0.24))
+    for crown in crowns:
+        crown.add_to(built, "crown", client, (0.18, 0.36, 0.17))
 
     def far(q) -> bool:
         return bool(np.any(q < lo - 6.0) or np.any(q > hi + 6.0))
 
-    buildings = _Mesh()
     for q in _scatter(rng, sc.num_buildings, lo - 12.0, hi + 12.0, far, 9.0):
         half = rng.uniform([2.0, 2.0, 1.5], [4.0, 4.0, 3.5])
-        buildings.box((q[0], q[1], half[2]), half, 2.0)
-    groups["building"] = [buildings.body(client, (0.66, 0.42, 0.34), tex["brick"])]
-    return groups
+        building = _Mesh()
+        building.box((q[0], q[1], half[2]), half, 2.0)
+        building.add_to(built, "building", client, (0.66, 0.42, 0.34), tex["brick"])

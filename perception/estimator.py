@@ -198,7 +198,11 @@ class _Renderer:
         rgb = np.empty((u * n, h, w, 3), dtype=np.uint8)
         depth = np.empty((u * n, h, w), dtype=np.float32)
         t0 = time.perf_counter()
-        for f, j in enumerate(first):
+        # Frames in the order of the first camera's heading: consecutive views then see
+        # much the same, so the scene changes little between them (what it leaves out of
+        # each, lf_env.bullet.Scene). Each lands in its place of the batch all the same.
+        for f in np.argsort(np.mod(poses[first, 1, 2], 2 * np.pi), kind="stable").tolist():
+            j = first[f]
             r = int(local[j])
             if self._painted != r:
                 self.rig.appearance = self.appearances[r]

@@ -144,8 +144,9 @@ class CameraModel:
             ``[H, W]`` float32 z-depth along the optical axis, m (``far_m`` where no surface).
         """
         n, f = self.near_m, self.far_m
-        zb = np.asarray(zbuffer, dtype=np.float32)
-        return (np.float32(f * n) / (np.float32(f) - np.float32(f - n) * zb)).astype(np.float32)
+        out = np.float32(f - n) * np.asarray(zbuffer, dtype=np.float32)
+        np.subtract(np.float32(f), out, out=out)
+        return np.divide(np.float32(f * n), out, out=out)
 
     def z_to_range(self, z: np.ndarray, phi: np.ndarray) -> np.ndarray:
         """Horizontal distance from the camera of a point at z-depth ``z`` and bearing ``phi``.

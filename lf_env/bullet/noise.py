@@ -116,9 +116,12 @@ def degrade_rgb(
     if image.exposure_jitter > 0:
         out *= np.float32(1.0 + image.exposure_jitter * rng.uniform(-1.0, 1.0))
     if image.pixel_std > 0:
-        out += np.float32(image.pixel_std) * rng.standard_normal(out.shape, dtype=np.float32)
+        noise = rng.standard_normal(out.shape, dtype=np.float32)
+        noise *= np.float32(image.pixel_std)
+        out += noise
     np.clip(out, 0.0, 255.0, out=out)
-    return (out + 0.5).astype(np.uint8)
+    out += 0.5
+    return out.astype(np.uint8)
 
 
 def _upsample_matrix(coarse: int, fine: int) -> np.ndarray:
@@ -167,12 +170,16 @@ def degrade_depth(
     smooth = _upsample(gh, h) @ coarse @ _upsample(gw, w).T
     pixel = rng.standard_normal((h, w), dtype=np.float32)
     z2 = z * z
-    noisy = (
-        z
-        + np.float32(depth.floor_std_m) * pixel
-        + z2 * (np.float32(depth.pixel_std_quad) * pixel)
-        + z2 * (np.float32(depth.smooth_std_quad) * smooth)
-    )
+    # z + floor * pixel + z2 * (quad * pixel) + z2 * (smooth_quad * smooth), summed left
+    # to right, in place.
+    noisy = np.float32(depth.floor_std_m) * pixel
+    noisy += z
+    pixel *= np.float32(depth.pixel_std_quad)
+    pixel *= z2
+    noisy += pixel
+    smooth *= np.float32(depth.smooth_std_quad)
+    smooth *= z2
+    noisy += smooth
     missing = ~in_range
     if depth.dropout_prob > 0 or depth.edge_dropout_prob > 0:
         u = rng.random((h, w), dtype=np.float32)
@@ -188,6 +195,7 @@ def degrade_depth(
             edge[:, 1:] |= du > jump[:, 1:]
             # A second, independent uniform keeps the two dropout kinds uncorrelated.
             missing |= edge & (rng.random((h, w), dtype=np.float32) < depth.edge_dropout_prob)
-    missing |= (noisy < depth.min_range_m) | (noisy > depth.max_range_m)
+    missing |= noisy < depth.min_range_m
+    missing |= noisy > depth.max_range_m
     noisy[missing] = 0.0
     return noisy

@@ -35,6 +35,7 @@ __all__ = ["Scene", "display_available"]
 _TEXTURE_GAIN = 1.25
 _TEXTURED = ("ground", "track", "wall")
 _PAINTED = ("ground", "wall", "track", "line")  # the static groups an appearance recolours
+_SKIES_KEPT = 4096  # sky colours kept (one per world and episode in a render worker)
 
 
 def display_available() -> bool:
@@ -112,8 +113,7 @@ class Scene:
         self.follower_ids = [body for body, _ in built[1:]]
         self.robot_ids = [self.leader_id, *self.follower_ids]
         self._static = static.groups
-        self._sky: np.ndarray | None = None
-        self._sky_key: tuple | None = None
+        self._skies: dict[tuple, np.ndarray] = {}
         self._init_objects(built, accents, static)
 
     def _init_objects(self, built, accents, static: surroundings.Built) -> None:
@@ -284,27 +284,35 @@ class Scene:
             flags=flags,
             physicsClientId=self.client,
         )
-        rgb = np.asarray(rgba, dtype=np.uint8).reshape(height, width, 4)[..., :3]
+        rgba = np.asarray(rgba, dtype=np.uint8).reshape(height, width, 4)
         zbuf = np.asarray(zbuf, dtype=np.float32).reshape(height, width)
         if appearance.sky_rgb is not None:
-            # The depth buffer's clear value (no surface): just below 1.0 in float32.
-            sky = zbuf[..., None] > np.float32(0.9999995)
-            rgb = np.where(sky, self._sky_image(appearance, height, width), rgb)
+            # Each pixel's four bytes as one uint32, to copy the sky pixel by pixel. The
+            # depth buffer's clear value (no surface) is just below 1.0 in float32.
+            pixels = rgba.view(np.uint32)[..., 0].copy()  # [H, W]
+            sky = self._sky_rows(appearance, height)  # [H, 1]
+            np.copyto(pixels, sky, where=zbuf > np.float32(0.9999995))
+            rgba = pixels[..., None].view(np.uint8)
         mask = np.asarray(seg, dtype=np.int32).reshape(height, width) if segmentation else None
-        return rgb, zbuf, mask
+        return rgba[..., :3], zbuf, mask
 
-    def _sky_image(self, appearance: Appearance, height: int, width: int) -> np.ndarray:
-        """``[H, W, 3]`` uint8 sky: the horizon colour, deepening toward the zenith (the
-        cameras look horizontally, so the horizon is the middle row)."""
-        key = (height, width, *np.asarray(appearance.sky_rgb).tolist())
-        if self._sky is None or self._sky_key != key:
+    def _sky_rows(self, appearance: Appearance, height: int) -> np.ndarray:
+        """``[H, 1]`` the colour of the sky in each image row, as RGBA bytes in a uint32:
+        the horizon colour, deepening toward the zenith (the cameras look horizontally, so
+        the horizon is the middle row). Kept per colour: worlds rendered in turn each have
+        their own."""
+        key = (height, *np.asarray(appearance.sky_rgb).tolist())
+        sky = self._skies.get(key)
+        if sky is None:
             rows = np.linspace(1.0, 0.0, height)[:, None]  # 1 at the top row
             top = np.asarray(appearance.sky_rgb) * np.array([0.72, 0.82, 1.0])
             col = (1 - rows) * np.asarray(appearance.sky_rgb) + rows * top
-            img = np.clip(255.0 * col + 0.5, 0, 255).astype(np.uint8)
-            self._sky = np.broadcast_to(img[:, None, :], (height, width, 3))
-            self._sky_key = key
-        return self._sky
+            rgba = np.full((height, 4), 255, dtype=np.uint8)
+            rgba[:, :3] = np.clip(255.0 * col + 0.5, 0, 255)
+            if len(self._skies) >= _SKIES_KEPT:
+                self._skies.clear()
+            sky = self._skies[key] = rgba.view(np.uint32)  # [H, 1]
+        return sky
 
     def follow_in_gui(self, pose: np.ndarray) -> None:
         """Point the GUI's camera at a robot pose ``[3]`` (no-op without a GUI)."""

@@ -23,9 +23,11 @@ from lf_env.bullet import (
     RenderConfig,
     SceneConfig,
     degrade_depth,
+    degrade_rgb,
 )
 from lf_env.bullet import scene as scene_module
 from lf_env.bullet.env import ESTIMATE_INFO_KEYS, mask_bbox
+from lf_env.bullet.noise import standard_normal
 from lf_env.config import CameraConfig, WorldConfig
 from lf_env.core import OBS_INDEX
 from lf_env.geometry import follower_pose_from_relative
@@ -191,6 +193,68 @@ def test_depth_noise_grows_with_range():
         stds.append(err.std())
     assert stds[1] / stds[0] == pytest.approx(4.0, rel=0.25)
     assert stds[2] / stds[1] == pytest.approx(4.0, rel=0.25)
+
+
+def test_standard_normal_is_the_standard_normal():
+    """The Box-Muller draws against the normal CDF and against numpy's own normals: KS,
+    moments, tail frequencies, and no dependence between the two normals of a pair or
+    between neighbours."""
+    from scipy import stats
+
+    rng = np.random.default_rng(2)
+    z = standard_normal(rng, 1_000_000).astype(float)
+    ref = rng.standard_normal(1_000_000)
+    assert stats.kstest(z, "norm").pvalue > 1e-3
+    assert stats.ks_2samp(z, ref).pvalue > 1e-3
+    assert abs(z.mean()) < 5 * 1e-3 and abs(z.std() - 1.0) < 5 * 7.1e-4
+    assert abs(stats.skew(z)) < 5 * 2.4e-3 and abs(stats.kurtosis(z)) < 5 * 4.9e-3
+    for k, p in ((1.0, 0.3173), (2.0, 0.0455), (3.0, 0.0027)):
+        assert stats.binomtest(int((np.abs(z) > k).sum()), z.size, p).pvalue > 1e-3
+    assert np.abs(z).max() <= np.sqrt(-2.0 * np.log(2.0**-24)) + 1e-5
+    pairs = standard_normal(rng, 200_000)
+    for a, b in ((pairs[:100_000], pairs[100_000:]), (pairs[:-1], pairs[1:])):
+        assert abs(np.corrcoef(a, b)[0, 1]) < 5 / np.sqrt(a.size)
+        assert abs(np.corrcoef(a**2, b**2)[0, 1]) < 5 / np.sqrt(a.size)
+    assert standard_normal(rng, (3, 4)).shape == (3, 4)
+    assert standard_normal(rng, (3, 4)).dtype == np.float32
+    assert standard_normal(rng, 0).shape == (0,)
+    # Same generator state, same draws.
+    a, b = np.random.default_rng(5), np.random.default_rng(5)
+    np.testing.assert_array_equal(standard_normal(a, 7), standard_normal(b, 7))
+
+
+def test_noisy_images_are_distributed_as_with_numpys_normals():
+    """The RGB and depth noise of one frame, against the same formulas with numpy's float32
+    normals: the same distribution of output levels (chi-square) and of depth errors (KS)."""
+    from scipy import stats
+
+    rng = np.random.default_rng(3)
+    image = ImageNoiseConfig(exposure_jitter=0.0)
+    levels = np.array([0, 1, 2, 100, 128, 254, 255], dtype=np.uint8)
+    rgb = np.broadcast_to(levels, (72, 96, 7)).reshape(72, 224, 3)[:, :96].copy()
+    ref_rng = np.random.default_rng(4)
+
+    def reference_rgb(img):
+        out = img.astype(np.float32) + np.float32(image.pixel_std) * ref_rng.standard_normal(
+            img.shape, dtype=np.float32
+        )
+        return (np.clip(out, 0.0, 255.0) + 0.5).astype(np.uint8)
+
+    new = np.stack([degrade_rgb(rgb, rng, image) for _ in range(40)])
+    old = np.stack([reference_rgb(rgb) for _ in range(40)])
+    for level in levels:
+        at = rgb == level
+        a, b = new[:, at].ravel(), old[:, at].ravel()
+        values = np.union1d(a, b)
+        table = np.array([[np.sum(a == v) for v in values], [np.sum(b == v) for v in values]])
+        table = table[:, table.sum(axis=0) >= 10]
+        assert stats.chi2_contingency(table).pvalue > 1e-3, level
+    depth = DepthNoiseConfig(dropout_prob=0.0, edge_dropout_prob=0.0, smooth_std_quad=0.0)
+    exact = np.full((72, 96), 2.5, np.float32)
+    err = np.stack([degrade_depth(exact, rng, depth) - exact for _ in range(20)]).ravel()
+    std = depth.floor_std_m + depth.pixel_std_quad * 2.5**2
+    assert stats.kstest(err / std, "norm").pvalue > 1e-3
+    assert stats.ks_2samp(err / std, ref_rng.standard_normal(err.size)).pvalue > 1e-3
 
 
 def test_depth_missing_pixels_are_zero():

@@ -241,17 +241,30 @@ def test_look_at_is_the_vector_form_bit_for_bit():
         assert look_at(eye, target, up) == vector_form(eye, target, up)
 
 
-#: sha256 of six RGB-D frames of LeaderFollowerCamera-v0 (seed 7, the actions below) rendered
-#: by commit 1e45539, before the realistic scene existed.
-PRIMITIVE_FRAMES_1E45539 = "0bf4424f9cfc6d474199add36f87f41ccc99328d70c05b29c284c076d38eb031"
+#: sha256 of six RGB-D frames of LeaderFollowerCamera-v0 (seed 7, the actions below: each
+#: episode's appearance drawn from the seed, no per-pixel noise), per scene style: the
+#: primitive scene's as rendered by commit 1e45539, before the realistic scene existed; the
+#: realistic scene's as rendered by commit 5274cb3, before the scene culled what a camera
+#: cannot see and its bands and props became bodies of their own.
+SCENE_FRAMES = {
+    "primitive": "ae1122753d332a2dd60160f33774d6765db6c7802caa14f03b71da933dabae31",
+    "realistic": "4f6d4f69e5d9ce5f2fb69edcf9e15b088303a03419004cd2c4598f340b672fd9",
+}
 
 
-def test_primitive_scene_renders_what_it_rendered_before_the_realistic_one():
+@pytest.mark.parametrize("style", sorted(SCENE_FRAMES))
+def test_scene_renders_what_it_rendered_before(style):
     import hashlib
 
     import gymnasium as gym
 
-    render = RenderConfig(scene=SceneConfig(style="primitive"))
+    from lf_env.bullet import DepthNoiseConfig, ImageNoiseConfig
+
+    render = RenderConfig(
+        scene=SceneConfig(style=style),
+        depth=DepthNoiseConfig(enabled=False, dropout_prob=0.0, edge_dropout_prob=0.0),
+        image=ImageNoiseConfig(pixel_std=0.0, exposure_jitter=0.0),
+    )
     env = gym.make("lf_env:LeaderFollowerCamera-v0", render_config=render)
     digest = hashlib.sha256()
     obs, _ = env.reset(seed=7)
@@ -260,7 +273,7 @@ def test_primitive_scene_renders_what_it_rendered_before_the_realistic_one():
         digest.update(obs["depth"].tobytes())
         obs, *_ = env.step(np.array([0.6, 0.1 * t], np.float32))
     env.close()
-    assert digest.hexdigest() == PRIMITIVE_FRAMES_1E45539
+    assert digest.hexdigest() == SCENE_FRAMES[style]
 
 
 def test_realistic_robots_have_their_datasheet_sizes():

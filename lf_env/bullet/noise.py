@@ -1,7 +1,10 @@
 """Pure RGB-D degradation and appearance randomisation (numpy only, no pybullet).
 
 Every function takes its randomness as a :class:`numpy.random.Generator`, so the same
-generator state gives the same images, bit for bit.
+generator state gives the same images, bit for bit. A frame needs about 28,000 normals;
+they are Box-Muller normals from the generator's raw 64-bit words
+(:func:`standard_normal`), at about half the cost of numpy's float32 normals, with the
+same distribution (``tests/test_bullet.py`` checks it against numpy's).
 """
 
 from __future__ import annotations
@@ -12,7 +15,13 @@ import numpy as np
 
 from lf_env.bullet.config import DepthNoiseConfig, ImageNoiseConfig, SceneConfig
 
-__all__ = ["Appearance", "degrade_depth", "degrade_rgb", "sample_appearance"]
+__all__ = [
+    "Appearance",
+    "degrade_depth",
+    "degrade_rgb",
+    "sample_appearance",
+    "standard_normal",
+]
 
 
 @dataclass(frozen=True)
@@ -97,6 +106,44 @@ def sample_appearance(
     return Appearance(leader, followers, *statics, direction, ambient, diffuse, specular, sky)
 
 
+def _words(rng: np.random.Generator, count: int) -> np.ndarray:
+    """``[count]`` uint32: independent uniform 32-bit integers, two per raw 64-bit word."""
+    return rng.bit_generator.random_raw((count + 1) // 2).view(np.uint32)[:count]
+
+
+def standard_normal(rng: np.random.Generator, shape: int | tuple[int, ...]) -> np.ndarray:
+    """Standard normal draws, float32, by the Box-Muller transform.
+
+    A pair of independent uniforms (u1, u2) on the midpoints of a grid of 2^23 cells in
+    (0, 1) (exact in float32) gives two independent normals
+    ``sqrt(-2 ln u1) (cos, sin)(2 pi u2)``. The distribution is the standard normal's to
+    float32 rounding, but for its tails beyond 5.77 (u1 >= 2^-24), whose probability is
+    8e-9.
+
+    Args:
+        rng: Source of randomness (its raw 64-bit words: one per two normals).
+        shape: Shape of the result.
+
+    Returns:
+        ``shape`` float32 array.
+    """
+    shape = (shape,) if isinstance(shape, (int, np.integer)) else tuple(shape)
+    n = int(np.prod(shape))
+    m = (n + 1) // 2
+    u = (_words(rng, 2 * m) >> np.uint32(9)).astype(np.float32)  # [2m] integers < 2^23
+    u += np.float32(0.5)
+    u *= np.float32(2.0**-23)  # uniform in (0, 1)
+    radius = np.log(u[:m])
+    radius *= np.float32(-2.0)
+    np.sqrt(radius, out=radius)
+    angle = u[m:]
+    angle *= np.float32(2.0 * np.pi)
+    out = np.empty(2 * m, dtype=np.float32)
+    np.multiply(radius, np.cos(angle), out=out[:m])
+    np.multiply(radius, np.sin(angle), out=out[m:])
+    return out[:n].reshape(shape)
+
+
 def degrade_rgb(
     rgb: np.ndarray, rng: np.random.Generator | None, image: ImageNoiseConfig
 ) -> np.ndarray:
@@ -116,7 +163,7 @@ def degrade_rgb(
     if image.exposure_jitter > 0:
         out *= np.float32(1.0 + image.exposure_jitter * rng.uniform(-1.0, 1.0))
     if image.pixel_std > 0:
-        noise = rng.standard_normal(out.shape, dtype=np.float32)
+        noise = standard_normal(rng, out.shape)
         noise *= np.float32(image.pixel_std)
         out += noise
     np.clip(out, 0.0, 255.0, out=out)
@@ -166,9 +213,9 @@ def degrade_depth(
         return np.where(in_range, z, np.float32(0.0)).astype(np.float32)
     h, w = z.shape
     gh, gw = depth.smooth_grid
-    coarse = rng.standard_normal((gh, gw), dtype=np.float32)
+    draws = standard_normal(rng, gh * gw + h * w)
+    coarse, pixel = draws[: gh * gw].reshape(gh, gw), draws[gh * gw :].reshape(h, w)
     smooth = _upsample(gh, h) @ coarse @ _upsample(gw, w).T
-    pixel = rng.standard_normal((h, w), dtype=np.float32)
     z2 = z * z
     # z + floor * pixel + z2 * (quad * pixel) + z2 * (smooth_quad * smooth), summed left
     # to right, in place.

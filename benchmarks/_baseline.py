@@ -8,6 +8,7 @@ repository's history) and each measurement runs in a fresh subprocess with that 
 from __future__ import annotations
 
 import contextlib
+import json
 import os
 import subprocess
 import sys
@@ -49,14 +50,24 @@ def worktree(rev: str) -> Iterator[Path]:
             )  # fmt: skip
 
 
-def measure(tree: Path, snippet: str, *args: str) -> float:
-    """Run ``snippet`` with ``tree`` importable; the float on its last output line."""
+def _last_line(tree: Path, snippet: str, *args: str) -> str:
+    """Run ``snippet`` with ``tree`` importable; its last output line."""
     env = {**os.environ, "PYTHONPATH": str(tree)}
     out = subprocess.run(
         [sys.executable, "-c", snippet, *args],
         check=True, capture_output=True, text=True, env=env, cwd=tree,
     )  # fmt: skip
-    return float(out.stdout.strip().splitlines()[-1])
+    return out.stdout.strip().splitlines()[-1]
+
+
+def measure(tree: Path, snippet: str, *args: str) -> float:
+    """Run ``snippet`` with ``tree`` importable; the float on its last output line."""
+    return float(_last_line(tree, snippet, *args))
+
+
+def measure_json(tree: Path, snippet: str, *args: str) -> dict:
+    """Run ``snippet`` with ``tree`` importable; the JSON object on its last output line."""
+    return json.loads(_last_line(tree, snippet, *args))
 
 
 def best_alternating(trees: dict[str, Path], snippet: str, rounds: int, *args: str) -> dict:

@@ -1,10 +1,16 @@
 """Per-follower-step cost of the camera backend: render, perceive, and the whole step.
 
-Run as ``python benchmarks/bench_camera.py [--quick]``; :func:`run` returns the numbers
-(milliseconds are medians; rates are steps per second of one follower; torch is limited to
-one thread: "on one core"). The machine may be shared, so the ratios measured within the
-run (realistic / primitive, net / colour detector) are the robust figures.
+Run as ``python benchmarks/bench_camera.py [--quick] [--baseline REV]``; :func:`run` returns
+the numbers (milliseconds are medians; rates are steps per second of one follower; torch is
+limited to one thread: "on one core"). The machine may be shared, so the ratios measured
+within the run (this tree / the baseline, realistic / primitive, net / colour detector) are
+the robust figures.
 
+* ``frame.*``: a render worker's frame (350 one-follower worlds, 128 with ``--quick``, at
+  the fast backend's closed-loop poses, rendered and perceived in one process: ms of each,
+  their sum ``frame_ms`` and the process's CPU ``cpu_ms``) in this tree and in the
+  baseline revision's (:data:`BASELINE_REV`, checked out into a temporary git worktree),
+  alternately, the best of three rounds each, and their ratios (``*.ratio``, new / old);
 * ``render_ms.<style>``: one noisy RGB-D frame (pose the scene, tiny renderer, depth
   linearisation, RGB-D noise) at 96 x 72, median over 100 different views of a chain (the
   dataset's pose distribution: the cost depends on what is in view), for the realistic and
@@ -34,9 +40,58 @@ run (realistic / primitive, net / colour detector) are the robust figures.
 from __future__ import annotations
 
 import argparse
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _baseline import ROOT, measure_json, worktree  # noqa: E402
+
+#: The last commit before the camera scene left out what its cameras cannot see and the
+#: frame's other exact savings: the frame cost that ``frame.*`` compares against.
+BASELINE_REV = "5274cb3"
+
+# A render worker's loop in one process (torch on one thread): ``worlds`` one-follower
+# worlds at the poses of the fast backend's closed loop under the formation controller
+# (every second, so each call sees other views), rendered and perceived ``calls`` times;
+# prints ms per frame of rendering, perceiving and this process's CPU.
+_FRAME = r"""
+import json, sys, time
+import numpy as np
+import torch
+torch.set_num_threads(1)
+from lf_env import FormationController
+from lf_env.config import WorldConfig
+from lf_env.gym_env import LeaderFollowerVectorEnv
+from perception.estimator import _Renderer, keep_freed_memory
+keep_freed_memory()
+worlds, calls = int(sys.argv[1]), int(sys.argv[2])
+env = LeaderFollowerVectorEnv(num_envs=worlds)
+policy = FormationController()
+obs, info = env.reset(seed=0)
+poses = []
+for step in range(20 * (calls + 1)):
+    obs, _, _, _, info = env.step(policy(obs))
+    if step % 20 == 19:
+        poses.append(np.stack([info["predecessor_pose"], info["pose"]], axis=1))
+renderer = _Renderer(WorldConfig(), worlds, None, None, 1, own_process=False)
+rows = np.arange(worlds)
+renderer.start(rows, list(range(worlds)))
+renderer.measure(rows, poses[0])  # warm-up
+before = dict(renderer.counters)
+cpu = time.process_time()
+for k in range(1, calls + 1):
+    renderer.measure(rows, poses[k])
+cpu = time.process_time() - cpu
+c = renderer.counters
+frames = c["frames"] - before["frames"]
+render = 1000 * (c["render_s"] - before["render_s"]) / frames
+perceive = 1000 * (c["perceive_s"] - before["perceive_s"]) / frames
+print(json.dumps({"render_ms": render, "perceive_ms": perceive,
+                  "frame_ms": render + perceive, "cpu_ms": 1000 * cpu / frames}))
+"""
 
 
 def _median_ms(fn, n: int) -> float:
@@ -276,7 +331,24 @@ def _worker_frame_ms(worlds: int, calls: int) -> dict:
     return out
 
 
-def run(quick: bool = False) -> dict:
+def _frame_vs_baseline(worlds: int, calls: int, rounds: int, baseline: str) -> dict:
+    """:data:`_FRAME` in this tree and in ``baseline``'s, alternately: the best (least) of
+    ``rounds`` per tree and part, and this tree's over the baseline's."""
+    best: dict[str, dict[str, float]] = {"old": {}, "new": {}}
+    with worktree(baseline) as base:
+        for _ in range(rounds):
+            for name, tree in (("old", base), ("new", ROOT)):
+                for key, value in measure_json(tree, _FRAME, str(worlds), str(calls)).items():
+                    best[name][key] = min(best[name].get(key, np.inf), value)
+    out: dict = {"baseline_rev": baseline}
+    for key in best["new"]:
+        out[f"{key}.old"] = best["old"][key]
+        out[f"{key}.new"] = best["new"][key]
+        out[f"{key}.ratio"] = best["new"][key] / best["old"][key]
+    return out
+
+
+def run(quick: bool = False, baseline: str = BASELINE_REV) -> dict:
     """Measure and return the timings (ms) and rates (steps/s)."""
     import gymnasium as gym
     import torch
@@ -292,6 +364,10 @@ def run(quick: bool = False) -> dict:
     torch.set_num_threads(1)
     n = 200 if quick else 1000
     out: dict = {"torch_threads": 1}
+    out["frame"] = _frame_vs_baseline(
+        worlds=128 if quick else 350, calls=2 if quick else 4, rounds=2 if quick else 3,
+        baseline=baseline,
+    )  # fmt: skip
     world = WorldConfig()
     views = _views(world, 100)
     out["render_ms"] = {s: _render_ms(world, s, views) for s in ("realistic", "primitive")}
@@ -362,13 +438,12 @@ def run(quick: bool = False) -> dict:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--quick", action="store_true")
+    parser.add_argument("--baseline", default=BASELINE_REV, help="git revision to compare with")
     args = parser.parse_args()
-    for key, value in run(quick=args.quick).items():
-        if isinstance(value, dict):
-            for sub, v in value.items():
-                print(f"  {key + '.' + sub:34s} {v:10.3f}")
-        else:
-            print(f"  {key:34s} {value:10.3f}")
+    for key, value in run(quick=args.quick, baseline=args.baseline).items():
+        for sub, v in value.items() if isinstance(value, dict) else [("", value)]:
+            name = f"{key}.{sub}" if sub else key
+            print(f"  {name:34s} {v if isinstance(v, str) else f'{v:10.3f}'}")
     return 0
 
 

@@ -1,14 +1,16 @@
 """The full-size camera protocol, timed: where the wall time of the pybullet backend goes.
 
-``python benchmarks/bench_camera_protocol.py --out results/camera_protocol``
+``python benchmarks/bench_camera_protocol.py --out results/camera_protocol [--condition C]``
 
 runs exactly what
 
-``lf-bench reproduce --backend pybullet --methods no_filter,nominal,global_low,global_high,
-mondrian,risk_aware,oracle --out OUT``
+``lf-bench reproduce --backend pybullet --condition C --methods no_filter,nominal,
+global_low,global_high,mondrian,risk_aware,oracle --out OUT``
 
-runs (450 calibration runs, 7 methods x 100 trials, the paper's defaults; the same
-:func:`lf_bench.report.run_reproduction` and outputs), with the camera estimator's
+runs (450 calibration runs, 7 methods x 100 trials, the paper's defaults, on the CLI's
+default condition ``paper`` unless ``--condition`` says otherwise; the same
+:func:`protocol_config` as the CLI's, ``tests/test_bench_pybullet.py`` checks it, and the
+same :func:`lf_bench.report.run_reproduction` and outputs), with the camera estimator's
 counters read before each rollout closes it, and writes ``OUT/camera_timing.json``: the
 wall time of the calibration and of the trials, the simulated row-steps (every world of a
 batch steps, also the frozen ones), the frames rendered and perceived (frozen rows that
@@ -30,6 +32,37 @@ from pathlib import Path
 METHODS = ("no_filter", "nominal", "global_low", "global_high", "mondrian", "risk_aware", "oracle")
 
 
+def protocol_config(
+    calibration_runs: int = 450,
+    trials: int = 100,
+    followers: int = 1,
+    render_workers: int | None = None,
+    render: dict | None = None,
+    pipeline: str | None = None,
+    condition: str | None = None,
+):
+    """The :class:`lf_bench.protocol.ProtocolConfig` of ``lf-bench reproduce --backend
+    pybullet --methods`` :data:`METHODS` with these options: the condition's world, render
+    overrides and pipeline (``condition`` None: the CLI's default), then ``render`` and
+    ``pipeline`` over them."""
+    from lf_bench.conditions import DEFAULT_CONDITION, get_condition
+    from lf_bench.protocol import ProtocolConfig
+
+    cond = get_condition(condition or DEFAULT_CONDITION)
+    return ProtocolConfig(
+        world=cond.world(),
+        backend="pybullet",
+        condition=cond.name,
+        calibration_runs=calibration_runs,
+        trials=trials,
+        followers=followers,
+        methods=METHODS,
+        render_workers=render_workers,
+        render={**cond.render, **(render or {})},
+        pipeline=pipeline if pipeline is not None else cond.pipeline_spec(),
+    )
+
+
 def run(
     out: str | Path,
     calibration_runs: int = 450,
@@ -39,9 +72,9 @@ def run(
     render: dict | None = None,
     pipeline: str | None = None,
     progress: bool = True,
+    condition: str | None = None,
 ) -> dict:
     """Run the protocol and return (and write) the timing record."""
-    from lf_bench.protocol import ProtocolConfig
     from lf_bench.report import format_table, run_reproduction, write_outputs
     from lf_env.estimation import register_estimator
     from perception.estimator import CameraEstimator
@@ -65,15 +98,8 @@ def run(
 
     # Registered names win over entry points: lf-bench's "camera" is this one here.
     register_estimator("camera", CountingCameraEstimator)
-    config = ProtocolConfig(
-        backend="pybullet",
-        calibration_runs=calibration_runs,
-        trials=trials,
-        followers=followers,
-        methods=METHODS,
-        render_workers=render_workers,
-        render=render or {},
-        pipeline=pipeline,
+    config = protocol_config(
+        calibration_runs, trials, followers, render_workers, render, pipeline, condition
     )
     load0 = os.getloadavg()
     cpu0 = os.times()
@@ -91,7 +117,9 @@ def run(
     row_steps = (calibration_runs + trials * len(METHODS)) * steps
     frames = sum(r["frames"] for r in rollouts)
     record = {
-        "command": "lf-bench reproduce --backend pybullet --methods " + ",".join(METHODS),
+        "command": f"lf-bench reproduce --backend pybullet --condition {config.condition} "
+        "--methods " + ",".join(METHODS),
+        "condition": config.condition,
         "calibration_runs": calibration_runs,
         "trials": trials,
         "followers": followers,
@@ -127,6 +155,9 @@ def main() -> int:
     parser.add_argument("--trials", type=int, default=100)
     parser.add_argument("--followers", type=int, default=1)
     parser.add_argument("--render-workers", type=int, default=None)
+    parser.add_argument(
+        "--condition", default=None, help="an lf-bench condition (default: the CLI's, paper)"
+    )
     parser.add_argument("--pipeline", default=None, help="a PIPELINE_PRESETS name")
     parser.add_argument(
         "--render",
@@ -146,6 +177,7 @@ def main() -> int:
         render,
         args.pipeline,
         progress=not args.quiet,
+        condition=args.condition,
     )
     keys = (
         "wall_s", "row_steps_per_s", "frames", "shared_frames", "frames_per_s", "render_s",

@@ -107,3 +107,30 @@ def test_worker_processes_give_the_in_process_estimates():
         ProtocolConfig(**TINY, backend="pybullet", render_workers=2), seeds, ["nominal"] * 3
     )
     np.testing.assert_allclose(two.x_hat, one.x_hat, rtol=0, atol=1e-9)
+
+
+def test_camera_protocol_benchmark_runs_what_the_cli_runs(tmp_path):
+    """benchmarks/bench_camera_protocol.py builds the protocol that ``lf-bench reproduce
+    --backend pybullet`` builds with the same options, the CLI's default condition
+    included."""
+    from pathlib import Path
+
+    from lf_bench.conditions import get_condition
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    import bench_camera_protocol as bench
+
+    base = ["reproduce", "--backend", "pybullet", "--methods", ",".join(bench.METHODS)]
+    base += ["--calibration-runs", "3", "--trials", "2", "--out", str(tmp_path)]
+    cases = (
+        ([], {}),
+        (
+            ["--condition", "edge_bias", "--pipeline", "hsv", "--render", "scene.style=primitive"],
+            {"condition": "edge_bias", "pipeline": "hsv", "render": {"scene.style": "primitive"}},
+        ),
+    )
+    for extra, kwargs in cases:
+        args = cli._parser().parse_args(base + extra)
+        expected = cli._config(args, args.seed, get_condition(args.condition))
+        assert bench.protocol_config(3, 2, **kwargs) == expected
+    assert bench.protocol_config(3, 2).condition == "paper"

@@ -13,7 +13,12 @@ Pure numpy/scipy, no torch, no pybullet. The surrogate (see :mod:`lf_env.sensors
 * AR(1) noise with coefficient ``correlation`` per control step.
 
 The fits are maximum likelihood for the per-step marginals (bearing: the exact class
-probabilities of the model; range: Gaussian), a threshold search for the detection limit,
+probabilities of the model; range: Gaussian), each mixed with an outlier component (a
+fitted share of the steps whose class is uniform over the bins, or whose range error is
+uniform over the errors' span: gross errors the surrogate cannot produce, such as a
+detection of something other than the leader, which would otherwise inflate the fitted
+noise of every step; the share is reported as ``outlier_prob``), a threshold search for the
+detection limit,
 and simulation (indirect inference) for the AR(1) coefficient: the surrogate is replayed on
 the measured true trajectories for a grid of coefficients and the one whose lag-1
 autocorrelation of the errors matches the measured one is kept.
@@ -93,6 +98,7 @@ class BearingFit:
     bearing_noise_cut_rad: float
     misclass_prob: float
     misclass_prob_cut: float
+    outlier_prob: float
     nll: float
     n: int
 
@@ -127,11 +133,21 @@ def fit_bearing(
         def nll(theta, center=center, cut=cut):
             s0, s1 = np.exp(theta[0]), np.exp(theta[1])
             p0, p1 = special.expit(theta[2]), special.expit(theta[3])
+            eps = special.expit(theta[4])
             q = class_probabilities(center, s0 + s1 * cut, p0 + (p1 - p0) * cut, psi, k)
-            return -np.sum(np.log(np.maximum(q[rows, cls], 1e-12)))
+            q = (1.0 - eps) * q[rows, cls] + eps / k
+            return -np.sum(np.log(np.maximum(q, 1e-12)))
 
-        start = np.array([np.log(0.02), np.log(0.05), special.logit(0.05), special.logit(0.2)])
-        res = optimize.minimize(nll, start, method="Nelder-Mead", options={"maxiter": 2000})
+        start = np.array(
+            [
+                np.log(0.02),
+                np.log(0.05),
+                special.logit(0.05),
+                special.logit(0.2),
+                special.logit(0.01),
+            ]
+        )
+        res = optimize.minimize(nll, start, method="Nelder-Mead", options={"maxiter": 4000})
         th = res.x
         fit = BearingFit(
             float(w),
@@ -139,6 +155,7 @@ def fit_bearing(
             float(np.exp(th[1])),
             float(special.expit(th[2])),
             float(special.expit(th[3])),
+            float(special.expit(th[4])),
             float(res.fun),
             int(len(cls)),
         )
@@ -156,6 +173,7 @@ class RangeFit:
     range_bias_cut: float
     range_bias_m: float
     range_z_depth: bool
+    outlier_prob: float
     residual_bias_m: float
     nll: float
     n: int
@@ -168,7 +186,8 @@ def fit_range(
     phi: np.ndarray | None = None,
     z_depth: bool = False,
 ) -> RangeFit:
-    """Gaussian maximum likelihood of ``L_hat ~ N(c L (1 + b cut) + c0, (c (a + q L^2))^2)``.
+    """Maximum likelihood of ``L_hat ~ N(c L (1 + b cut) + c0, (c (a + q L^2))^2)``, mixed
+    with a share of outliers uniform over the span of ``L_hat - c L``.
 
     ``c = cos(phi)`` for a z-depth estimator (``z_depth``), else 1; ``c0`` is the constant
     bias (the visible surface's offset, the background a loose box mixes in).
@@ -181,31 +200,36 @@ def fit_range(
         z_depth: The estimator returns a z-depth, not a distance.
 
     Returns:
-        The fit, with the mean residual of the fully visible steps under the fitted model
+        The fit, with the median residual of the fully visible steps under the fitted model
         (a value far from 0 says the model misses a structure).
     """
     l_true, l_hat, cut = (np.asarray(v, float) for v in (l_true, l_hat, cut))
     if z_depth and phi is None:
         raise ValueError("fit_range(z_depth=True) needs the true bearing phi")
     c = np.cos(np.asarray(phi, float)) if z_depth else np.ones_like(l_true)
+    raw = l_hat - c * l_true
+    outlier_density = 1.0 / max(float(np.ptp(raw)), 1e-3)
 
     def nll(theta):
         a, q, b, c0 = np.exp(theta[0]), np.exp(theta[1]), theta[2], theta[3]
+        eps = special.expit(theta[4])
         s = c * (a + q * l_true**2)
         r = l_hat - c * l_true * (1.0 + b * cut) - c0
-        return np.sum(np.log(s) + 0.5 * (r / s) ** 2)
+        normal = np.exp(-0.5 * (r / s) ** 2) / (np.sqrt(2.0 * np.pi) * s)
+        return -np.sum(np.log((1.0 - eps) * normal + eps * outlier_density))
 
     res = optimize.minimize(
         nll,
-        np.array([np.log(0.01), np.log(0.01), 0.0, float(np.mean(l_hat - c * l_true))]),
+        np.array([np.log(0.01), np.log(0.01), 0.0, float(np.median(raw)), special.logit(0.01)]),
         method="Nelder-Mead",
-        options={"maxiter": 8000, "xatol": 1e-7, "fatol": 1e-7},
+        options={"maxiter": 12000, "xatol": 1e-7, "fatol": 1e-7},
     )
     a, q, b, c0 = np.exp(res.x[0]), np.exp(res.x[1]), max(res.x[2], 0.0), res.x[3]
+    eps = float(special.expit(res.x[4]))
     full = cut <= 0
     model = c * l_true * (1.0 + b * cut) + c0
-    bias = float(np.mean((l_hat - model)[full])) if full.any() else float("nan")
-    return RangeFit(float(a), float(q), float(b), float(c0), bool(z_depth), bias,
+    bias = float(np.median((l_hat - model)[full])) if full.any() else float("nan")
+    return RangeFit(float(a), float(q), float(b), float(c0), bool(z_depth), eps, bias,
                     float(res.fun), int(len(l_true)))  # fmt: skip
 
 

@@ -485,6 +485,44 @@ def test_fit_recovers_a_z_depth_range_with_a_constant_bias():
         F.fit_range(x[det, 0], out.x_hat[det, 0], 1.0 - frac, z_depth=True)
 
 
+def test_fit_keeps_gross_errors_out_of_the_noise():
+    """A share of gross errors (classes uniform over the bins, ranges uniform over metres)
+    is fitted as outliers: the noise and slip parameters are those of the other steps."""
+    from lf_env.config import SafeSetConfig, SensorConfig
+    from lf_env.sensors import NoiseState, perceive, visibility
+    from perception import fit as F
+
+    rng = np.random.default_rng(4)
+    n = 8000
+    x = np.stack(
+        [rng.uniform(0.5, 3.0, n), rng.uniform(-1, 1, n), rng.uniform(-0.9, 0.9, n)], axis=1
+    )
+    truth = SensorConfig(leader_half_width_m=0.12, bearing_noise_rad=0.01,
+                         bearing_noise_cut_rad=0.04, misclass_prob=0.05, misclass_prob_cut=0.3,
+                         range_noise_m=0.02, range_noise_quad=0.01, range_bias_cut=0.1)  # fmt: skip
+    noise = NoiseState.fresh(rng.standard_normal((n, 4)))
+    out = perceive(x, np.zeros(n), np.zeros(n), noise, rng.uniform(size=(n, 2)), truth,
+                   SafeSetConfig())  # fmt: skip
+    det = out.detected
+    cls = bearing_net.bin_of(out.x_hat[det, 2], PSI, 21)
+    l_hat = out.x_hat[det, 0].copy()
+    gross = rng.random(det.sum()) < 0.05
+    cls[gross] = rng.integers(0, 21, gross.sum())
+    l_hat[gross] = rng.uniform(0.0, 8.0, gross.sum())
+    bfit = F.fit_bearing(x[det], cls, PSI, 21, half_widths=np.array([0.12]))
+    assert bfit.outlier_prob == pytest.approx(0.05, abs=0.015)
+    assert bfit.bearing_noise_rad == pytest.approx(0.01, rel=0.3)
+    assert bfit.bearing_noise_cut_rad == pytest.approx(0.04, rel=0.5)
+    assert bfit.misclass_prob == pytest.approx(0.05, abs=0.02)
+    _, frac = visibility(x[det], PSI, 0.12)
+    rfit = F.fit_range(x[det, 0], l_hat, 1.0 - frac)
+    assert rfit.outlier_prob == pytest.approx(0.05, abs=0.01)
+    assert rfit.range_noise_quad == pytest.approx(0.01, rel=0.15)
+    assert rfit.range_bias_cut == pytest.approx(0.1, abs=0.03)
+    clean = F.fit_range(x[det, 0], out.x_hat[det, 0], 1.0 - frac)
+    assert clean.outlier_prob < 0.005
+
+
 def test_analysis_command_line_options():
     """``python -m perception.analysis --help`` runs and offers the same options."""
     out = subprocess.run(

@@ -23,7 +23,12 @@ from lf_env.config.camera import CameraConfig, SafeSetConfig
 from lf_env.config.faults import FaultConfig
 from lf_env.config.robot import ControllerGains, RobotLimits
 from lf_env.config.scenario import ScenarioConfig, Segment
-from lf_env.config.sensor import SENSOR_PRESETS, SensorConfig
+from lf_env.config.sensor import (
+    SENSOR_PRESET_PROVENANCE,
+    SENSOR_PRESETS,
+    SENSOR_PRESETS_FILE,
+    SensorConfig,
+)
 from lf_env.config.timing import TimingConfig
 from lf_env.config.world import WorldConfig, override
 
@@ -35,7 +40,9 @@ __all__ = [
     "SafeSetConfig",
     "ScenarioConfig",
     "SensorConfig",
+    "SENSOR_PRESETS_FILE",
     "SENSOR_PRESETS",
+    "SENSOR_PRESET_PROVENANCE",
     "Segment",
     "TimingConfig",
     "WorldConfig",

@@ -2,14 +2,17 @@
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
 
 from lf_env import paper
 from lf_env._validate import finite as _finite
 from lf_env._validate import non_negative as _non_negative
 from lf_env._validate import positive as _positive
 
-__all__ = ["SENSOR_PRESETS", "SensorConfig"]
+__all__ = ["SENSOR_PRESETS_FILE", "SENSOR_PRESETS", "SENSOR_PRESET_PROVENANCE", "SensorConfig"]
 
 
 @dataclass(frozen=True)
@@ -98,43 +101,27 @@ class SensorConfig:
             raise ValueError(f"correlation must be in [0, 1), got {self.correlation!r}")
 
 
-#: Named error models of the surrogate estimator (``override(world, {"sensor": name})``).
-#: ``"improved_range"`` is the default (:class:`SensorConfig` ``()``); the others are fitted
-#: to a camera pipeline with ``perception.analysis`` (see each entry's comment).
-SENSOR_PRESETS: dict[str, SensorConfig] = {
-    # lf-env's pipeline: central half box, distance with cos(phi_hat), surface offset.
-    "improved_range": SensorConfig(),
-    # The paper's pipeline (the network's bin centre; the mean z-depth of the whole box,
-    # not converted, not offset): python -m perception.analysis --out results/fit_paper
-    # --pipeline paper (30 closed-loop episodes + 4,000 edge renders, seed 1000).
-    "paper": SensorConfig(
-        leader_half_width_m=0.15,
-        bearing_noise_rad=0.0089,
-        bearing_noise_cut_rad=0.0117,
-        misclass_prob=0.0,
-        misclass_prob_cut=0.5703,
-        range_noise_m=0.039,
-        range_noise_quad=0.0093,
-        range_bias_cut=0.1799,
-        range_z_depth=True,
-        range_bias_m=-0.0744,
-        detect_min_visible=0.04,
-        correlation=0.0,
-    ),
-    # The box-centre bearing (no network; lf-env's range), in half-pixel classes:
-    # python -m perception.analysis --out results/fit_edge_bias --pipeline edge_bias.
-    "edge_bias": SensorConfig(
-        leader_half_width_m=0.12,
-        num_bearing_bins=192,
-        bearing_noise_rad=0.0083,
-        bearing_noise_cut_rad=0.0042,
-        misclass_prob=0.0527,
-        misclass_prob_cut=0.6734,
-        range_noise_m=0.0096,
-        range_noise_quad=0.001,
-        range_bias_cut=0.0514,
-        range_bias_m=-0.0027,
-        detect_min_visible=0.01,
-        correlation=0.25,
-    ),
-}
+#: The fitted presets and what each was fitted to (package data, written by
+#: ``python -m perception.analysis --preset NAME``).
+SENSOR_PRESETS_FILE = Path(__file__).with_name("sensor_presets.json")
+
+
+def _load_presets() -> tuple[dict[str, SensorConfig], dict[str, dict[str, Any]]]:
+    data = json.loads(SENSOR_PRESETS_FILE.read_text())
+    if data.get("format") != "lf_env.sensor_presets/1":
+        raise ValueError(f"{SENSOR_PRESETS_FILE}: unknown format {data.get('format')!r}")
+    presets = {name: SensorConfig(**e["sensor"]) for name, e in data["presets"].items()}
+    return presets, {name: e["fitted_to"] for name, e in data["presets"].items()}
+
+
+#: Named error models of the surrogate estimator (``override(world, {"sensor": name})``):
+#: each is the fit of the camera pipeline of the same name
+#: (``perception.pipeline.PIPELINE_PRESETS``) on the default camera world; ``"default"``
+#: (lf-env's own pipeline) is :class:`SensorConfig` ``()``.
+SENSOR_PRESETS: dict[str, SensorConfig]
+#: What each preset was fitted to: the render and camera configuration, the pipeline
+#: configuration, the sha256 of the network weights, the command and its seed
+#: (``perception.analysis.provenance``; ``tests/test_sensor_presets.py`` checks that they
+#: are still the default camera world's).
+SENSOR_PRESET_PROVENANCE: dict[str, dict[str, Any]]
+SENSOR_PRESETS, SENSOR_PRESET_PROVENANCE = _load_presets()

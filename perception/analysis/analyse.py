@@ -11,6 +11,7 @@ import numpy as np
 from lf_env.config import WorldConfig, replace
 from perception import fit as F
 from perception.analysis.figures import plot_all
+from perception.analysis.provenance import fitted_to
 from perception.analysis.runs import (
     range_study,
     run_closed_loop,
@@ -39,17 +40,21 @@ def analyse(
     pipeline_preset: str = "improved_range",
     scene: str | None = None,
     detector: str | None = None,
+    command: str | None = None,
 ) -> dict[str, Any]:
     """Run the whole analysis (see the module docstring) and write its files to ``out``.
 
     ``pipeline_preset`` names the pipeline (:data:`perception.pipeline.PIPELINE_PRESETS`);
     ``bearing``, ``weights`` and ``detector`` override its bearing estimator, network
     weights and detector; ``scene`` is the scene style (:class:`lf_env.bullet.SceneConfig`,
-    None: the default). The surrogate presets were fitted with ``scene="primitive"``,
-    ``detector="hsv"`` and the v1 bearing weights (perception/README.md). The
-    surrogate is fitted with the estimator's structure fixed: a z-depth range
+    None: the default; the surrogate presets are fits of the default scene, detector and
+    weights). The surrogate is fitted with the estimator's structure fixed: a z-depth range
     (``range_z_depth``) when the pipeline does not convert by cos(phi_hat), and bearing
     classes of half a pixel (``2 * width_px``) for the box-centre bearing.
+
+    The result's ``"fitted_to"`` records what the fit was made on
+    (:func:`perception.analysis.provenance.fitted_to`, with ``command`` as the command
+    line) and ``"sensor"`` is the fitted :class:`lf_env.config.SensorConfig`.
     """
     from lf_env.bullet import RenderConfig, SceneConfig
     from perception.pipeline import PIPELINE_PRESETS, PerceptionPipeline
@@ -161,7 +166,18 @@ def analyse(
             "steps_per_second": float(real["steps_per_second"]),
         },
     }
+    sizes = {"episodes": episodes, "static": static, "range_renders": range_renders}
+    sizes["surrogate_episodes"] = surrogate_episodes
+    result["fitted_to"] = fitted_to(
+        world,
+        render,
+        config,
+        pipeline_preset,
+        command or "perception.analysis.analyse",
+        seed,
+        sizes,
+    )
     (out / "fitted_sensor_config.json").write_text(json.dumps(_clean(result), indent=2) + "\n")
     (out / "comparison.json").write_text(json.dumps(_clean(tables), indent=2) + "\n")
     (out / "comparison.md").write_text(_markdown(tables))
-    return {"result": result, "tables": tables}
+    return {"result": result, "tables": tables, "sensor": fitted}

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import shlex
+import sys
 from pathlib import Path
 
 from perception.analysis.analyse import analyse
@@ -50,14 +52,13 @@ def main(argv: list[str] | None = None) -> int:
         "--scene",
         choices=("realistic", "primitive"),
         default=None,
-        help="scene style (default: SceneConfig's; the surrogate presets were fitted on "
-        "the primitive scene)",
+        help="scene style (default: SceneConfig's, as the surrogate presets' fits)",
     )
     parser.add_argument(
         "--detector",
         choices=("net", "hsv"),
         default=None,
-        help="override the pipeline's detector (the presets were fitted with hsv)",
+        help="override the pipeline's detector",
     )
     parser.add_argument("--surrogate-episodes", type=int, default=200)
     parser.add_argument(
@@ -77,7 +78,16 @@ def main(argv: list[str] | None = None) -> int:
         action="store_true",
         help="refit and replot from OUT/records.npz (and static.npz) instead of rendering",
     )
+    parser.add_argument(
+        "--preset",
+        default=None,
+        metavar="NAME",
+        help="record the fit as lf-env's surrogate preset NAME (lf_env/config/"
+        "sensor_presets.json, with what it was fitted to): the fit of --pipeline NAME on the "
+        "default camera world, so without the options that change that world",
+    )
     parser.add_argument("--quiet", action="store_true")
+    argv = sys.argv[1:] if argv is None else list(argv)
     args = parser.parse_args(argv)
     from perception.pipeline import PIPELINE_PRESETS
 
@@ -85,6 +95,20 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(
             f"--pipeline: expected one of {sorted(PIPELINE_PRESETS)}, got {args.pipeline!r}"
         )
+    if args.preset is not None:
+        changed = [
+            f"--{name.replace('_', '-')}"
+            for name in ("bearing", "scene", "detector", "weights", "reuse", "no_terminate")
+            if getattr(args, name) not in (None, False)
+        ]
+        if args.control_on != "estimate":
+            changed.append("--control-on")
+        if args.preset != args.pipeline or changed:
+            parser.error(
+                f"--preset {args.preset} records the fit of --pipeline {args.preset} on the "
+                f"default camera world; got --pipeline {args.pipeline}"
+                + (f" and {', '.join(changed)}" if changed else "")
+            )
     bearing = args.bearing or PIPELINE_PRESETS[args.pipeline].bearing
     res = analyse(
         args.out,
@@ -102,10 +126,16 @@ def main(argv: list[str] | None = None) -> int:
         pipeline_preset=args.pipeline,
         scene=args.scene,
         detector=args.detector,
+        command=shlex.join(["python", "-m", "perception.analysis", *argv]),
     )
     print((Path(args.out) / "comparison.md").read_text())
     print("fitted SensorConfig fields:")
     for key, val in res["result"]["sensor_config"].items():
         print(f"  {key} = {val}   (default {res['result']['default_sensor_config'][key]})")
     print("diagnostics:", json.dumps(_clean(res["result"]["diagnostics"]), indent=1))
+    if args.preset is not None:
+        from perception.analysis.provenance import record_preset
+
+        path = record_preset(args.preset, res["sensor"], res["result"]["fitted_to"])
+        print(f"recorded as the surrogate preset {args.preset!r} in {path}")
     return 0

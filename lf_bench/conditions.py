@@ -142,10 +142,11 @@ _BUILTIN = (
     ),
     Condition(
         "improved_range",
-        "lf-env's range estimator: mean depth of the central half box, converted to a "
+        "The central-box range: mean depth of the central half box, converted to a "
         "distance with cos(phi_hat), plus the leader's surface-to-centre offset (0.031 m rmse "
-        "against the paper's 0.159 m).",
-        "perception/README.md (range study, 1,995 renders); the surrogate's default fit.",
+        "against the paper's 0.159 m on the primitive scene).",
+        "perception/README.md (range study, 1,995 renders); the fast backend's preset "
+        "'improved_range' is the surrogate fitted to that pipeline (perception.analysis).",
         {"sensor": "improved_range"},
         "improved_range",
     ),

@@ -21,7 +21,7 @@ also when both robots, or two Jackals, are in view. Weights are saved with a sha
 sidecar and verified at load (:mod:`perception.weights_file`). The shipped weights
 (:data:`SHIPPED`): ``bearing_net.pt`` (96 x 72, both types), ``bearing_net_224.pt``
 (224 x 224, both types, the paper's input size) and ``bearing_net_v1.pt`` (96 x 72, the
-leader only, primitive scene: the network the surrogate presets were fitted with);
+leader only, primitive scene: the first camera world's network);
 :func:`default_weights` picks by resolution.
 """
 

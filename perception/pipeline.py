@@ -124,18 +124,17 @@ class PipelineConfig:
         return np.array([self.surface_offset_m, self.follower_surface_offset_m])
 
 
-#: Named pipelines: lf-env's default, the estimators the surrogate was fitted to, the
-#: paper's, the box-centre bearing, and the colour detector. The surrogate presets of
-#: :data:`lf_env.config.SENSOR_PRESETS` named "improved_range", "paper" and "edge_bias"
-#: were fitted to these estimators on the primitive scene with the colour detector and the
-#: v1 bearing weights (``python -m perception.analysis --pipeline NAME --scene primitive
-#: --detector hsv --weights perception/weights/bearing_net_v1.pt``; perception/README.md).
+#: Named pipelines: lf-env's default, the central-box range, the paper's, the box-centre
+#: bearing, and the colour detector. The surrogate preset of the same name in
+#: :data:`lf_env.config.SENSOR_PRESETS` ("default", "improved_range", "paper",
+#: "edge_bias") is the fit of each on the default camera world (``python -m
+#: perception.analysis --pipeline NAME --preset NAME``), which records what it was fitted to.
 PIPELINE_PRESETS: dict[str, PipelineConfig] = {
     # lf-env's default: the network's bin centre; the median depth of the detection's
     # pixels, converted to a distance with cos(phi_hat), plus the surface-to-centre offset.
     "default": PipelineConfig(),
-    # The range the surrogate presets were fitted with: the mean depth of the central half
-    # box, converted with cos(phi_hat), plus the offsets measured for it.
+    # The central-box range: the mean depth of the central half box, converted with
+    # cos(phi_hat), plus the offsets measured for it.
     "improved_range": PipelineConfig(
         range_box="central", surface_offset_m=0.12, follower_surface_offset_m=0.25
     ),

@@ -23,7 +23,7 @@ from lf_env.estimation import (
 )
 from lf_env.gym_env import LeaderFollowerVectorEnv
 
-#: A noise-free surrogate: no noise, a tiny leader (never cut), very fine bearing bins.
+#: A noise-free surrogate: no noise or bias, a tiny leader (never cut), very fine bearing bins.
 EXACT = SensorConfig(
     leader_half_width_m=1e-4,
     num_bearing_bins=200_001,
@@ -34,6 +34,7 @@ EXACT = SensorConfig(
     range_noise_m=0.0,
     range_noise_quad=0.0,
     range_bias_cut=0.0,
+    range_bias_m=0.0,
     heading_noise_rad=0.0,
     detect_min_visible=1e-6,
 )
@@ -375,7 +376,8 @@ def test_override_paths_presets_and_errors():
     w = override(WorldConfig(), {"timing.latency_s": 0.1, "sensor": "improved_range",
                                  "sensor.correlation": 0.3, "dt_s": 0.1})  # fmt: skip
     assert w.timing.latency_s == 0.1 and w.dt_s == 0.1 and w.sensor.correlation == 0.3
-    assert SENSOR_PRESETS["improved_range"] == SensorConfig()
+    assert w.sensor.range_bias_m == SENSOR_PRESETS["improved_range"].range_bias_m
+    assert SENSOR_PRESETS["default"] == SensorConfig()
     with pytest.raises(ValueError, match=r"unknown WorldConfig field 'timming'.*'timing'"):
         override(WorldConfig(), {"timming.latency_s": 0.1})
     with pytest.raises(ValueError, match=r"timing has no field 'latency'.*'latency_s'"):

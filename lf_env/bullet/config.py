@@ -54,8 +54,8 @@ class SceneConfig:
       sensor mast), textured grass, asphalt, lines and concrete walls, a sky, and with
       ``props`` crates, bollards, trees and buildings;
     * ``"primitive"``: a coloured box per robot (``leader_size_m``, ``follower_size_m``) on a
-      flat-coloured track, about 1.5x cheaper to render; the scene the fast backend's
-      surrogate presets (:data:`lf_env.config.SENSOR_PRESETS`) were fitted on.
+      flat-coloured track, cheaper to render (the surrogate presets,
+      :data:`lf_env.config.SENSOR_PRESETS`, are fitted on the realistic scene).
 
     Attributes:
         style: ``"realistic"`` or ``"primitive"`` (:data:`SCENE_STYLES`).

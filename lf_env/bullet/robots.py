@@ -9,7 +9,7 @@ Two styles (:attr:`lf_env.bullet.config.SceneConfig.style`):
   the appearance's leader/follower colour), ``dark`` (tyres, black chassis, sensors) and
   ``grey`` (hubs, plates, LiDAR heads);
 * ``"primitive"``: one coloured box on four wheels (a dark top plate on the Jackal), the
-  scene the fast backend's surrogate presets were fitted on (kept bit for bit).
+  first camera world's (kept bit for bit).
 
 Sources of the realistic sizes (metres; body frame x forward, y left, z up, origin on the
 ground below the centre):

@@ -2,8 +2,8 @@
 
 Two styles (:attr:`lf_env.bullet.config.SceneConfig.style`):
 
-* ``"primitive"``: flat-coloured boxes and strips (the scene the surrogate presets were
-  fitted on, kept bit for bit);
+* ``"primitive"``: flat-coloured boxes and strips (the first camera world's, kept bit for
+  bit);
 * ``"realistic"``: textured meshes (procedural detail maps of
   :mod:`lf_env.bullet.textures`, tiled every ``texture_tile_m``): grass, asphalt with white
   edge lines and a dashed centre line, concrete walls, and, with ``props``, crates and

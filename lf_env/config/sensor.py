@@ -24,15 +24,18 @@ class SensorConfig:
     depth noise grows with L^2 and mixes in background once the box is cut; the bearing is
     quantised into ``num_bearing_bins`` classes over the FOV; errors are AR(1)-correlated.
 
-    The defaults are fitted (maximum likelihood per step, see ``perception.fit``) to the
-    real camera pipeline of the pybullet backend (HSV detector, central-box range, the
-    shipped ConvNeXt-style bearing net) in closed loop under the nominal controller:
-    ``python -m perception.analysis --out results/perception_analysis --episodes 30
-    --static 4000``. Notable findings of that fit: range noise grows with L^2 but slowly
-    (the box mean averages many pixels); the net shows little inward bias while the leader
-    is cut inside the FOV, and beyond the edge its estimate saturates at the last bin centre
-    (strongly inward); its closed-loop error autocorrelation is negative (quantisation limit
-    cycles), which an AR(1) cannot express, so the fitted correlation is 0.
+    The defaults are :data:`SENSOR_PRESETS` ``["default"]``: the fit (maximum likelihood
+    per step, ``perception.fit``) of lf-env's default camera pipeline (the learned
+    detector, the two-type bearing network, the median depth of the detection's pixels) on
+    the default camera world (the realistic scene) in closed loop under the nominal
+    controller, ``python -m perception.analysis --pipeline default --preset default``;
+    ``SENSOR_PRESET_PROVENANCE["default"]`` records what it was fitted to. Notable
+    findings of that fit (docs/camera.md): the range noise is small and grows slowly with
+    L^2 (the median of the leader's own pixels); the network shows little inward bias while
+    the leader is cut inside the FOV, but its errors widen once the edge cuts the leader,
+    which the fit expresses as a wide cut noise (``bearing_noise_cut_rad`` about 1 rad at
+    a full cut); its closed-loop error autocorrelation is not positive (quantisation limit
+    cycles), so the fitted correlation is 0.
 
     Attributes:
         leader_half_width_m: Half width of the leader's visible body, metres (ROSbot 2 Pro
@@ -58,17 +61,17 @@ class SensorConfig:
             still gives a detection; below it the estimate is flagged invalid.
     """
 
-    leader_half_width_m: float = 0.11
+    leader_half_width_m: float = 0.09
     num_bearing_bins: int = paper.NUM_BEARING_BINS
-    bearing_noise_rad: float = 0.0079
-    bearing_noise_cut_rad: float = 0.025
-    misclass_prob: float = 0.0
-    misclass_prob_cut: float = 0.137
-    range_noise_m: float = 0.0145
-    range_noise_quad: float = 0.0021
-    range_bias_cut: float = 0.0431
+    bearing_noise_rad: float = 0.0098
+    bearing_noise_cut_rad: float = 1.0583
+    misclass_prob: float = 0.0001
+    misclass_prob_cut: float = 0.0
+    range_noise_m: float = 0.0127
+    range_noise_quad: float = 0.0028
+    range_bias_cut: float = 0.0136
     range_z_depth: bool = False
-    range_bias_m: float = 0.0
+    range_bias_m: float = -0.0062
     correlation: float = 0.0
     heading_noise_rad: float = 0.01
     detect_min_visible: float = 0.01

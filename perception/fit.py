@@ -47,6 +47,19 @@ __all__ = [
 ]
 
 
+#: Starting outlier shares of the fits: the likelihood has a local optimum where a wide
+#: noise explains the gross errors instead (from 0.01 the default pipeline's bearing fit
+#: ends there, 50 nats worse than from 0.001), so each fit starts from both.
+_OUTLIER_STARTS = (0.001, 0.01)
+
+
+def _best_of_starts(nll, starts, options: dict):
+    """Nelder-Mead from each start; the result with the least ``nll``."""
+    runs = [optimize.minimize(nll, np.asarray(s, float), method="Nelder-Mead", options=options)
+            for s in starts]  # fmt: skip
+    return min(runs, key=lambda r: r.fun)
+
+
 def scores(x: np.ndarray, x_hat: np.ndarray) -> np.ndarray:
     """Per-step nonconformity scores ``||x - x_hat||`` (angles wrapped), ``[...]``."""
     d = np.asarray(x, float) - np.asarray(x_hat, float)
@@ -138,16 +151,20 @@ def fit_bearing(
             q = (1.0 - eps) * q[rows, cls] + eps / k
             return -np.sum(np.log(np.maximum(q, 1e-12)))
 
-        start = np.array(
+        res = _best_of_starts(
+            nll,
             [
-                np.log(0.02),
-                np.log(0.05),
-                special.logit(0.05),
-                special.logit(0.2),
-                special.logit(0.01),
-            ]
+                [
+                    np.log(0.02),
+                    np.log(0.05),
+                    special.logit(0.05),
+                    special.logit(0.2),
+                    special.logit(e),
+                ]
+                for e in _OUTLIER_STARTS
+            ],
+            {"maxiter": 4000},
         )
-        res = optimize.minimize(nll, start, method="Nelder-Mead", options={"maxiter": 4000})
         th = res.x
         fit = BearingFit(
             float(w),
@@ -218,11 +235,13 @@ def fit_range(
         normal = np.exp(-0.5 * (r / s) ** 2) / (np.sqrt(2.0 * np.pi) * s)
         return -np.sum(np.log((1.0 - eps) * normal + eps * outlier_density))
 
-    res = optimize.minimize(
+    res = _best_of_starts(
         nll,
-        np.array([np.log(0.01), np.log(0.01), 0.0, float(np.median(raw)), special.logit(0.01)]),
-        method="Nelder-Mead",
-        options={"maxiter": 12000, "xatol": 1e-7, "fatol": 1e-7},
+        [
+            [np.log(0.01), np.log(0.01), 0.0, float(np.median(raw)), special.logit(e)]
+            for e in _OUTLIER_STARTS
+        ],
+        {"maxiter": 12000, "xatol": 1e-7, "fatol": 1e-7},
     )
     a, q, b, c0 = np.exp(res.x[0]), np.exp(res.x[1]), max(res.x[2], 0.0), res.x[3]
     eps = float(special.expit(res.x[4]))

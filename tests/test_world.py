@@ -194,7 +194,8 @@ def test_surrogate_error_is_biased_inward_when_cut():
 
 def test_range_noise_follows_the_quadratic_model():
     """Range std = range_noise_m + range_noise_quad L^2 when the leader is fully visible."""
-    sensor, ss = SensorConfig(range_noise_m=0.01, range_noise_quad=0.01), SafeSetConfig()
+    sensor = SensorConfig(range_noise_m=0.01, range_noise_quad=0.01, range_bias_m=0.0)
+    ss = SafeSetConfig()
     n = 20000
     for dist in (0.6, 1.5, 2.8):
         x = np.column_stack([np.full(n, dist), np.zeros(n), np.zeros(n)])

@@ -559,3 +559,26 @@ def test_analysis_end_to_end(tmp_path):
     from lf_env.config import SensorConfig, replace
 
     replace(SensorConfig(), **res["result"]["sensor_config"])  # valid values
+
+
+def test_box_range_analysis_end_to_end(tmp_path):
+    """``python -m perception.analysis.box_range`` on a few views: its tables, figures, and
+    the realistic scene's box holding more background than the primitive scene's."""
+    import json
+
+    from perception.analysis import box_range
+
+    assert box_range.main(["--out", str(tmp_path), "--n", "40", "--seed", "3"]) == 0
+    record = json.loads((tmp_path / "box_range.json").read_text())
+    scenes = record["scenes"]
+    assert set(scenes) == {"realistic", "primitive"}
+    for table in scenes.values():
+        assert table["views"] == 40 and 0 < table["detected"] <= 40
+        assert set(table["phi"]) == {f"{lo:.2f}-{hi:.2f}" for lo, hi in box_range.PHI_BANDS}
+        whole = table["all"]
+        parts = whole["axis_mean"] + whole["surface_mean"] + whole["background_mean"]
+        assert parts == pytest.approx(whole["error_mean"], abs=1e-9)
+    share = {s: t["all"]["background_fraction_mean"] for s, t in scenes.items()}
+    assert share["realistic"] > share["primitive"]
+    for name in ("box_range.md", "box_range.png", "box_range_frames.png"):
+        assert (tmp_path / name).stat().st_size > 0

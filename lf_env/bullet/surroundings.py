@@ -9,14 +9,15 @@ Two styles (:attr:`lf_env.bullet.config.SceneConfig.style`):
   edge lines and a dashed centre line, concrete walls, and, with ``props``, crates and
   bollards between the track and the walls, trees and brick buildings beyond them.
 
-Every builder returns ``{group: [body ids]}`` and each body's bounding box (the scene makes
-a body transparent for a frame that cannot see it, :class:`lf_env.bullet.scene.Scene`); the
-groups ``ground``, ``track``, ``line`` and ``wall`` are recoloured per episode
-(:meth:`lf_env.bullet.scene.Scene.apply_appearance`), the props keep their colours (the
-lighting still changes). The long bands (track, lines) are cut into pieces of
-:data:`PIECE_QUADS` quads and each tree and bollard is a body of its own, in the order the
-whole would have been drawn, so that what a camera cannot see can be left out; the tiny
-renderer draws triangle by triangle, so the images are those of one body per group.
+Every builder returns a :class:`Built`: the bodies by group and each body's bounding box
+(the scene makes a body transparent for a frame that cannot see it,
+:class:`lf_env.bullet.scene.Scene`); the groups ``ground``, ``track``, ``line`` and ``wall``
+are recoloured per episode (:meth:`lf_env.bullet.scene.Scene.apply_appearance`), the props
+keep their colours (the lighting still changes). The long bands (track, lines) are cut into
+pieces of :data:`PIECE_QUADS` quads and each prop (crate, bollard, trunk, crown, building)
+is a body of its own, in the order the whole would have been drawn, so that what a camera
+cannot see can be left out; the tiny renderer draws triangle by triangle, so the images are
+those of one body per group.
 Geometry is triangulated counter-clockwise seen from outside: the tiny renderer culls back
 faces.
 """

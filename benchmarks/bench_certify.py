@@ -1,7 +1,7 @@
 """The marginal against the PAC conformal rank in the find-certify-inflate procedure.
 
 Run as ``python benchmarks/bench_certify.py [--quick] [--reps N] [--skip-backend]``. Two
-loops, each through :func:`safety_filters.certified_calibration` (four find iterations,
+loops, each through :func:`safety_filters.in_loop.certified_calibration` (four find iterations,
 five inflation steps ``DEFAULT_INFLATIONS`` at confidence 0.95, alpha spent uniformly):
 
 * ``synthetic``: the oscillating loop of ``tests/test_certify.py`` (its group 0 is kept
@@ -103,8 +103,8 @@ def fast_backend(reps: int, find_runs: int, cert_runs: int, worlds: int) -> dict
         collect_calibration_data,
     )
     from safety_filters.closed_loop import run_closed_loop
+    from safety_filters.conformal.certificate import calibration_data
     from safety_filters.in_loop import certified_calibration
-    from safety_filters.closed_loop import calibration_data
 
     venv = gym.make_vec(
         "lf_env:LeaderFollower-v0", num_envs=worlds, vectorization_mode="vector_entry_point"

@@ -1,146 +1,30 @@
-"""Runs of a shielded closed loop: the :class:`Trajectory` record and the vector-env runner.
+"""Certificates of a calibrated shield from runs of its closed loop on a Gymnasium vector env.
 
-A certificate (:mod:`safety_filters.certify`) and a calibration made in its own loop
-(:mod:`safety_filters.in_loop`) both need runs of the loop that uses the shield, recorded
-step by step as the shield saw them: the true state, the estimate, the margin applied and
-the risk group. :func:`run_closed_loop` records them from any Gymnasium vector env whose
-infos carry the true state and the estimate.
+:func:`run_closed_loop` runs the loop under the shield of ``(method, calibration)`` on any
+vector env whose infos carry the true state and the estimate, and records each run as the
+shield saw it (:class:`~safety_filters.conformal.certificate.Trajectory`); :func:`certify`
+turns fresh runs into the shield's :class:`~safety_filters.Certificate`
+(docs/conventions.md §11).
 """
 
 from __future__ import annotations
 
-import numbers
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
 
+from safety_filters.conformal import BarrierScore, Score
+from safety_filters.conformal.certificate import (
+    Certificate,
+    Trajectory,
+    certify_trajectories,
+    check_seed_blocks,
+)
 from safety_filters.wrappers import VectorSafetyFilterWrapper
 
-__all__ = ["Trajectory", "calibration_data", "check_seed_blocks", "run_closed_loop"]
-
-
-@dataclass(frozen=True, eq=False)
-class Trajectory:
-    """One run of a shielded closed loop, as the shield saw it (T control steps).
-
-    Attributes:
-        x_true: ``[T + 1, n]`` true states at the control instants 0..T.
-        x_hat: ``[T + 1, n]`` estimates at the same instants.
-        safe: ``[T + 1]`` bool, the true state is in the safe set.
-        margin: ``[T]`` (one margin for every barrier) or ``[T, n_b]`` (one per barrier): the
-            margin the shield applied to the action it computed from ``x_hat[t]``; +inf
-            where it had no certificate (and stopped), NaN where it applied none (bad input).
-        group: ``[T]`` the calibration's risk group of ``x_hat[t]`` (the shield's report).
-        seed: The run's seed, or None.
-    """
-
-    x_true: np.ndarray
-    x_hat: np.ndarray
-    safe: np.ndarray
-    margin: np.ndarray
-    group: np.ndarray
-    seed: int | None = None
-
-    def __post_init__(self) -> None:
-        x, x_hat = (np.array(a, dtype=float) for a in (self.x_true, self.x_hat))
-        if x.ndim != 2 or x.shape != x_hat.shape or x.shape[0] < 1:
-            raise ValueError(
-                f"x_true and x_hat must be [T + 1, n] arrays of one shape, got {x.shape} and "
-                f"{x_hat.shape}"
-            )
-        if not np.isfinite(x).all():
-            t = int(np.argwhere(~np.isfinite(x))[0, 0])
-            raise ValueError(f"x_true is not finite at step {t}: the true state must be known")
-        steps = x.shape[0] - 1
-        safe = np.array(self.safe)
-        if safe.shape != (steps + 1,) or safe.dtype != bool:
-            raise ValueError(f"safe must be [T + 1] = [{steps + 1}] bools, got {safe.shape}")
-        margin = np.array(self.margin, dtype=float)
-        if margin.shape[:1] != (steps,) or margin.ndim not in (1, 2) or (margin < 0).any():
-            raise ValueError(
-                f"margin must be [T] or [T, n_b] with T = {steps} and values >= 0 (+inf, NaN "
-                f"allowed), got shape {margin.shape}"
-            )
-        group = np.array(self.group)
-        if group.shape != (steps,) or group.dtype.kind not in "iu" or (group < 0).any():
-            raise ValueError(
-                f"group must be [T] = [{steps}] non-negative ints, got {group.shape} "
-                f"({group.dtype})"
-            )
-        if self.seed is not None and (
-            isinstance(self.seed, bool) or not isinstance(self.seed, numbers.Integral)
-        ):
-            raise ValueError(f"seed must be an int or None, got {self.seed!r}")
-        arrays = {"x_true": x, "x_hat": x_hat, "safe": safe, "margin": margin, "group": group}
-        for name, arr in arrays.items():
-            arr.flags.writeable = False
-            object.__setattr__(self, name, arr)
-        object.__setattr__(self, "seed", None if self.seed is None else int(self.seed))
-
-    @property
-    def steps(self) -> int:
-        """T, the control steps of the run."""
-        return self.margin.shape[0]
-
-    @property
-    def cut(self) -> int:
-        """The first instant whose true state is unsafe (T + 1 if none): the data end there."""
-        bad = np.flatnonzero(~self.safe)
-        return int(bad[0]) if bad.size else self.steps + 1
-
-    def calibration_pair(self) -> tuple[np.ndarray, np.ndarray]:
-        """``(x_true, x_hat)`` up to (excluding) the first unsafe state, as calibration data
-        are cut (:func:`~safety_filters.collect_calibration_data`)."""
-        return self.x_true[: self.cut], self.x_hat[: self.cut]
-
-
-def calibration_data(trajectories: Sequence[Trajectory]) -> tuple[list, list]:
-    """The cut ``(trues, ests)`` pairs of runs, ready for a calibration's ``fit``."""
-    trues, ests = [], []
-    for j, tr in enumerate(trajectories):
-        if not isinstance(tr, Trajectory):
-            raise ValueError(f"trajectory {j} must be a Trajectory, got {type(tr).__name__}")
-        x, x_hat = tr.calibration_pair()
-        trues.append(x)
-        ests.append(x_hat)
-    return trues, ests
-
-
-def check_seed_blocks(blocks: Sequence[Sequence[int]], name: str = "seeds") -> list[list[int]]:
-    """Blocks of seeds checked to be fresh runs: ints >= 0, no seed twice in any block.
-
-    Args:
-        blocks: One or more non-empty sequences of seeds.
-        name: What the blocks are, for the message.
-
-    Returns:
-        The blocks as lists of ints.
-
-    Raises:
-        ValueError: an empty block or none at all, a seed that is not an int >= 0, or a
-            seed that appears twice (a repeated seed repeats a run: it is not a fresh one).
-    """
-    out = []
-    for k, block in enumerate(blocks):
-        block = list(block)
-        if not block or any(
-            isinstance(s, bool) or not isinstance(s, numbers.Integral) or s < 0 for s in block
-        ):
-            raise ValueError(f"{name}[{k}] must be a non-empty list of ints >= 0, got {block!r}")
-        out.append([int(s) for s in block])
-    if not out:
-        raise ValueError(f"{name} must hold at least one block of seeds")
-    flat = [s for block in out for s in block]
-    if len(set(flat)) != len(flat):
-        twice = sorted({s for s in flat if flat.count(s) > 1})[:5]
-        raise ValueError(
-            f"{name}: seeds {twice} appear twice; a repeated seed repeats a run, which is "
-            "not a fresh one"
-        )
-    return out
+__all__ = ["certify", "run_closed_loop"]
 
 
 def run_closed_loop(
@@ -236,3 +120,62 @@ def _shielded(env: Any, method: str, calibration: Any, model: Any, shield_kwargs
     if mode != gym.vector.AutoresetMode.NEXT_STEP:
         raise ValueError(f"the env's autoreset mode must be next-step, got {mode!r}")
     return VectorSafetyFilterWrapper(env, method, calibration, model=model, **shield_kwargs)
+
+
+def certify(
+    env: Any,
+    policy: Callable[[np.ndarray], np.ndarray],
+    method: str,
+    calibration: Any,
+    seeds: Sequence[int],
+    *,
+    confidence: float = 0.95,
+    score: Score | None = None,
+    model: Any = None,
+    safe_key: str = "safe",
+    provenance: dict[str, Any] | None = None,
+    **shield_kwargs: Any,
+) -> Certificate:
+    """Certify a calibrated shield in the closed loop that uses it (docs/conventions.md §11).
+
+    Runs ``len(seeds)`` fresh episodes of ``env`` under the shield of
+    ``(method, calibration)`` with ``policy`` as the nominal controller
+    (:func:`run_closed_loop`) and returns :func:`certify_trajectories` of them.
+
+    The certificate and what it guarantees, under which assumption (the runs are i.i.d. runs
+    of ONE closed loop, on seeds disjoint from the calibration's and the test trials'):
+    :func:`~safety_filters.conformal.certificate.certify_trajectories`.
+
+    Args:
+        env: The unshielded Gymnasium vector env (see :func:`run_closed_loop`).
+        policy: The nominal policy ``obs -> action``.
+        method: The shield's method name.
+        calibration: Its calibration (RiskAwareMondrianCP, PerBarrierMondrianCP, GlobalCP).
+        seeds: Distinct fresh seeds, one per run.
+        confidence: 1 - alpha.
+        score: The calibration's score; None builds it (the norm score, or a
+            :class:`~safety_filters.BarrierScore` of the model's barriers).
+        model: The control-affine model (default the env's ``control_affine_model``).
+        safe_key: The info key that says the true state is in the safe set.
+        provenance: Free-form JSON-serialisable context, for the record.
+        **shield_kwargs: Passed to the shield.
+
+    Returns:
+        The :class:`Certificate`.
+    """
+    if score is None and getattr(calibration, "score_", None) == "barrier":
+        found = model or getattr(getattr(env, "unwrapped", env), "control_affine_model", None)
+        if found is None:
+            raise ValueError("a barrier-scored calibration needs score= or model=")
+        score = BarrierScore(found.barriers, found.lipschitz)
+    runs = run_closed_loop(
+        env, policy, method, calibration, seeds, model=model, safe_key=safe_key, **shield_kwargs
+    )
+    return certify_trajectories(
+        runs,
+        calibration,
+        score=score,
+        confidence=confidence,
+        method=method,
+        provenance=provenance,
+    )

@@ -1,23 +1,31 @@
 """A calibration made in the loop it runs: find a fixed point, then certify it along inflations.
 
-The generic algorithm behind a certified method (docs/conventions.md §11), parameterised by
-two callables so that any batched runner plugs in:
+The algorithm behind a certified method (docs/conventions.md §11), parameterised by two
+callables so that any batched runner plugs in:
 
-* ``run(calibration, seeds) -> list[Trajectory]``: the closed loop under the shield of that
-  calibration, one run per seed (e.g. ``functools.partial(run_closed_loop, env, policy,
-  method)``);
-* ``fit(trajectories) -> calibration``: a calibration fitted on runs (e.g. a
-  ``RiskAwareMondrianCP`` on :func:`~safety_filters.closed_loop.calibration_data`).
+* ``run(calibration, seeds) -> runs``: the closed loop under the shield of that
+  calibration, one :class:`~safety_filters.conformal.certificate.Trajectory` per seed (e.g.
+  ``functools.partial(run_closed_loop, env, policy, method)``);
+* ``fit(runs) -> calibration``: a calibration fitted on runs (e.g. a
+  ``RiskAwareMondrianCP`` on :func:`~safety_filters.conformal.certificate.calibration_data`).
+
+A chain of shielded followers is one closed loop with one calibration per follower: pass a
+list of calibrations, and ``run`` returns one list of runs per follower, ``fit`` takes those
+lists and returns one calibration per follower, and a step is certified when every
+follower's certificate is.
 
 :func:`find_calibration` iterates run-and-refit with a monotone update until the margins stop
 moving; :func:`certify_inflations` certifies the result on fresh runs along a fixed sequence
 of inflations with the error spent over the budget; :func:`certified_calibration` does both.
+:func:`with_margins`, :func:`inflate` and :func:`pac_calibration` rebuild a calibration with
+other margins between the steps.
 """
 
 from __future__ import annotations
 
 import math
 import numbers
+import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from fractions import Fraction
@@ -25,11 +33,20 @@ from typing import Any
 
 import numpy as np
 
-from safety_filters.certify import Certificate, certify_trajectories
-from safety_filters.closed_loop import Trajectory, check_seed_blocks
-from safety_filters.conformal import Score
-from safety_filters.conformal.mondrian import _exact_miscoverage
-from safety_filters.recalibrate import calibration_margins, inflate, pac_calibration, with_margins
+from safety_filters.conformal import (
+    ConformalWarning,
+    GlobalCP,
+    PerBarrierMondrianCP,
+    RiskAwareMondrianCP,
+    Score,
+)
+from safety_filters.conformal.certificate import (
+    Certificate,
+    certify_trajectories,
+    check_seed_blocks,
+)
+from safety_filters.conformal.mondrian import SCALE_FLOOR
+from safety_filters.conformal.ranks import exact_rate, kth_smallest, pac_conformal_rank
 
 __all__ = [
     "DEFAULT_INFLATIONS",
@@ -39,13 +56,164 @@ __all__ = [
     "certified_calibration",
     "certify_inflations",
     "find_calibration",
+    "inflate",
+    "pac_calibration",
+    "with_margins",
 ]
 
 #: The inflation factors tried in order, stated in advance (the budget is their number).
 DEFAULT_INFLATIONS = (1.0, 1.1, 1.25, 1.5, 2.0)
 
-RunFn = Callable[[Any, list[int]], Sequence[Trajectory]]
-FitFn = Callable[[Sequence[Trajectory]], Any]
+RunFn = Callable[[Any, list[int]], Sequence]
+FitFn = Callable[[Sequence], Any]
+
+_KINDS = (RiskAwareMondrianCP, PerBarrierMondrianCP, GlobalCP)
+
+
+# -------------------------------------------------------------------- calibration edits
+
+
+def _check_kind(calibration: Any) -> None:
+    if not isinstance(calibration, _KINDS):
+        raise ValueError(
+            "expected a RiskAwareMondrianCP, PerBarrierMondrianCP or GlobalCP calibration (one "
+            f"with per-group targets delta_r), got {type(calibration).__name__}"
+        )
+
+
+def with_margins(calibration: Any, margins: Any, *, source: dict | None = None) -> Any:
+    """A calibration of the same kind and settings that applies ``margins`` instead.
+
+    Args:
+        calibration: A fitted RiskAwareMondrianCP, PerBarrierMondrianCP or GlobalCP.
+        margins: The new margins, shaped like its ``margins_``, >= 0, +inf allowed (for a
+            PerBarrierMondrianCP a row is all finite or all +inf).
+        source: The new calibration's provenance (default the old one's).
+
+    Returns:
+        A new calibration built from quantiles (thresholds, targets, buffer, score, counts
+        and provenance kept; no scores, no certificate). Its warnings about infinite groups
+        are not repeated.
+
+    Raises:
+        ValueError: another kind of calibration, or margins of the wrong shape or sign.
+    """
+    _check_kind(calibration)
+    old = calibration.margins_
+    m = np.array(margins, dtype=float)
+    if m.shape != old.shape or np.isnan(m).any() or (m < 0).any():
+        raise ValueError(f"margins must be {old.shape} values >= 0 (+inf allowed), got {m!r}")
+    cp = calibration
+    source = cp.source_ if source is None else source
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ConformalWarning)
+        if isinstance(cp, PerBarrierMondrianCP):
+            inf_rows = np.isinf(m).any(axis=1)
+            if (np.isinf(m).all(axis=1) != inf_rows).any():
+                raise ValueError(f"a per-barrier row must be all finite or all +inf, got {m!r}")
+            # Quantile 1 and the margins as scales reproduce them exactly (a zero margin is
+            # floored at SCALE_FLOOR, never lowered).
+            q = np.where(inf_rows, math.inf, 1.0)
+            scales = np.where(inf_rows[:, None], 1.0, np.maximum(m, SCALE_FLOOR))
+            return PerBarrierMondrianCP.from_quantiles(
+                cp.thresholds, cp.miscoverage, q, scales, cp.buffer, cp.counts_,
+                cp.scale_counts_, source=source,
+            )  # fmt: skip
+        if isinstance(cp, RiskAwareMondrianCP):
+            return RiskAwareMondrianCP.from_quantiles(
+                cp.thresholds, cp.miscoverage, m, cp.buffer, cp.counts_, score=cp.score_,
+                source=source,
+            )  # fmt: skip
+        return GlobalCP.from_quantile(
+            cp.miscoverage, float(m[0]), cp.count_, group=cp.calibration_group_,
+            thresholds=cp.calibration_thresholds_, score=cp.score_, source=source,
+        )  # fmt: skip
+
+
+def inflate(calibration: Any, factor: float) -> Any:
+    """The calibration with every margin multiplied by ``factor`` >= 1 (+inf stays +inf)."""
+    if (
+        isinstance(factor, bool)
+        or not isinstance(factor, numbers.Real)
+        or not (math.isfinite(factor) and factor >= 1)
+    ):
+        raise ValueError(f"an inflation factor must be a finite number >= 1, got {factor!r}")
+    _check_kind(calibration)
+    return with_margins(calibration, calibration.margins_ * float(factor))
+
+
+def pac_calibration(calibration: Any, confidence: float) -> Any:
+    """The calibration re-ranked with the PAC rank
+    (:func:`~safety_filters.conformal.ranks.pac_conformal_rank`).
+
+    Group r's quantile becomes the k-th smallest of its scores with
+    ``k = pac_conformal_rank(n_r, delta_r, confidence)`` instead of the marginal rank: with
+    probability >= ``confidence`` over the calibration runs, its coverage of a fresh run of
+    the same loop is at least ``1 - delta_r`` (for a PerBarrierMondrianCP, of the normalised
+    score, given its scale half).
+
+    Args:
+        calibration: A calibration fitted on scores (``scores_`` set).
+        confidence: The probability over the calibration draw, in (0, 1).
+
+    Returns:
+        A new calibration of the same kind; its ``source_`` records the rank.
+    """
+    _check_kind(calibration)
+    scores = calibration.scores_
+    if scores is None:
+        raise ValueError(
+            "pac_calibration needs a calibration fitted on scores (scores_ is None: it was "
+            "built from quantiles)"
+        )
+    cp = calibration
+    source = {**(cp.source_ or {}), "rank": "pac", "pac_confidence": float(confidence)}
+    if isinstance(cp, GlobalCP):
+        s = np.asarray(scores)
+        k = pac_conformal_rank(s.size, cp.miscoverage, confidence)
+        return with_margins(cp, [kth_smallest(s, k)], source=source)
+    q = np.array(
+        [
+            kth_smallest(s, pac_conformal_rank(s.size, d, confidence))
+            for s, d in zip(scores, cp.miscoverage, strict=True)
+        ]
+    )
+    if isinstance(cp, PerBarrierMondrianCP):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", ConformalWarning)
+            return PerBarrierMondrianCP.from_quantiles(
+                cp.thresholds, cp.miscoverage, q, cp.scales_, cp.buffer, cp.counts_,
+                cp.scale_counts_, source=source,
+            )  # fmt: skip
+    return with_margins(cp, q, source=source)
+
+
+# -------------------------------------------------------------- one or several followers
+
+
+def _agents(calibration: Any, name: str) -> tuple[list, bool]:
+    """The calibrations of the shielded followers, and whether a list was given."""
+    if isinstance(calibration, list | tuple):
+        if not calibration:
+            raise ValueError(f"{name} must be a calibration or a non-empty list (one per follower)")
+        for c in calibration:
+            _check_kind(c)
+        return list(calibration), True
+    _check_kind(calibration)
+    return [calibration], False
+
+
+def _margins(calibrations: list) -> np.ndarray:
+    """``[A, R]`` (or ``[A, R, n_b]``) margins of A followers' calibrations."""
+    return np.stack([c.margins_ for c in calibrations])
+
+
+def _as_given(items: list, multi: bool) -> Any:
+    """A list of per-follower items as the caller gave the calibrations (one, or a list)."""
+    return list(items) if multi else items[0]
+
+
+# --------------------------------------------------------------------------- find stage
 
 
 @dataclass(frozen=True)
@@ -53,10 +221,11 @@ class FindResult:
     """The outcome of :func:`find_calibration`.
 
     Attributes:
-        calibration: The last calibration.
+        calibration: The last calibration (a list, one per follower, if a list was given).
         converged: The margins stopped moving before the iterations ran out.
         iterations: Run-and-refit iterations done.
-        margins: The margins in force: the initial ones, then after each iteration.
+        margins: The margins in force: the initial ones, then after each iteration (with a
+            leading follower axis if a list was given).
         fitted: The margins each iteration's fit gave (before the update).
         update: ``"monotone"`` or ``"naive"``.
     """
@@ -110,7 +279,8 @@ def find_calibration(
     Args:
         run: ``run(calibration, seeds) -> runs``.
         fit: ``fit(runs) -> calibration`` of the same kind as ``initial``.
-        initial: The starting calibration (e.g. fitted on another loop's runs).
+        initial: The starting calibration (e.g. fitted on another loop's runs), or a list
+            of them, one per follower.
         seed_blocks: K blocks of fresh seeds, one per iteration, no seed twice.
         update: ``"monotone"`` or ``"naive"``.
         rtol: The relative tolerance of "stopped moving", >= 0.
@@ -123,31 +293,44 @@ def find_calibration(
     if isinstance(rtol, bool) or not isinstance(rtol, numbers.Real) or not rtol >= 0:
         raise ValueError(f"rtol must be a number >= 0, got {rtol!r}")
     blocks = check_seed_blocks(seed_blocks, "seed_blocks")
-    current = initial
-    history = [calibration_margins(initial)]
+    current, multi = _agents(initial, "initial")
+    kinds = [type(c) for c in current]
+    history = [_margins(current)]
     fitted_history = []
     converged = False
     for seeds in blocks:
-        fitted = fit(run(current, seeds))
-        if type(fitted) is not type(initial):
-            raise ValueError(
-                f"fit returned a {type(fitted).__name__}, expected a {type(initial).__name__}"
-            )
-        new = calibration_margins(fitted)
+        fitted = fit(run(_as_given(current, multi), seeds))
+        fitted = list(fitted) if multi else [fitted]
+        if [type(f) for f in fitted] != kinds:
+            got = ", ".join(type(f).__name__ for f in fitted)
+            want = ", ".join(k.__name__ for k in kinds)
+            raise ValueError(f"fit returned a {got}, expected a {want}")
+        new = _margins(fitted)
         fitted_history.append(new)
         if update == "monotone":
             # The initial calibration comes from another loop: it only fills a group the
             # first fit leaves infinite, it is not a floor.
             merged = _monotone(history[-1], new, floor=len(fitted_history) > 1)
-            fitted = with_margins(fitted, merged)
+            fitted = [with_margins(f, m) for f, m in zip(fitted, merged, strict=True)]
         current = fitted
-        history.append(calibration_margins(current))
+        history.append(_margins(current))
         if not _moved(history[-2], history[-1], rtol):
             converged = True
             break
+    if not multi:
+        history = [h[0] for h in history]
+        fitted_history = [f[0] for f in fitted_history]
     return FindResult(
-        current, converged, len(fitted_history), tuple(history), tuple(fitted_history), update
+        _as_given(current, multi),
+        converged,
+        len(fitted_history),
+        tuple(history),
+        tuple(fitted_history),
+        update,
     )
+
+
+# ------------------------------------------------------------------------ certify stage
 
 
 @dataclass(frozen=True)
@@ -155,10 +338,13 @@ class InflationSearch:
     """The outcome of :func:`certify_inflations`.
 
     Attributes:
-        calibration: The first certified inflated calibration, or None.
-        certificate: Its certificate, or None.
+        calibration: The first certified inflated calibration (a list, one per follower, if
+            a list was given), carrying its certificate; None if none was certified.
+        certificate: Its certificate (a tuple, one per follower), or None.
         step: Its 1-based step in the sequence, or None (not certified within the budget).
         factor: Its inflation factor, or None.
+        candidates: The calibration of every step tried, in order, each carrying its
+            certificate (the last one is the largest inflation tried).
         certificates: The certificate of every step tried, in order.
         inflations: The sequence (its length is the budget).
         confidence: 1 - alpha of the selected certificate (the whole procedure's).
@@ -166,10 +352,11 @@ class InflationSearch:
     """
 
     calibration: Any
-    certificate: Certificate | None
+    certificate: Certificate | tuple[Certificate, ...] | None
     step: int | None
     factor: float | None
-    certificates: tuple[Certificate, ...]
+    candidates: tuple
+    certificates: tuple
     inflations: tuple[float, ...]
     confidence: float
     step_confidences: tuple[float, ...]
@@ -193,12 +380,12 @@ class InflationSearch:
 def _spent(confidence: float, weights: Sequence[float] | None, steps: int) -> list[float]:
     """Per-step confidences ``1 - alpha w_j`` with ``sum w_j <= 1``, rounded up to a decimal
     (so each step spends at most its share, exactly)."""
-    alpha = 1 - _exact_miscoverage(confidence, name="confidence")
+    alpha = 1 - exact_rate(confidence, name="confidence")
     if weights is None:
         shares = [Fraction(1, steps)] * steps
     else:
         shares = [
-            Fraction(1) if w == 1 else _exact_miscoverage(w, name=f"spending[{j}]")
+            Fraction(1) if w == 1 else exact_rate(w, name=f"spending[{j}]")
             for j, w in enumerate(weights)
         ]
         if len(shares) != steps or sum(shares) > 1:
@@ -209,7 +396,7 @@ def _spent(confidence: float, weights: Sequence[float] | None, steps: int) -> li
     for share in shares:
         target = 1 - alpha * share
         value = float(target)
-        while _exact_miscoverage(value) < target:
+        while exact_rate(value) < target:
             value = math.nextafter(value, 1.0)
         out.append(value)
     return out
@@ -229,9 +416,11 @@ def certify_inflations(
     """Certify ``calibration`` on fresh runs, inflating it along a fixed sequence until certified.
 
     Step j (1-based) runs the loop under ``inflate(calibration, inflations[j - 1])`` on
-    ``seed_blocks[j - 1]`` and certifies it (:func:`~safety_filters.certify.certify_trajectories`)
-    at confidence ``1 - alpha_j``, ``alpha_j = alpha w_j`` (uniform ``w_j = 1/J`` by
-    default, J the budget); it stops at the first certified step.
+    ``seed_blocks[j - 1]`` and certifies it
+    (:func:`~safety_filters.conformal.certificate.certify_trajectories`) at confidence
+    ``1 - alpha_j``, ``alpha_j = alpha w_j`` (uniform ``w_j = 1/J`` by default, J the
+    budget); it stops at the first certified step. With one calibration per follower, a
+    step is certified when every follower's certificate is.
 
     Why the selected certificate keeps confidence 1 - alpha. Let H_j be "the shield of step
     j has some group with exceedance rate above its target" and ĵ the step selected. A
@@ -245,12 +434,14 @@ def certify_inflations(
 
     Args:
         run: ``run(calibration, seeds) -> runs``.
-        calibration: The calibration to certify (fixed before these runs).
+        calibration: The calibration to certify (fixed before these runs), or a list of
+            them, one per follower.
         seed_blocks: One block of fresh seeds per inflation step (exactly J blocks).
         inflations: J increasing factors >= 1, stated in advance.
         confidence: 1 - alpha of the selected certificate.
         spending: J weights w_j of alpha (summing to at most 1); None: uniform.
-        score: The calibration's score (see :func:`certify_trajectories`).
+        score: The calibration's score (see
+            :func:`~safety_filters.conformal.certificate.certify_trajectories`).
         method: The shield's method name, for the record.
 
     Returns:
@@ -270,10 +461,12 @@ def certify_inflations(
             f"one block of seeds per inflation step: {len(factors)} inflations, "
             f"{len(blocks)} blocks"
         )
+    found, multi = _agents(calibration, "calibration")
     levels = _spent(confidence, spending, len(factors))
-    certificates = []
+    candidates, certificates = [], []
     for j, (factor, seeds, level) in enumerate(zip(factors, blocks, levels, strict=True)):
-        candidate = inflate(calibration, factor)
+        step = [inflate(c, factor) for c in found]
+        runs = run(_as_given(step, multi), seeds)
         provenance = {
             "inflation": factor,
             "step": j + 1,
@@ -281,36 +474,35 @@ def certify_inflations(
             "step_confidence": level,
             "procedure_confidence": float(confidence),
         }
-        cert = certify_trajectories(
-            run(candidate, seeds),
-            candidate,
-            score=score,
-            confidence=level,
-            method=method,
-            provenance=provenance,
-        )
-        certificates.append(cert)
-        if cert.certified:
-            return InflationSearch(
+        certs = [
+            certify_trajectories(
+                agent_runs,
                 candidate,
-                cert,
-                j + 1,
-                factor,
-                tuple(certificates),
-                tuple(factors),
-                float(confidence),
-                tuple(levels),
+                score=score,
+                confidence=level,
+                method=method,
+                provenance={**provenance, "follower": a + 1} if multi else provenance,
             )
+            for a, (agent_runs, candidate) in enumerate(
+                zip(runs if multi else [runs], step, strict=True)
+            )
+        ]
+        for candidate, cert in zip(step, certs, strict=True):
+            candidate.set_certificate(cert)
+        candidates.append(_as_given(step, multi))
+        certificates.append(tuple(certs) if multi else certs[0])
+        if all(c.certified for c in certs):
+            return InflationSearch(
+                candidates[-1], certificates[-1], j + 1, factor, tuple(candidates),
+                tuple(certificates), tuple(factors), float(confidence), tuple(levels),
+            )  # fmt: skip
     return InflationSearch(
-        None,
-        None,
-        None,
-        None,
-        tuple(certificates),
-        tuple(factors),
-        float(confidence),
-        tuple(levels),
-    )
+        None, None, None, None, tuple(candidates), tuple(certificates), tuple(factors),
+        float(confidence), tuple(levels),
+    )  # fmt: skip
+
+
+# -------------------------------------------------------------------- the whole procedure
 
 
 @dataclass(frozen=True)
@@ -334,7 +526,7 @@ class CertifiedCalibration:
 
     @property
     def calibration(self) -> Any:
-        """The certified calibration, or None."""
+        """The certified calibration (carrying its certificate), or None."""
         return self.search.calibration
 
 
@@ -379,7 +571,16 @@ def certified_calibration(
     if rank not in ("marginal", "pac"):
         raise ValueError(f"rank must be 'marginal' or 'pac', got {rank!r}")
     check_seed_blocks([*find_seeds, *certify_seeds], "find_seeds + certify_seeds")
-    refit = fit if rank == "marginal" else (lambda runs: pac_calibration(fit(runs), pac_confidence))
+    multi = isinstance(initial, list | tuple)
+
+    def refit(runs: Sequence) -> Any:
+        fitted = fit(runs)
+        if rank == "marginal":
+            return fitted
+        if multi:
+            return [pac_calibration(f, pac_confidence) for f in fitted]
+        return pac_calibration(fitted, pac_confidence)
+
     found = find_calibration(run, refit, initial, find_seeds, update=update, rtol=rtol)
     search = certify_inflations(
         run,

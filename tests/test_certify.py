@@ -34,25 +34,32 @@ from safety_filters import (
     VectorSafetyFilterWrapper,
     certify,
     collect_calibration_data,
+    load_calibration,
 )
-from safety_filters.binomial import (
+from safety_filters.closed_loop import run_closed_loop
+from safety_filters.conformal import CalibrationFileError, conformal_rank
+from safety_filters.conformal.certificate import (
+    CertificateFileError,
+    Trajectory,
+    calibration_data,
+    certify_trajectories,
+    check_seed_blocks,
+)
+from safety_filters.conformal.ranks import (
     clopper_pearson_lower,
     clopper_pearson_upper,
     max_certified_exceedances,
     min_certification_size,
     pac_conformal_rank,
 )
-from safety_filters.certificate import CertificateFileError
-from safety_filters.certify import certify_trajectories
-from safety_filters.closed_loop import (
-    Trajectory,
-    calibration_data,
-    check_seed_blocks,
-    run_closed_loop,
+from safety_filters.in_loop import (
+    certified_calibration,
+    certify_inflations,
+    find_calibration,
+    inflate,
+    pac_calibration,
+    with_margins,
 )
-from safety_filters.conformal import conformal_rank
-from safety_filters.in_loop import certified_calibration, certify_inflations, find_calibration
-from safety_filters.recalibrate import calibration_margins, inflate, pac_calibration, with_margins
 
 TAU = (0.1, 0.45)
 DELTAS = (0.01, 0.10, 0.45)
@@ -200,7 +207,7 @@ def synthetic_run(law: Law, calibration, seeds) -> list[Trajectory]:
     the step in its group, the norm score is the error. The final state repeats the last
     step (it has no margin), so calibration data and certification see the same visits.
     """
-    q = calibration_margins(calibration)
+    q = calibration.margins_
     pi, sigma = law.visit(q), law.scale(q)
     applied, _ = calibration.margin(CENTRES)  # [3] the margin at each group's risk
     groups = calibration.group(CENTRES)
@@ -453,6 +460,44 @@ def test_certificate_json_round_trip_and_atomic_file(tmp_path):
     assert json.loads(path.read_text())["margins"][1] == "inf"
 
 
+def test_a_calibration_carries_its_certificate_through_its_file(tmp_path):
+    cert, cal = _a_certificate()
+    assert cal.certificate_ is None
+    assert cal.set_certificate(cert) is cal and cal.certificate_ is cert
+    path = tmp_path / "cal.json"
+    cal.save(path)
+    loaded = load_calibration(path)
+    assert loaded.certificate_ == cert and cert.matches(loaded)
+    # a calibration rebuilt with other margins does not keep it; one of others is refused
+    assert inflate(cal, 1.1).certificate_ is None
+    with pytest.raises(
+        ValueError, match=r"of another calibration: .* margins \[0\.02, inf, 0\.04\]"
+    ):
+        inflate(cal, 1.1).set_certificate(cert)
+    with pytest.raises(ValueError, match="must be a Certificate or None, got dict"):
+        cal.set_certificate(cert.to_dict())
+    # a file whose certificate does not belong to its margins, or is tampered, is refused
+    raw = json.loads(path.read_text())
+    raw["quantiles"][0] = 0.03
+    path.write_text(json.dumps(raw))
+    with pytest.raises(
+        CalibrationFileError, match="its certificate: the certificate is of another"
+    ):
+        load_calibration(path)
+    raw = json.loads(path.read_text())
+    raw["quantiles"][0] = 0.02
+    raw["certificate"]["certified"] = not cert.certified
+    path.write_text(json.dumps(raw))
+    with pytest.raises(CalibrationFileError, match="its certificate: inconsistent certificate"):
+        load_calibration(path)
+    # a file without the key (written before certificates existed) loads without one
+    del raw["certificate"]
+    path.write_text(json.dumps(raw))
+    assert load_calibration(path).certificate_ is None
+    cal.set_certificate(None)
+    assert cal.certificate_ is None
+
+
 def test_a_bad_certificate_file_is_rejected_with_a_clear_error(tmp_path):
     cert, _ = _a_certificate()
     path = tmp_path / "c.json"
@@ -485,7 +530,7 @@ def test_with_margins_inflate_and_pac_keep_the_kind_and_settings():
         synthetic_run(constant_law([1.0] * 3, [0.01, 0.02, 0.05]), quantiles([0.1] * 3), range(200))
     )
     big = inflate(cal, 1.5)
-    np.testing.assert_array_equal(calibration_margins(big), cal.quantiles_ * 1.5)
+    np.testing.assert_array_equal(big.margins_, cal.quantiles_ * 1.5)
     assert (big.thresholds, big.miscoverage, big.buffer) == (
         cal.thresholds,
         cal.miscoverage,
@@ -510,7 +555,7 @@ def test_with_margins_inflate_and_pac_keep_the_kind_and_settings():
             TAU, DELTAS, [np.inf, 2.0, 1.0], [[1, 1], [0.1, 0.2], [0.3, 0.4]], BUFFER
         )
     np.testing.assert_array_equal(
-        calibration_margins(with_margins(pb, [[np.inf] * 2, [0.5, 0.6], [0.3, 0.0]])),
+        with_margins(pb, [[np.inf] * 2, [0.5, 0.6], [0.3, 0.0]]).margins_,
         [[np.inf] * 2, [0.5, 0.6], [0.3, 1e-12]],
     )
     with pytest.raises(ValueError, match="all finite or all \\+inf"):
@@ -625,8 +670,8 @@ def test_find_certify_inflate_certifies_a_valid_loop_and_records_its_steps():
     alphas = [1 - Fraction(repr(c)) for c in search.step_confidences]
     assert sum(alphas) <= Fraction(1, 10) and all(a == Fraction(1, 50) for a in alphas)
     np.testing.assert_allclose(
-        calibration_margins(search.calibration),
-        calibration_margins(out.found.calibration) * search.factor,
+        search.calibration.margins_,
+        out.found.calibration.margins_ * search.factor,
     )
     pac = _procedure(oscillating_law(), 0, 300, 500, 0.9, rank="pac")
     assert pac.rank == "pac" and pac.found.calibration.source_["rank"] == "pac"

@@ -140,6 +140,7 @@ READERS: dict[str, Callable[[Any, str], Any]] = {
     "calibration_thresholds": _numbers_or_null,
     "scales": _matrix,
     "scale_counts": _counts,
+    "certificate": _object_or_null,
 }
 _COMMON = (
     "kind", "score", "thresholds", "miscoverage", "buffer", "quantiles", "counts",

@@ -1,5 +1,6 @@
-"""Mondrian conformal calibration: exact ranks, the risk groups, trajectory scores, the smooth
-margin, and the calibrations over one engine (docs/conventions.md §4-5).
+"""Mondrian conformal calibration: the risk groups, trajectory scores, the smooth margin, and
+the calibrations over one engine (docs/conventions.md §4-5). The exact ranks are in
+:mod:`~safety_filters.conformal.ranks`.
 
 The risk h = min_l h_l(x_hat) is cut by thresholds tau_1 < ... < tau_{R-1} into R groups,
 numbered from 0 (highest risk, every estimate outside the safe set included); a value exactly
@@ -20,17 +21,24 @@ import sys
 import warnings
 from collections.abc import Callable, Sequence
 from decimal import Decimal
-from fractions import Fraction
 from pathlib import Path
 from typing import Any, ClassVar, Protocol, TypeVar, runtime_checkable
 
 import numpy as np
 from numpy.typing import ArrayLike
 
+from safety_filters.conformal.certificate import Certificate
 from safety_filters.conformal.io import (
     CalibrationFileError,
     read_calibration_file,
     write_calibration_file,
+)
+from safety_filters.conformal.ranks import (
+    check_count,
+    conformal_rank,
+    exact_rate,
+    kth_smallest,
+    min_calibration_size,
 )
 from safety_filters.conformal.scores import SCORE_NAMES, BarrierScore, NormScore, Score
 
@@ -44,9 +52,7 @@ __all__ = [
     "ZeroMargin",
     "check_compatible",
     "conformal_quantile",
-    "conformal_rank",
     "load_calibration",
-    "min_calibration_size",
     "risk_group",
     "smooth_margin",
     "trajectory_scores",
@@ -75,85 +81,7 @@ def _warn(message: str) -> None:
     warnings.warn(message, ConformalWarning, stacklevel=level)
 
 
-# --------------------------------------------------------------------------- exact ranks
-
-
-def _exact_miscoverage(miscoverage: Any, name: str = "miscoverage") -> Fraction:
-    """The miscoverage as an exact fraction of its decimal spelling, checked to be in (0, 1).
-
-    A float is read through its shortest round-trip decimal (``repr``), so ``0.44`` becomes
-    ``44/100`` and not the binary double ``0.440000000000000002220...``.
-    """
-    if isinstance(miscoverage, bool) or not isinstance(miscoverage, numbers.Real | Decimal):
-        raise ValueError(
-            f"{name} must be a real number in the open interval (0, 1), got {miscoverage!r} "
-            f"({type(miscoverage).__name__})"
-        )
-    if isinstance(miscoverage, numbers.Rational):
-        frac = Fraction(int(miscoverage.numerator), int(miscoverage.denominator))
-    elif isinstance(miscoverage, Decimal):
-        if not miscoverage.is_finite():
-            raise ValueError(f"{name} must be in the open interval (0, 1), got {miscoverage!r}")
-        frac = Fraction(miscoverage)
-    else:
-        value = float(miscoverage)
-        if not math.isfinite(value):
-            raise ValueError(f"{name} must be in the open interval (0, 1), got {miscoverage!r}")
-        frac = Fraction(repr(value))
-    if not 0 < frac < 1:
-        raise ValueError(f"{name} must be in the open interval (0, 1), got {miscoverage!r}")
-    return frac
-
-
-def _check_count(n: Any, name: str = "n") -> int:
-    if isinstance(n, bool) or not isinstance(n, numbers.Integral):
-        raise ValueError(f"{name} must be a non-negative integer, got {n!r} ({type(n).__name__})")
-    if n < 0:
-        raise ValueError(f"{name} must be a non-negative integer, got {n!r}")
-    return int(n)
-
-
-def conformal_rank(n: int, miscoverage: float) -> int:
-    """The split-conformal rank ``k = ceil((n + 1)(1 - delta))``, computed exactly.
-
-    The product is formed in rational arithmetic from the decimal spelling of ``delta``. In
-    floating point the rank is one off in thousands of ordinary cases: for ``n = 24`` and
-    ``delta = 0.44``, ``25 * (1 - 0.44)`` evaluates to ``14.000000000000002`` and its ceiling
-    to 15, while the exact value is ``25 * 56/100 = 14``.
-
-    Args:
-        n: Number of calibration scores, ``n >= 0``.
-        miscoverage: delta in (0, 1); a float, ``Fraction`` or ``Decimal``.
-
-    Returns:
-        The 1-indexed rank k, ``1 <= k <= n + 1``; ``k > n`` means no finite quantile.
-
-    Raises:
-        ValueError: n is not a non-negative integer or delta is not in (0, 1).
-    """
-    n = _check_count(n)
-    return math.ceil((n + 1) * (1 - _exact_miscoverage(miscoverage)))
-
-
-def min_calibration_size(miscoverage: float) -> int:
-    """Smallest n for which ``conformal_rank(n, delta) <= n`` (a finite quantile exists).
-
-    ``ceil((n + 1)(1 - delta)) <= n`` iff ``n >= 1/delta - 1``, evaluated exactly (99 for
-    delta = 0.01, 9 for 0.1, 2 for 0.45).
-
-    Args:
-        miscoverage: delta in (0, 1).
-
-    Returns:
-        The minimal calibration-set size, at least 1.
-    """
-    return max(1, math.ceil(1 / _exact_miscoverage(miscoverage) - 1))
-
-
-def _kth_smallest(scores: np.ndarray, k: int) -> float:
-    if k > scores.size:
-        return math.inf
-    return float(np.partition(scores, k - 1)[k - 1])
+# ---------------------------------------------------------------------- the quantile
 
 
 def conformal_quantile(scores: ArrayLike, miscoverage: float) -> float:
@@ -185,7 +113,7 @@ def conformal_quantile(scores: ArrayLike, miscoverage: float) -> float:
             f"rank k={k} > n={arr.size}; a finite quantile needs at least "
             f"{min_calibration_size(miscoverage)} scores"
         )
-    return _kth_smallest(arr, k)
+    return kth_smallest(arr, k)
 
 
 # --------------------------------------------------------------------------- risk groups
@@ -629,7 +557,7 @@ def _check_deltas(miscoverage: Any, n_groups: int) -> tuple[float, ...]:
                 f"(len(thresholds) + 1), got {len(deltas)}"
             )
     for r, d in enumerate(deltas):
-        _exact_miscoverage(d, name="miscoverage" if n_groups == 1 else f"miscoverage[{r}]")
+        exact_rate(d, name="miscoverage" if n_groups == 1 else f"miscoverage[{r}]")
     return tuple(float(d) for d in deltas)
 
 
@@ -644,6 +572,13 @@ def _check_group(group: Any, tau: tuple[float, ...] | None) -> int | None:
     if not 0 <= group <= len(tau):
         raise ValueError(f"group must be in 0..{len(tau)} for these thresholds, got {group}")
     return int(group)
+
+
+def _margin_text(margins: Any) -> str:
+    """Margins (nested lists of numbers) to 4 significant digits, for a message."""
+    if isinstance(margins, list | tuple):
+        return "[" + ", ".join(_margin_text(m) for m in margins) + "]"
+    return f"{margins:.4g}"
 
 
 def _rates(visits: np.ndarray, covered: np.ndarray) -> np.ndarray:
@@ -688,11 +623,50 @@ class _MondrianCP(MarginSource):
         self.report_: dict[str, Any] = {}
         self.source_: dict[str, Any] | None = None
         self.created_: str | None = None
+        self.certificate_: Certificate | None = None
 
     @property
     def n_groups(self) -> int:
         """Number of risk groups R."""
         return self._tau.size + 1
+
+    @property
+    def margins_(self) -> np.ndarray:
+        """The margins the calibration applies, one row per risk group: ``[R]``, or
+        ``[R, n_b]`` for a margin per barrier (a copy; +inf where no certificate exists).
+
+        Raises:
+            RuntimeError: not calibrated yet.
+        """
+        return np.array(self._require_fitted(), dtype=float)
+
+    def set_certificate(self, certificate: Certificate | None) -> _MondrianCP:
+        """Carry ``certificate``, a closed-loop certificate of exactly this calibration (or
+        drop it with None); it is saved and loaded with the calibration.
+
+        Returns:
+            self.
+
+        Raises:
+            ValueError: not a :class:`~safety_filters.Certificate`, or one of another
+                calibration (kind, score, thresholds or margins differ).
+        """
+        if certificate is not None:
+            if not isinstance(certificate, Certificate):
+                raise ValueError(
+                    f"certificate must be a Certificate or None, got {type(certificate).__name__}"
+                )
+            if not certificate.matches(self):
+                raise ValueError(
+                    f"the certificate is of another calibration: it certifies a "
+                    f"{certificate.kind!r} calibration with the {certificate.score!r} score, "
+                    f"thresholds {list(certificate.thresholds)} and margins "
+                    f"{_margin_text(certificate.margins)}; this one is a {self.kind!r} with "
+                    f"the {self.score_!r} score, thresholds {list(self.thresholds)} and margins "
+                    f"{_margin_text(self.margins_.tolist())}"
+                )
+        self.certificate_ = certificate
+        return self
 
     def _require_fitted(self) -> np.ndarray:
         if self._table is None:
@@ -709,13 +683,13 @@ class _MondrianCP(MarginSource):
             raise ValueError(
                 f"{name} must have one entry per group: expected {self.n_groups}, got {len(counts)}"
             )
-        return np.array([_check_count(c, f"{name}[{r}]") for r, c in enumerate(counts)])
+        return np.array([check_count(c, f"{name}[{r}]") for r, c in enumerate(counts)])
 
     def _group_quantiles(self, scores: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
         """``[R]`` exact-rank conformal quantiles (eq:quantile) and counts of R score arrays."""
         quantiles = np.array(
             [
-                _kth_smallest(s, conformal_rank(s.size, d))
+                kth_smallest(s, conformal_rank(s.size, d))
                 for s, d in zip(scores, self._deltas, strict=True)
             ]
         )
@@ -827,7 +801,7 @@ class _MondrianCP(MarginSource):
         v = np.unique(v)
         if v.min() < 0 or v.max() >= self.n_groups:
             raise ValueError(f"visited_groups must be in 0..{self.n_groups - 1}, got {v.tolist()}")
-        return float(1 - sum(_exact_miscoverage(self._deltas[int(r)]) for r in v))
+        return float(1 - sum(exact_rate(self._deltas[int(r)]) for r in v))
 
     def _coverage(
         self,
@@ -866,6 +840,7 @@ class _MondrianCP(MarginSource):
             "min_n_for_finite": [int(m) for m in self._min_n],
             "source": self.source_,
             "created": self.created_,
+            "certificate": None if self.certificate_ is None else self.certificate_.to_dict(),
         }
         for key, attr in self._file_keys:
             value = getattr(self, attr)
@@ -914,6 +889,8 @@ class RiskAwareMondrianCP(_MondrianCP):
             pairs ``[r, r + 1]`` with ``q_{r+1} > q_r``) and the warning messages.
         source_: Provenance metadata given to fit, or ``None``.
         created_: ISO-8601 UTC time the calibration was made.
+        certificate_: The closed-loop :class:`~safety_filters.Certificate` it carries
+            (:meth:`set_certificate`), or None.
     """
 
     kind = "risk_aware_mondrian"
@@ -1078,7 +1055,7 @@ class PerBarrierMondrianCP(_MondrianCP):
         report_: dict with ``empty_groups`` (no calibration-half data), ``infinite_groups``,
             ``non_monotone`` (``[l, r, r + 1]`` with ``q[r + 1, l] > q[r, l]``),
             ``scale_fallback_groups``, ``floored_scales`` (``[r, l]``) and the warnings.
-        source_, created_: As for :class:`RiskAwareMondrianCP`.
+        source_, created_, certificate_: As for :class:`RiskAwareMondrianCP`.
     """
 
     kind = "per_barrier_mondrian"
@@ -1144,7 +1121,7 @@ class PerBarrierMondrianCP(_MondrianCP):
         for r, delta in enumerate(self._deltas):
             data = maxima[visited[:, r], r] if counts[r] else pooled
             if data.shape[0]:
-                k = math.ceil(data.shape[0] * (1 - _exact_miscoverage(delta)))
+                k = math.ceil(data.shape[0] * (1 - exact_rate(delta)))
                 scales[r] = np.partition(data, k - 1, axis=0)[k - 1]
         return np.maximum(scales, SCALE_FLOOR), counts.astype(int)
 
@@ -1264,7 +1241,7 @@ class GlobalCP(_MondrianCP):
         scores_: ``[n]`` trajectory-level scores (``None`` from a quantile).
         calibration_group_: Group the scores were restricted to, or ``None`` (all steps).
         calibration_thresholds_: Thresholds used to define that group, or ``None``.
-        report_, score_, source_, created_: As for :class:`RiskAwareMondrianCP`.
+        report_, score_, source_, created_, certificate_: As for :class:`RiskAwareMondrianCP`.
     """
 
     kind = "global"
@@ -1364,7 +1341,7 @@ class GlobalCP(_MondrianCP):
         cp = cls(miscoverage)
         name = _check_score_name(score)
         q = _check_quantiles([quantile], 1, name="quantile")
-        n = None if count is None else np.array([_check_count(count, "count")])
+        n = None if count is None else np.array([check_count(count, "count")])
         tau = None if thresholds is None else tuple(float(t) for t in _check_thresholds(thresholds))
         cp.calibration_group_ = _check_group(group, tau)
         cp.calibration_thresholds_ = tau
@@ -1427,5 +1404,10 @@ def load_calibration(
             )
     except ValueError as err:
         raise CalibrationFileError(f"{path}: {err}") from err
+    if f["certificate"] is not None:
+        try:
+            cp.set_certificate(Certificate.from_dict(f["certificate"]))
+        except ValueError as err:  # CertificateFileError included
+            raise CalibrationFileError(f"{path}: its certificate: {err}") from err
     cp.created_ = f["created"]
     return cp

@@ -7,11 +7,15 @@
     lf-bench suite --conditions paper,latency_50ms --seeds 0 1 --out results/two
     lf-bench suite --conditions-file my_conditions.toml --out results/mine
     lf-bench conditions                                # the conditions, with reasons and sources
+    lf-bench certify --calibration results/calibration_risk_aware_follower1.json \\
+        --method risk_aware --condition paper --runs 400 --out results/certificate
     lf-bench reproduce --estimator camera --calibration-runs 100 --trials 20 \\
         --out results/camera
 
 ``--estimator camera`` renders every follower's RGB-D camera and runs the real perception
-pipeline (needs pybullet and torch).
+pipeline (needs pybullet and torch). ``reproduce``, ``sweep`` and ``suite`` certify every
+calibrated method on ``--certify-runs`` fresh runs of its own closed loop (``--no-certify``:
+none).
 
 Bad options give a one-line error and exit code 2 (before any work: ``--out`` is checked
 first); a failure while running gives one line and exit code 1 (``--debug`` shows the
@@ -175,6 +179,19 @@ def _parser() -> argparse.ArgumentParser:
             "the scripted formation controller); it must act on the envs' raw observations "
             "Box(10,) and actions Box(2,) [v, omega] (lf_bench/policy.py)",
         )
+        p.add_argument(
+            "--certify-runs",
+            type=_positive_int,
+            default=None,
+            help=f"fresh runs certifying every calibrated method in its own closed loop, in "
+            f"the batch of the trials (default {d.certify_runs}: at confidence 0.95 a delta = "
+            "0.01 group needs at least 368)",
+        )
+        p.add_argument(
+            "--no-certify",
+            action="store_true",
+            help="no certification runs (the certified methods keep their own certificates)",
+        )
         p.add_argument("--no-figures", action="store_true", help="write no figures")
         p.add_argument("--quiet", action="store_true", help="no progress bar")
         p.add_argument("--debug", action="store_true", help="show tracebacks of failures")
@@ -211,6 +228,52 @@ def _parser() -> argparse.ArgumentParser:
     su.add_argument("--out", type=Path, default=Path("results/suite"), help="output folder")
     engine_options(su, jobs_help="processes running cells at once, or Ray CPUs of a local "
                    "cluster (results do not depend on it)")  # fmt: skip
+    ce = sub.add_parser(
+        "certify",
+        help="certify a saved calibration in the closed loop that uses it",
+        formatter_class=fmt,
+    )
+    ce.add_argument("--calibration", type=Path, required=True, help="the calibration file")
+    ce.add_argument("--method", required=True, help="the method whose shield uses it")
+    ce.add_argument("--condition", default=DEFAULT_CONDITION, help="the condition of the world")
+    ce.add_argument(
+        "--runs", type=_positive_int, default=d.certify_runs, help="fresh runs of the loop"
+    )
+    ce.add_argument(
+        "--confidence", type=float, default=d.certification_confidence, help="1 - alpha"
+    )
+    ce.add_argument(
+        "--seed",
+        type=_non_negative_int,
+        default=d.seed,
+        help="base seed: the runs use its certification seeds, never a calibration's or a "
+        "trial's seed of lf-bench's protocol with this seed",
+    )
+    ce.add_argument(
+        "--out", type=Path, default=Path("results/certificate"),
+        help="output folder: certificate.json and calibration.json (the calibration "
+        "carrying its certificate)",
+    )  # fmt: skip
+    ce.add_argument(
+        "--estimator", choices=("surrogate", "camera"), default=d.estimator,
+        help="where the estimates come from",
+    )  # fmt: skip
+    ce.add_argument(
+        "--render-workers", type=_non_negative_int, default=None,
+        help="render workers of --estimator camera",
+    )  # fmt: skip
+    ce.add_argument("--set", dest="overrides", action="append", default=[],
+                    metavar="PART.FIELD=VALUE", help="override a world setting")  # fmt: skip
+    ce.add_argument("--pipeline", default=None, metavar="NAME",
+                    help="perception pipeline of --estimator camera")  # fmt: skip
+    ce.add_argument("--render", dest="render", action="append", default=[],
+                    metavar="PART.FIELD=VALUE", help="RenderConfig overrides (camera)")  # fmt: skip
+    ce.add_argument("--conditions-file", type=Path, default=None,
+                    help="TOML or JSON file of extra conditions")  # fmt: skip
+    ce.add_argument("--policy", default=None, metavar="PATH.zip",
+                    help="a stable-baselines3 model as the nominal controller")  # fmt: skip
+    ce.add_argument("--quiet", action="store_true", help="no progress bar")
+    ce.add_argument("--debug", action="store_true", help="show tracebacks of failures")
     co = sub.add_parser("conditions", help="list the conditions", formatter_class=fmt)
     co.add_argument(
         "--conditions-file", type=Path, default=None, help="TOML or JSON file of extra conditions"
@@ -277,6 +340,9 @@ def _config(args, seed: int, condition=None, sets: bool = True):
         world = _world(args.overrides, world)
     render, pipeline = _camera_options(args, condition)
     methods = tuple(m for m in args.methods.split(",") if m)
+    if args.no_certify and args.certify_runs is not None:
+        raise ValueError("--no-certify and --certify-runs contradict each other: give one")
+    certify_runs = 0 if args.no_certify else args.certify_runs
     return ProtocolConfig(
         world=world or _world([]),
         trials=args.trials,
@@ -296,7 +362,50 @@ def _config(args, seed: int, condition=None, sets: bool = True):
         pipeline=pipeline,
         render=render,
         policy=args.policy,
+        **({} if certify_runs is None else {"certify_runs": certify_runs}),
     )
+
+
+def _certify(args, condition) -> int:
+    """``lf-bench certify``: one calibration file, one method, N fresh runs."""
+    from tqdm.auto import tqdm
+
+    from lf_bench.certification import certify_calibration
+    from lf_bench.config import ProtocolConfig
+    from lf_env.core import World
+    from safety_filters import load_calibration
+
+    if not 0.0 < args.confidence < 1.0:
+        raise ValueError(f"--confidence must be in (0, 1), got {args.confidence}")
+    calibration = load_calibration(args.calibration)
+    render, pipeline = _camera_options(args, condition)
+    config = ProtocolConfig(
+        world=_world(args.overrides, condition.world()),
+        methods=(args.method,),
+        seed=args.seed,
+        certify_runs=args.runs,
+        certification_confidence=args.confidence,
+        estimator=args.estimator,
+        render_workers=args.render_workers,
+        condition=condition.name,
+        pipeline=pipeline,
+        render=render,
+        policy=args.policy,
+    )
+    steps = World(config.world_config()).horizon_steps
+    with tqdm(total=steps, desc="lf-bench certify", unit="step", disable=args.quiet,
+              leave=False) as bar:  # fmt: skip
+        cert = certify_calibration(
+            config, args.method, calibration, bar.update,
+            {"calibration_file": str(args.calibration)},
+        )  # fmt: skip
+    calibration.set_certificate(cert)
+    args.out.mkdir(parents=True, exist_ok=True)
+    cert.save(args.out / "certificate.json")
+    calibration.save(args.out / "calibration.json")
+    print(cert.summary())
+    print(f"\nwritten to {args.out}/ (certificate.json, calibration.json)")
+    return 0
 
 
 def _camera_options(args, condition) -> tuple[dict, Any]:
@@ -373,6 +482,15 @@ def _run(args) -> int:
             )
         return 0
     _check_out(args.out)
+    if args.command == "certify":
+        from lf_bench.methods import MARGIN_METHODS
+
+        if args.method not in MARGIN_METHODS:
+            raise ValueError(
+                f"--method {args.method!r}: expected a method with a calibration, one of "
+                f"{list(MARGIN_METHODS)}"
+            )
+        return _certify(args, get_condition(args.condition, extra))
     if args.command == "suite":
         names = (
             [n for n in args.conditions.split(",") if n]

@@ -16,6 +16,7 @@ from lf_env import paper
 from lf_env.config import WorldConfig
 from lf_env.estimation import available_estimators
 from perception.estimator import ENGINES
+from safety_filters.in_loop import DEFAULT_INFLATIONS
 
 __all__ = ["COLLECTORS", "ProtocolConfig"]
 
@@ -30,8 +31,9 @@ class ProtocolConfig:
         trials: Test trials per method.
         calibration_runs: Calibration runs.
         followers: Followers in the chain (each shielded with its own calibration).
-        seed: Base seed; calibration runs use ``seed * 1_000_003 + 10_000_000 + j`` and test
-            trial k uses ``seed * 1_000_003 + k``, so they never share a seed.
+        seed: Base seed of the protocol's blocks of world seeds (:meth:`seed_blocks`: the
+            trials, the calibration runs, the refinements, the certification runs, the
+            certified methods' find and inflation steps), which never share a seed.
         methods: Methods to test (subset of :data:`ALL_METHODS`).
         thresholds: Mondrian thresholds tau.
         miscoverage: Risk-aware per-group delta.
@@ -72,6 +74,17 @@ class ProtocolConfig:
         policy: Path of a stable-baselines3 model (.zip) that replaces the scripted
             formation controller as every method's nominal controller (None: the scripted
             one). It must act on the envs' observation layout (:mod:`lf_bench.policy`).
+        certify_runs: Fresh runs on which every calibrated method is certified in its own
+            closed loop, in the batch of the trials (0: none; the certified methods have
+            their own certificates). At confidence 0.95 a group with delta = 0.01 can be
+            certified only from 368 runs on (zero visits, or 368 visits without an
+            exceedance), so 400 is the default (docs/benchmark.md).
+        certification_confidence: 1 - alpha of every certificate (and of the certified
+            methods' whole find-and-certify procedure).
+        certified_find_iterations: K, the most find iterations of a certified method, each
+            on ``calibration_runs`` fresh runs under its current shield.
+        certified_step_runs: Fresh runs of each inflation step of a certified method. With
+            alpha spent over the five steps a delta = 0.01 group needs at least 528.
     """
 
     trials: int = paper.TRIALS
@@ -98,15 +111,32 @@ class ProtocolConfig:
     pipeline: str | dict | None = None
     render: dict = field(default_factory=dict)
     policy: str | None = None
+    certify_runs: int = 400
+    certification_confidence: float = 0.95
+    certified_find_iterations: int = 4
+    certified_step_runs: int = 600
 
     def __post_init__(self) -> None:
         estimators = tuple(e for e in available_estimators() if e != "none")
         if self.estimator not in estimators:
             raise ValueError(f"estimator must be one of {estimators}, got {self.estimator!r}")
-        for name in ("trials", "calibration_runs", "followers"):
+        for name in (
+            "trials", "calibration_runs", "followers", "certified_find_iterations",
+            "certified_step_runs",
+        ):  # fmt: skip
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
                 raise ValueError(f"{name} must be a positive integer, got {value!r}")
+        if (
+            not isinstance(self.certify_runs, int)
+            or isinstance(self.certify_runs, bool)
+            or self.certify_runs < 0
+        ):
+            raise ValueError(f"certify_runs must be an integer >= 0, got {self.certify_runs!r}")
+        if not 0.0 < self.certification_confidence < 1.0:
+            raise ValueError(
+                f"certification_confidence must be in (0, 1), got {self.certification_confidence}"
+            )
         if not isinstance(self.seed, int) or self.seed < 0:
             raise ValueError(f"seed must be a non-negative integer, got {self.seed!r}")
         unknown = [m for m in self.methods if m not in ALL_METHODS]
@@ -160,23 +190,84 @@ class ProtocolConfig:
             raise ValueError(f"safety_tol must be >= 0, got {self.safety_tol}")
         if self.policy is not None:
             check_policy(self.policy)
+        _check_disjoint(self.seed_blocks())
 
     def world_config(self) -> WorldConfig:
         """The world of this run (its followers, no termination: rows freeze instead)."""
         return replace(self.world, num_followers=self.followers, terminate_on_violation=False)
 
+    def seed_blocks(self) -> dict[str, range]:
+        """Every block of world seeds the protocol may run, by name (pairwise disjoint,
+        checked at construction; a row's numbers depend only on its seed and method).
+
+        From ``base = seed * 1_000_003``: ``trials`` at ``base + k``; ``calibration`` (the
+        collector's runs) at ``base + 10_000_000 + j``; ``refinement_k`` (the k-th
+        calibration refinement, the closed-loop method's included) 1_000_000 further per
+        round; ``certification`` (every calibrated method's certificate) at
+        ``base + 30_000_000 + j``; a certified method's ``find_k`` at
+        ``base + 40_000_000 + (k - 1) * 1_000_000 + j`` and ``inflation_j`` at
+        ``base + 50_000_000 + (j - 1) * 1_000_000 + i``.
+        """
+        base = self.seed * 1_000_003
+        cal = base + 10_000_000
+        blocks = {
+            "trials": range(base, base + self.trials),
+            "calibration": range(cal, cal + self.calibration_runs),
+        }
+        for k in range(1, max(self.calibration_iterations, 1) + 1):
+            start = cal + k * 1_000_000
+            blocks[f"refinement_{k}"] = range(start, start + self.calibration_runs)
+        start = base + 30_000_000
+        blocks["certification"] = range(start, start + self.certify_runs)
+        for k in range(1, self.certified_find_iterations + 1):
+            start = base + 40_000_000 + (k - 1) * 1_000_000
+            blocks[f"find_{k}"] = range(start, start + self.calibration_runs)
+        for j in range(1, len(DEFAULT_INFLATIONS) + 1):
+            start = base + 50_000_000 + (j - 1) * 1_000_000
+            blocks[f"inflation_{j}"] = range(start, start + self.certified_step_runs)
+        return blocks
+
     def calibration_seeds(self) -> list[int]:
         """Seeds of the calibration runs."""
-        base = self.seed * 1_000_003 + 10_000_000
-        return [base + j for j in range(self.calibration_runs)]
+        return list(self.seed_blocks()["calibration"])
 
     def trial_seeds(self) -> list[int]:
         """Seeds of the test trials (the same for every method: paired comparison)."""
-        base = self.seed * 1_000_003
-        return [base + k for k in range(self.trials)]
+        return list(self.seed_blocks()["trials"])
+
+    def refinement_seeds(self, k: int) -> list[int]:
+        """Seeds of the k-th (1-based) calibration refinement round."""
+        return list(self.seed_blocks()[f"refinement_{k}"])
+
+    def certification_seeds(self) -> list[int]:
+        """Seeds of every calibrated method's certification runs (the same for every
+        method, like the trials)."""
+        return list(self.seed_blocks()["certification"])
+
+    def find_seeds(self) -> list[list[int]]:
+        """The certified methods' find blocks, one per iteration."""
+        blocks = self.seed_blocks()
+        return [list(blocks[f"find_{k}"]) for k in range(1, self.certified_find_iterations + 1)]
+
+    def inflation_seeds(self) -> list[list[int]]:
+        """The certified methods' certification blocks, one per inflation step."""
+        blocks = self.seed_blocks()
+        return [list(blocks[f"inflation_{j}"]) for j in range(1, len(DEFAULT_INFLATIONS) + 1)]
 
     def to_dict(self) -> dict:
         """JSON-ready description of the run."""
         out = asdict(self)
         out["methods"] = list(self.methods)
         return out
+
+
+def _check_disjoint(blocks: dict[str, range]) -> None:
+    """No two blocks of seeds share a seed (a shared seed would repeat a run)."""
+    spans = sorted((r.start, r.stop, name) for name, r in blocks.items() if len(r))
+    for (_, stop, a), (start, _, b) in zip(spans, spans[1:], strict=False):
+        if start < stop:
+            raise ValueError(
+                f"the seed blocks {a!r} ({blocks[a].start}..{blocks[a].stop - 1}) and {b!r} "
+                f"({blocks[b].start}..{blocks[b].stop - 1}) overlap: reduce the runs or "
+                "iterations (each block has room for 1,000,000 seeds)"
+            )

@@ -3,7 +3,8 @@
 ``--engine local`` runs each protocol in this process (the suite may spread its cells over
 ``--jobs`` local processes). ``--engine ray [--address ADDR]`` splits every protocol into Ray
 tasks: one task calibrates (the collector's runs, every margin method's fit, the closed-loop
-refinements), then one task per method runs that method's test trials, all of them at once
+refinements, the certified methods' find and certify steps), then one task per method runs
+that method's test trials and certification runs, all of them at once
 across the cluster; the driver joins a protocol's pieces with
 :func:`lf_bench.report.assemble`. A trial's row does not depend on the other rows of its
 batch (counter-based noise per world, one QP per row), so the pieces give the numbers of the
@@ -60,13 +61,14 @@ def _calibrate_task(config):
 
 
 def _trials_task(config, by_method, method: str):
-    """A Ray task: one method's test trials of one protocol."""
+    """A Ray task: one method's test trials (and certification runs) of one protocol."""
+    from lf_bench.report import batch_rows
     from lf_bench.rollout import rollout
 
-    seeds = config.trial_seeds()
+    row_methods, seeds, _ = batch_rows(config, [method])
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        return rollout(config, seeds, [method] * len(seeds), by_method)
+        return rollout(config, seeds, row_methods, by_method)
 
 
 def ray_protocols(

@@ -1,6 +1,6 @@
 """lf-bench's figures, as PNG: the reproduction's (paper Figs. sim1, sim1_ts, Mondrian,
 quantile-comp, heteroscedastic) and the suite's (success heatmap, margin against tracking
-error, score distributions by risk group)."""
+error, score distributions by risk group, test-trial coverage against its target)."""
 
 from __future__ import annotations
 
@@ -18,10 +18,12 @@ _COLOURS = {
     "no_filter": "0.5", "nominal": "tab:red", "global_low": "tab:orange",
     "global_high": "tab:purple", "mondrian": "tab:brown", "risk_aware": "tab:green",
     "risk_aware_barrier": "tab:olive", "risk_aware_per_barrier": "tab:cyan",
-    "risk_aware_closed_loop": "tab:pink", "oracle": "tab:blue",
+    "risk_aware_closed_loop": "tab:pink", "risk_aware_certified": "tab:gray",
+    "risk_aware_barrier_certified": "darkgoldenrod", "oracle": "tab:blue",
 }  # fmt: skip
 _REGIME_COLOURS = ("#d9f2d9", "#ffe5c2", "#ffd0d0")
 _GROUP_NAMES = ("high risk", "medium risk", "low risk")
+_GROUP_COLOURS = ("tab:purple", "tab:orange", "tab:green")
 
 
 def _plt():
@@ -300,8 +302,50 @@ def fig_scores(result: dict, out: Path) -> Path:
     return _save(fig, out / "fig_suite_scores.png")
 
 
+def fig_coverage(result: dict, out: Path) -> Path:
+    """Per condition: every calibrated method's test-trial coverage in each group (follower
+    1, pooled over the seeds) with its 95 % Clopper–Pearson band, against its target 1 -
+    delta_r (a black tick); red where the one-sided binomial test puts it below target."""
+    from safety_filters.conformal.ranks import clopper_pearson_lower, clopper_pearson_upper
+
+    plt = _plt()
+    conds = list(result["conditions"])
+    rows, cols = _grid(len(conds))
+    fig, axes = plt.subplots(rows, cols, figsize=(5.2 * cols, 3.6 * rows), squeeze=False)
+    for ax, c in zip(axes.flat, conds, strict=False):
+        methods = [(m, e) for m, e in result["conditions"][c]["methods"].items()
+                   if e.get("coverage_test")]  # fmt: skip
+        for x, (_, e) in enumerate(methods):
+            tests = e["coverage_test"][0]
+            for k, t in enumerate(tests):
+                pos = x + (k - (len(tests) - 1) / 2) * 0.22
+                ax.plot([pos - 0.09, pos + 0.09], [t["target"]] * 2, color="k", lw=1.2)
+                if not t["n"]:
+                    continue
+                rate = t["covered"] / t["n"]
+                lo = float(clopper_pearson_lower(t["covered"], t["n"], 0.975))
+                hi = float(clopper_pearson_upper(t["covered"], t["n"], 0.975))
+                colour = "tab:red" if t["below"] else _GROUP_COLOURS[k % len(_GROUP_COLOURS)]
+                ax.errorbar(pos, rate, yerr=[[rate - lo], [hi - rate]], fmt="o", ms=3,
+                            color=colour, capsize=2, lw=1)  # fmt: skip
+        ax.set_xticks(range(len(methods)), [m for m, _ in methods], rotation=40, ha="right",
+                      fontsize=7)  # fmt: skip
+        ax.set_ylim(-0.03, 1.03)
+        ax.set_title(c, fontsize=9)
+        ax.set_ylabel("test-trial coverage")
+    for ax in list(axes.flat)[len(conds) :]:
+        ax.axis("off")
+    fig.suptitle(
+        "coverage on the test trials per group (left to right: high, medium, low risk; one "
+        "point for a global bound), 95% bands; tick: target; red: below target (p < 0.01)",
+        fontsize=9,
+    )
+    fig.tight_layout(rect=(0, 0, 1, 0.95))
+    return _save(fig, out / "fig_suite_coverage.png")
+
+
 def write_suite_figures(result: dict, out: Path) -> list[Path]:
-    """The three figures of a suite result into ``out``; returns the paths."""
+    """The four figures of a suite result into ``out``; returns the paths."""
     out = Path(out)
     return [fig_success_heatmap(result, out), fig_margin_tracking(result, out),
-            fig_scores(result, out)]  # fmt: skip
+            fig_scores(result, out), fig_coverage(result, out)]  # fmt: skip

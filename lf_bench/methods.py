@@ -16,6 +16,10 @@ method                      calibration (per follower)
 ``risk_aware_per_barrier``  one margin per barrier (PerBarrierMondrianCP, barrier scores)
 ``risk_aware_closed_loop``  ``risk_aware``, refitted on fresh runs under its own shield
                             pooled with the collector's runs (one refinement)
+``risk_aware_certified``    ``risk_aware``'s fit, then found and certified in its own
+                            loop (lf_bench.certification)
+``risk_aware_barrier_       ``risk_aware_barrier``'s fit, then found and certified in
+certified``                 its own loop
 ==========================  ======================================================
 """
 
@@ -27,7 +31,14 @@ from safety_filters import GlobalCP, RiskAwareMondrianCP
 from safety_filters.conformal import MarginSource
 from safety_filters.methods import METHODS as REGISTRY
 
-__all__ = ["ALL_METHODS", "CLOSED_LOOP", "MARGIN_METHODS", "PAPER_METHODS", "fit_margin"]
+__all__ = [
+    "ALL_METHODS",
+    "CERTIFIED",
+    "CLOSED_LOOP",
+    "MARGIN_METHODS",
+    "PAPER_METHODS",
+    "fit_margin",
+]
 
 #: Every method lf-bench runs, in table order: the registry's.
 ALL_METHODS = tuple(REGISTRY)
@@ -35,9 +46,16 @@ ALL_METHODS = tuple(REGISTRY)
 MARGIN_METHODS = tuple(m for m, spec in REGISTRY.items() if spec.calibration is not None)
 #: The paper's four rows.
 PAPER_METHODS = tuple(m for m, spec in REGISTRY.items() if spec.paper)
-#: The methods calibrated under their own shield (after the offline fits) -> the method
+#: The methods refitted once under their own shield (after the offline fits) -> the method
 #: whose recipe makes their first calibration.
-CLOSED_LOOP = {m: spec.closed_loop_from for m, spec in REGISTRY.items() if spec.closed_loop_from}
+CLOSED_LOOP = {
+    m: spec.closed_loop_from
+    for m, spec in REGISTRY.items()
+    if spec.closed_loop_from and not spec.certified
+}
+#: The certified methods -> the method whose recipe makes their first calibration (then
+#: found and certified in their own loop, :mod:`lf_bench.certification`).
+CERTIFIED = {m: spec.closed_loop_from for m, spec in REGISTRY.items() if spec.certified}
 
 
 def fit_margin(

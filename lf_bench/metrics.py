@@ -13,12 +13,26 @@ from safety_filters import GlobalCP, RiskAwareMondrianCP
 from safety_filters.conformal import MarginSource
 from safety_filters.shield import FALLBACKS
 
-__all__ = ["CAUSES", "TrialTable", "summarise", "trial_table", "wilson_interval"]
+__all__ = [
+    "CAUSES",
+    "COVERAGE_TEST_LEVEL",
+    "TrialTable",
+    "coverage_test",
+    "guarantee_line",
+    "summarise",
+    "trial_table",
+    "validity_mark",
+    "validity_verdict",
+    "wilson_interval",
+]
 
 #: Why a trial failed (its first failure), in table order.
 CAUSES = (
     "violation", "infeasible", "no_certificate", "estimate_lost", "broadcast_lost", "bad_input"
 )  # fmt: skip
+#: A group's coverage on the test trials is "significantly below target" at this p-value of
+#: the one-sided binomial test.
+COVERAGE_TEST_LEVEL = 0.01
 _FALLBACK_CAUSE = {
     FALLBACKS.index("relaxed"): "infeasible",
     FALLBACKS.index("stop_no_certificate"): "no_certificate",
@@ -56,6 +70,8 @@ class TrialTable:
         e_alpha: ``[K]`` mean |wrap(alpha - alpha_d)|.
         mean_margin: ``[K]`` mean q~ over the steps filtered (NaN without a filter).
         min_h: ``[K]`` smallest true h over the trial (up to its failure).
+        mean_intervention: ``[K]`` mean |u - u_nom| over the steps filtered (NaN without a
+            filter).
     """
 
     method: np.ndarray
@@ -67,6 +83,7 @@ class TrialTable:
     e_alpha: np.ndarray
     mean_margin: np.ndarray
     min_h: np.ndarray
+    mean_intervention: np.ndarray
 
     def rows(self) -> list[dict]:
         """The table as a list of dicts (for CSV)."""
@@ -99,6 +116,14 @@ def trial_table(rollout, row_methods, seeds) -> TrialTable:
             [np.nanmean(col) if np.isfinite(col).any() else np.nan for col in marg.T]
         )
         min_h = np.nanmin(np.where(upto, h, np.nan), axis=0)
+        filtered = (r.fallback >= 0) & upto[..., None]  # [T+1, B, N]
+        steps_filtered = filtered.sum(axis=(0, 2))
+        mean_intervention = np.where(
+            steps_filtered > 0,
+            np.where(filtered, r.intervention, 0.0).sum(axis=(0, 2))
+            / np.maximum(steps_filtered, 1),
+            np.nan,
+        )
     success = ~(r.violated | r.infeasible)
     causes = []
     for b in range(len(seeds)):
@@ -115,7 +140,7 @@ def trial_table(rollout, row_methods, seeds) -> TrialTable:
     fail_t = np.where(success, np.nan, r.fail_step * r.dt_s)
     return TrialTable(
         np.asarray(row_methods), np.asarray(seeds), success, np.asarray(causes), fail_t,
-        mean_e_l, mean_e_a, mean_margin, min_h,
+        mean_e_l, mean_e_a, mean_margin, min_h, mean_intervention,
     )  # fmt: skip
 
 
@@ -163,6 +188,9 @@ def summarise(
             "e_alpha_std": _nan_none(np.std(table.e_alpha[ok])) if ok.any() else None,
             "mean_margin": _nan_none(np.nanmean(table.mean_margin[sel]))
             if np.isfinite(table.mean_margin[sel]).any()
+            else None,
+            "mean_intervention": _nan_none(np.nanmean(table.mean_intervention[sel]))
+            if np.isfinite(table.mean_intervention[sel]).any()
             else None,
             "coverage_by_group": None,
             "union_bound": None,
@@ -247,3 +275,95 @@ def _coverage(rollout, rows, srcs, thresholds, n_groups) -> list[dict]:
             }
         )
     return result
+
+
+def coverage_test(group: int, label: str, n: int, covered: int, target: float) -> dict:
+    """One group's one-sided binomial coverage test on the test trials: ``n`` trials
+    visiting the group, ``covered`` of them, ``p_value = P(Binomial(n, target) <= covered)``
+    (the probability of so few covered trials if the coverage met its target; None for
+    n = 0) and ``below`` when it is under :data:`COVERAGE_TEST_LEVEL`."""
+    from scipy import stats
+
+    p = float(stats.binom.cdf(covered, n, target)) if n else None
+    return {
+        "group": int(group), "label": label, "n": int(n), "covered": int(covered),
+        "target": float(target), "p_value": p,
+        "below": p is not None and p < COVERAGE_TEST_LEVEL,
+    }  # fmt: skip
+
+
+def validity_mark(entry: dict) -> str:
+    """A method's validity as a mark: "✓" certified, "✗" not certified, "" without a
+    certificate; then "↓" when its test-trial coverage is significantly below target in
+    some group (:func:`coverage_tests`)."""
+    mark = {True: "✓", False: "✗", None: ""}[entry.get("certified")]
+    tests = entry.get("coverage_test") or []
+    if any(t["below"] for follower in tests for t in follower):
+        mark += "↓"
+    return mark
+
+
+def _below(entry: dict) -> list[str]:
+    """The groups (with the follower, in a chain) whose test-trial coverage is below target."""
+    tests = entry.get("coverage_test") or []
+    chain = len(tests) > 1
+    return [
+        f"{t['group']}{f' of follower {i + 1}' if chain else ''} ({t['label']}: "
+        f"{t['covered']}/{t['n']} covered, target {t['target']:.2f}, p = {t['p_value']:.2g})"
+        for i, follower in enumerate(tests)
+        for t in follower
+        if t["below"]
+    ]
+
+
+def validity_verdict(entry: dict) -> str | None:
+    """A calibrated method's verdict, the one that may stand beside its union bound:
+    "not valid here (coverage below target in group ...)" when its test-trial coverage is
+    significantly below target somewhere, else "certified" or "not certified" by its
+    certificate, else "unchecked" (no certificate); None without a calibration."""
+    if entry.get("coverage_test") is None:
+        return None
+    below = _below(entry)
+    if below:
+        return "not valid here (coverage below target in group " + "; ".join(below) + ")"
+    return {True: "certified", False: "not certified", None: "unchecked"}[entry.get("certified")]
+
+
+def guarantee_line(method: str, entry: dict) -> str | None:
+    """A calibrated method's guarantee as one Markdown line, its verdict first: the union
+    bound it states, what its certificates and the trials show. A bound never stands
+    without its verdict (:func:`validity_verdict`). ``entry`` is a summary entry of one
+    protocol or of the suite (certificates over every seed and follower); None without a
+    calibration."""
+    verdict = entry.get("validity")
+    if verdict is None:
+        return None
+    text = f"- `{method}`: **{verdict}**: union bound {entry['stated_bound']:.2f}"
+    certs = entry.get("certificate") or []
+    if certs:
+        bounds = sorted(c["union_bound"] for c in certs)
+        spread = f"{bounds[0]:.3f}" + ("" if len(bounds) == 1 else f" to {bounds[-1]:.3f}")
+        plural = "s" if len(certs) > 1 else ""
+        text += (
+            f"; certificate{plural} on {certs[0]['runs']} fresh runs, each group at confidence "
+            f"{certs[0]['confidence']:g}: bound from the runs {spread} (confidence "
+            f"{certs[0]['union_bound_confidence']:g})"
+        )
+        failed = list(
+            dict.fromkeys(
+                f"group {g['group']}: {g['reason']}"
+                for c in certs
+                for g in c["groups"]
+                if not g["certified"]
+            )
+        )
+        if failed:
+            text += "; not certified: " + "; ".join(failed[:3]) + (" ..." if failed[3:] else "")
+    records = entry.get("certification")
+    for record in [records] if isinstance(records, dict) else records or []:
+        text += (
+            f"; {record['summary']} after {record['find_iterations']} find iterations, "
+            f"{record['runs']} runs in {record['wall_s']:.1f} s"
+        )
+    safety = entry.get("safety_rate", 1.0 - entry.get("violation_rate", 0.0))
+    return text + f"; empirical safety rate {safety:.2f}, success rate {entry['success_rate']:.2f}."

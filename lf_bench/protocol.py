@@ -11,19 +11,24 @@
    trial and method), the shield solving every row at once. A trial ends (and its row
    freezes) at its first failure: a true safety violation (``h(x) < -safety_tol``) or a
    step where the QP was not feasible.
-3. Metrics and figures come from the recorded arrays (lf_bench.metrics, figures).
+3. **Validity**: every calibrated method is certified on its own fresh certification
+   runs in the batch of the trials; a certified method (``risk_aware_certified``) makes
+   its calibration in its own loop and carries that certificate
+   (:mod:`lf_bench.certification`).
+4. Metrics and figures come from the recorded arrays (lf_bench.metrics, figures).
 """
 
 from __future__ import annotations
 
 import warnings
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
+from lf_bench.certification import certified_calibrations
 from lf_bench.config import ProtocolConfig
-from lf_bench.methods import CLOSED_LOOP, MARGIN_METHODS, fit_margin
+from lf_bench.methods import CERTIFIED, CLOSED_LOOP, MARGIN_METHODS, fit_margin
 from lf_bench.rollout import Rollout, rollout
 from lf_env.model import LeaderFollowerModel
 from safety_filters import ConformalWarning
@@ -40,11 +45,14 @@ class Calibrations:
         by_method: Method name -> one margin source per follower.
         data: The calibration rollout.
         pairs: Per follower, the cut (x, x_hat) trajectory pairs.
+        certified: Certified method -> the record of its find-and-certify procedure
+            (:func:`lf_bench.certification.certified_calibrations`).
     """
 
     by_method: dict[str, list[MarginSource]]
     data: Rollout
     pairs: list[tuple[list[np.ndarray], list[np.ndarray]]]
+    certified: dict[str, dict] = field(default_factory=dict)
 
 
 def collect(config: ProtocolConfig, progress: Callable[[int], None] | None = None) -> Rollout:
@@ -66,10 +74,12 @@ def fit_calibrations(
     The offline methods are fitted on the collector's cut calibration trajectories. A
     closed-loop method (``risk_aware_closed_loop``) then collects fresh runs under its own
     shield with its offline calibration and is refitted on those pooled with the
-    collector's. With ``config.calibration_iterations`` > 0 every margin method is refined
-    that many times the same way (see :class:`ProtocolConfig`); ``data`` and ``pairs`` stay
-    those of the collector's runs. Warnings of the fits are re-emitted once each, naming the
-    method and the follower.
+    collector's. With ``config.calibration_iterations`` > 0 every margin method but the
+    certified ones is refined that many times the same way (see :class:`ProtocolConfig`);
+    ``data`` and ``pairs`` stay those of the collector's runs. A certified method starts
+    from its base method's offline fit and is found and certified in its own loop
+    (:func:`~lf_bench.certification.certified_calibrations`). Warnings of the fits are
+    re-emitted once each, naming the method and the follower.
     """
     model = LeaderFollowerModel.from_config(config.world_config())
     methods = [m for m in config.methods if m in MARGIN_METHODS]
@@ -86,22 +96,22 @@ def fit_calibrations(
 
     by_method: dict[str, list[MarginSource]] = {}
     for m in methods:
-        recipe = CLOSED_LOOP.get(m, m)
+        recipe = CLOSED_LOOP.get(m, CERTIFIED.get(m, m))
         by_method[m] = [
             fit(m, recipe, t, e, i + 1, {**source, "iteration": 0})
             for i, (t, e) in enumerate(pairs)
         ]
-    base = config.calibration_seeds()
     # Refinements pool their runs with the collector's: a shield that keeps its closed loop
     # out of the high-risk group collects no data there, and dropping the collector's runs
     # would leave that group without a certificate.
-    pooled = {m: [(list(t), list(e)) for t, e in pairs] for m in methods}
-    rounds = [(k, methods) for k in range(config.calibration_iterations)]
+    refined = [m for m in methods if m not in CERTIFIED]
+    pooled = {m: [(list(t), list(e)) for t, e in pairs] for m in refined}
+    rounds = [(k, refined) for k in range(config.calibration_iterations)]
     loop = [m for m in methods if m in CLOSED_LOOP]
     if loop and not rounds:
         rounds = [(0, loop)]
     for k, refine in rounds:
-        seeds = [s + (k + 1) * 1_000_000 for s in base]
+        seeds = config.refinement_seeds(k + 1)
         n = len(seeds)
         again = rollout(
             config, seeds * len(refine), [m for m in refine for _ in seeds], by_method, progress
@@ -115,7 +125,12 @@ def fit_calibrations(
                 pooled[m][i][1].extend(ests)
                 refitted.append(fit(m, CLOSED_LOOP.get(m, m), *pooled[m][i], i + 1, src))
             by_method[m] = refitted
+    certified = {}
+    for m in (m for m in methods if m in CERTIFIED):
+        by_method[m], certified[m] = certified_calibrations(config, m, by_method[m], progress)
+        for i in range(config.followers):  # its start's warnings are its base method's
+            notes.pop((m, i + 1), None)
     for (method, follower), messages in notes.items():
         for message in dict.fromkeys(messages):
             warnings.warn(f"{method}, follower {follower}: {message}", ConformalWarning, 2)
-    return Calibrations(by_method, data, pairs)
+    return Calibrations(by_method, data, pairs, certified)

@@ -12,23 +12,52 @@ from pathlib import Path
 
 import numpy as np
 
+from lf_bench.certification import row_certificates
 from lf_bench.config import ProtocolConfig
-from lf_bench.metrics import TrialTable, summarise, trial_table
+from lf_bench.metrics import (
+    TrialTable,
+    coverage_test,
+    guarantee_line,
+    summarise,
+    trial_table,
+    validity_mark,
+    validity_verdict,
+)
 from lf_bench.outputs import publish
 from lf_bench.protocol import Calibrations, collect, fit_calibrations
 from lf_bench.rollout import Rollout, rollout
 from lf_env import paper
 from lf_env.config import SafeSetConfig
-from safety_filters import GlobalCP
+from safety_filters import Certificate, GlobalCP
+from safety_filters.methods import METHODS as REGISTRY
 
-__all__ = ["Run", "calibration_json", "format_table", "run_reproduction", "write_outputs"]
+__all__ = [
+    "Run",
+    "batch_rows",
+    "calibration_json",
+    "format_table",
+    "run_reproduction",
+    "write_outputs",
+]
 
 FORMAT_VERSION = 1
 
 
 @dataclass
 class Run:
-    """A finished reproduction run."""
+    """A finished reproduction run.
+
+    Attributes:
+        config: The protocol.
+        calibrations: Every margin method's calibrations.
+        trials: The test trials' rollout (without the certification rows).
+        row_methods, seeds: Its rows' methods and world seeds.
+        table: The per-trial metrics.
+        summary: The per-method summary (``summary.json``'s ``methods``).
+        certificates: Calibrated method -> its certificate per follower (each calibration
+            carries its own).
+        timings_s: Wall time of the stages.
+    """
 
     config: ProtocolConfig
     calibrations: Calibrations
@@ -37,6 +66,7 @@ class Run:
     seeds: list[int]
     table: TrialTable
     summary: dict
+    certificates: dict[str, list[Certificate]] = field(default_factory=dict)
     timings_s: dict = field(default_factory=dict)
 
     @property
@@ -49,7 +79,8 @@ def run_reproduction(
     progress: bool = True,
     step_callback: Callable[[int], None] | None = None,
 ) -> Run:
-    """Calibrate, test every method on the same fresh seeds, compute the metrics.
+    """Calibrate, test every method on the same fresh seeds and certify every calibrated one
+    on its own fresh runs (in the batch of the trials), compute the metrics.
 
     Args:
         config: The protocol.
@@ -71,7 +102,10 @@ def run_reproduction(
         bar.set_postfix_str(f"calibration: {config.calibration_runs} runs")
         cal = calibrate(config, progress=update)
         t1 = time.perf_counter()
-        bar.set_postfix_str(f"test: {len(config.methods)} methods x {config.trials} trials")
+        bar.set_postfix_str(
+            f"test: {len(config.methods)} methods x {config.trials} trials"
+            + (f" + {config.certify_runs} certification runs" if config.certify_runs else "")
+        )
         trials = run_trials(config, cal, config.methods, progress=update)
         t2 = time.perf_counter()
     finally:
@@ -80,18 +114,50 @@ def run_reproduction(
 
 
 def protocol_steps(config: ProtocolConfig) -> int:
-    """Batched steps a protocol simulates (for progress bars): the collector's runs, the
-    closed-loop refinements, the trials."""
-    from lf_bench.methods import CLOSED_LOOP
+    """Batched steps a protocol simulates at most (for progress bars): the collector's runs,
+    the closed-loop refinements, every find iteration and inflation step of the certified
+    methods, the trials with the certification runs."""
+    from lf_bench.methods import CERTIFIED, CLOSED_LOOP
     from lf_env.core import World
+    from safety_filters.in_loop import DEFAULT_INFLATIONS
 
     rounds = config.calibration_iterations or int(any(m in CLOSED_LOOP for m in config.methods))
-    return (2 + rounds) * World(config.world_config()).horizon_steps
+    per_certified = config.certified_find_iterations + len(DEFAULT_INFLATIONS)
+    certified = per_certified * sum(m in CERTIFIED for m in config.methods)
+    return (2 + rounds + certified) * World(config.world_config()).horizon_steps
 
 
 def calibrate(config: ProtocolConfig, progress: Callable[[int], None] | None = None):
     """The calibration runs under the collector and every margin method's calibration."""
     return fit_calibrations(config, collect(config, progress=progress), progress=progress)
+
+
+def batch_rows(config: ProtocolConfig, methods) -> tuple[list[str], list[int], np.ndarray]:
+    """The rows of the batch of ``methods``' trials: per method (in order) its trials, then
+    its certification runs when it is calibrated and not a certified method (whose
+    certificate is its own) and ``config.certify_runs`` > 0.
+
+    Returns:
+        ``(row_methods [B], seeds [B], is_trial [B] bool)``.
+    """
+    trials, cert = config.trial_seeds(), config.certification_seeds()
+    row_methods: list[str] = []
+    seeds: list[int] = []
+    kinds: list[bool] = []
+    for m in methods:
+        blocks = [(trials, True)]
+        if _certified_in_batch(m):
+            blocks.append((cert, False))
+        for block, is_trial in blocks:
+            row_methods += [m] * len(block)
+            seeds += block
+            kinds += [is_trial] * len(block)
+    return row_methods, seeds, np.array(kinds, dtype=bool)
+
+
+def _certified_in_batch(method: str) -> bool:
+    spec = REGISTRY[method]
+    return spec.calibration is not None and not spec.certified
 
 
 def run_trials(
@@ -100,10 +166,10 @@ def run_trials(
     methods: tuple[str, ...] | list[str],
     progress: Callable[[int], None] | None = None,
 ) -> Rollout:
-    """The test trials of ``methods`` (the protocol's seeds for each) in one batch."""
-    seeds = config.trial_seeds()
-    row_methods = [m for m in methods for _ in seeds]
-    return rollout(config, seeds * len(methods), row_methods, cal.by_method, progress=progress)
+    """The test trials of ``methods`` (the protocol's seeds for each) and their
+    certification runs, in one batch (:func:`batch_rows`)."""
+    row_methods, seeds, _ = batch_rows(config, methods)
+    return rollout(config, seeds, row_methods, cal.by_method, progress=progress)
 
 
 def assemble(
@@ -111,17 +177,23 @@ def assemble(
 ) -> Run:
     """The run of a protocol from its calibrations and its trials' rollouts (one for all
     methods, or one per method in ``config.methods`` order: the rows are independent, so
-    both give the same numbers)."""
+    both give the same numbers).
+
+    Every calibrated method is certified on its certification rows; its calibrations carry
+    their certificates from then on (a certified method's carry its own already).
+    """
     t0 = time.perf_counter()
-    seeds = config.trial_seeds()
-    row_methods = [m for m in config.methods for _ in seeds]
-    all_seeds = seeds * len(config.methods)
-    trials = Rollout.concat(trials)
-    if trials.x_true.shape[1] != len(row_methods):
+    row_methods, row_seeds, is_trial = batch_rows(config, config.methods)
+    full = Rollout.concat(trials)
+    if full.x_true.shape[1] != len(row_methods):
         raise ValueError(
-            f"the trials have {trials.x_true.shape[1]} rows, the protocol {len(row_methods)}"
+            f"the trials have {full.x_true.shape[1]} rows, the protocol {len(row_methods)}"
         )
-    table = trial_table(trials, row_methods, all_seeds)
+    rows = np.flatnonzero(is_trial)
+    trials = full if is_trial.all() else full.take(rows)
+    methods = [row_methods[b] for b in rows]
+    seeds = [row_seeds[b] for b in rows]
+    table = trial_table(trials, methods, seeds)
     margins = {m: cal.by_method[m] for m in config.methods if m in cal.by_method}
     # Per-group deltas of the Mondrian-type calibrations (their union bound, Theorem 1).
     deltas = {
@@ -129,9 +201,71 @@ def assemble(
         for m, srcs in cal.by_method.items()
         if isinstance(srcs[0].miscoverage, tuple)
     }
-    summary = summarise(table, trials, row_methods, margins, config.thresholds, deltas)
+    summary = summarise(table, trials, methods, margins, config.thresholds, deltas)
+    certificates = _certificates(config, cal, full, row_methods, is_trial)
+    tests = _coverage_tests(config, cal, trials, methods, seeds)
+    for m, entry in summary.items():
+        entry["coverage_test"] = tests.get(m)
+        certs = certificates.get(m)
+        entry["certificate"] = None if certs is None else [c.to_dict() for c in certs]
+        entry["certified"] = None if certs is None else all(c.certified for c in certs)
+        entry["certification"] = cal.certified.get(m)
+        entry["validity"] = validity_verdict(entry)
+        entry["stated_bound"] = _stated_bound(entry, cal.by_method.get(m))
     timings = {**(timings or {}), "metrics": time.perf_counter() - t0}
-    return Run(config, cal, trials, row_methods, all_seeds, table, summary, timings)
+    return Run(config, cal, trials, methods, seeds, table, summary, certificates, timings)
+
+
+def _coverage_tests(config, cal: Calibrations, trials: Rollout, methods, seeds) -> dict:
+    """Every calibrated method's coverage test on its test trials, per follower and group:
+    the trials that visit the group, those whose error stayed within the applied margin at
+    every step there (the event its certificate counts) and the binomial test of their
+    share against 1 - delta_r (:func:`~lf_bench.metrics.coverage_test`). A global bound
+    has one group, the whole run."""
+    out = {}
+    for m, srcs in cal.by_method.items():
+        rows = [b for b, rm in enumerate(methods) if rm == m]
+        if not rows:
+            continue
+        certs = row_certificates(config, trials, rows, [seeds[b] for b in rows], m, srcs)
+        out[m] = [
+            [
+                coverage_test(
+                    g.group,
+                    _group_label(g.group, len(c.groups)),
+                    g.visits,
+                    g.visits - g.exceedances,
+                    1.0 - g.miscoverage,
+                )  # fmt: skip
+                for g in c.groups
+            ]
+            for c in certs
+        ]
+    return out
+
+
+def _group_label(group: int, n_groups: int) -> str:
+    if n_groups == 1:
+        return "all steps"
+    return ("high", "medium", "low")[group] if n_groups == 3 else f"group {group}"
+
+
+def _certificates(config, cal: Calibrations, full: Rollout, row_methods, is_trial) -> dict:
+    """Every calibrated method's certificate per follower (its own for a certified one)."""
+    out = {}
+    seeds = config.certification_seeds()
+    for m in config.methods:
+        if m in cal.certified:
+            out[m] = [c.certificate_ for c in cal.by_method[m]]
+            continue
+        rows = [b for b, (rm, t) in enumerate(zip(row_methods, is_trial, strict=True))
+                if rm == m and not t]  # fmt: skip
+        if rows:
+            out[m] = row_certificates(config, full, rows, seeds, m, cal.by_method[m],
+                                      {"block": "certification"})  # fmt: skip
+            for c, cert in zip(cal.by_method[m], out[m], strict=True):
+                c.set_certificate(cert)
+    return out
 
 
 def calibration_json(run: Run) -> list[dict]:
@@ -161,11 +295,12 @@ def _num(value: float) -> float | str:
 
 
 def format_table(summary: dict) -> str:
-    """The summary as a Markdown table with the paper's success rates beside ours; every
-    failure cause with its count."""
+    """The summary as a Markdown table with the paper's success rates beside ours; the
+    validity mark (:func:`~lf_bench.metrics.validity_mark`: ✓ certified, ✗ not certified,
+    ↓ test-trial coverage below target); every failure cause with its count."""
     head = (
-        "| method | success | 95% CI | paper | failures | e_L* | e_alpha* | mean q~ |\n"
-        "|---|---|---|---|---|---|---|---|"
+        "| method | success | valid | 95% CI | paper | failures | e_L* | e_alpha* | mean q~ "
+        "| mean intervention |\n|---|---|---|---|---|---|---|---|---|---|"
     )
     lines = [head]
     for m, s in summary.items():
@@ -176,12 +311,26 @@ def format_table(summary: dict) -> str:
 
         fails = ", ".join(f"{c} {n}" for c, n in s["failure_causes"].items() if n) or "-"
         lines.append(
-            f"| {m} | {s['success_rate']:.2f} | [{s['success_ci95'][0]:.2f}, "
-            f"{s['success_ci95'][1]:.2f}] | {'' if reported is None else f'{reported:.2f}'} | "
-            f"{fails} | {fmt(s['e_L_mean'])} ± {fmt(s['e_L_std'])} | "
-            f"{fmt(s['e_alpha_mean'])} ± {fmt(s['e_alpha_std'])} | {fmt(s['mean_margin'])} |"
+            f"| {m} | {s['success_rate']:.2f} | {validity_mark(s)} | "
+            f"[{s['success_ci95'][0]:.2f}, {s['success_ci95'][1]:.2f}] | "
+            f"{'' if reported is None else f'{reported:.2f}'} | {fails} | "
+            f"{fmt(s['e_L_mean'])} ± {fmt(s['e_L_std'])} | "
+            f"{fmt(s['e_alpha_mean'])} ± {fmt(s['e_alpha_std'])} | {fmt(s['mean_margin'])} | "
+            f"{fmt(s.get('mean_intervention'))} |"
         )
     return "\n".join(lines)
+
+
+def _stated_bound(summary_entry: dict, srcs) -> float | None:
+    """The bound a method's calibration states for the test trials: Theorem 1's union bound
+    (mean over the trials of 1 - sum of delta over the groups each follower visits) for a
+    Mondrian calibration, 1 - (sum of the followers' delta) for a global one; None without
+    a calibration."""
+    if summary_entry["union_bound"] is not None:
+        return summary_entry["union_bound"]
+    if srcs and isinstance(srcs[0], GlobalCP):
+        return 1.0 - sum(src.miscoverage for src in srcs)
+    return None
 
 
 def _camera_world(cfg: ProtocolConfig) -> str:
@@ -236,30 +385,50 @@ def _markdown(run: Run) -> str:
         "method that fails often is judged on its easy runs. The paper's column gives its "
         "success rates (Gazebo, camera pipeline, 100 trials).",
         "",
-        "## Guarantee vs observation",
+        "## Validity: the guarantee, certified in the loop that uses it",
+        "",
+        (
+            f"Every calibrated method's shield is certified on {cfg.certify_runs} fresh runs "
+            "of its own closed loop (seeds disjoint from the calibration's and the trials'), "
+            f"each group at confidence {cfg.certification_confidence:g} "
+            "(docs/conventions.md §11); a certified method carries the certificate of its "
+            "own find-and-certify procedure. "
+            if cfg.certify_runs
+            else "No certification runs (--no-certify): only the certified methods carry a "
+            "certificate. "
+        )
+        + "A union bound is printed only beside its verdict: certified, not certified, "
+        "unchecked, or not valid here (a group's test-trial coverage below its target, "
+        "one-sided binomial test, p < 0.01).",
+        "",
+        *(line for m, e in run.summary.items() if (line := guarantee_line(m, e))),
+        "",
+        "## Empirical per-group coverage on the test trials",
+        "",
+        "Per risk group (high, medium, low) of the test trials visiting it: first those whose "
+        "error stayed within the margin the shield applied at every step there (the event "
+        "a certificate counts; the one-sided binomial test against 1 - delta), then those "
+        "whose trajectory maximum stayed within the group's quantile q_hat_r (Theorem 1's "
+        "coverage; the smooth margin is never below q_hat_r, so it may cover where this "
+        "does not).",
         "",
     ]
-    for m in run.summary:
-        if run.summary[m]["union_bound"] is not None:
-            s = run.summary[m]
-            parts.append(
-                f"- `{m}`: union bound 1 - sum of delta over the groups each follower visits = "
-                f"{s['union_bound']:.2f} (mean over trials); empirical safety rate "
-                f"{1 - s['violation_rate']:.2f}, success rate {s['success_rate']:.2f}."
-            )
-    parts += ["", "## Empirical per-group coverage on the test trials", ""]
     for m, s in run.summary.items():
-        for cov in s["coverage_by_group"] or []:
-            rates = ", ".join(
-                "n/a" if r is None else f"{r:.2f} ({c}/{v})"
-                for r, c, v in zip(cov["rate"], cov["covered"], cov["visits"], strict=True)
+        for i, tests in enumerate(s.get("coverage_test") or []):
+            cells = ", ".join(
+                f"{t['label']} n/a" if t["p_value"] is None else
+                f"{t['label']} {t['covered']}/{t['n']} (target {t['target']:.2f}, p = "
+                f"{t['p_value']:.2g}{', below' if t['below'] else ''})"
+                for t in tests
+            )  # fmt: skip
+            cov = s["coverage_by_group"][i]
+            quantile = ", ".join(
+                "n/a" if v == 0 else f"{c}/{v}"
+                for c, v in zip(cov["covered"], cov["visits"], strict=True)
             )
-            parts.append(f"- `{m}` follower {cov['follower']}: groups (high, medium, low) {rates}")
+            parts.append(f"- `{m}` follower {i + 1}: applied margin {cells}; within q_hat_r "
+                         f"{quantile}")  # fmt: skip
     parts += [
-        "",
-        "Risk-aware targets: coverage >= 1 - delta = "
-        + ", ".join(f"{1 - d:.2f}" for d in cfg.miscoverage)
-        + " within sampling error.",
         "",
         "## Calibration",
         "",
@@ -320,6 +489,12 @@ def write_outputs(run: Run, out: str | os.PathLike, figures: bool = True) -> lis
             "seeds": {
                 "calibration": run.config.calibration_seeds(),
                 "trials": run.config.trial_seeds(),
+                "certification": run.config.certification_seeds(),
+            },
+            "seed_blocks": {
+                name: [block.start, block.stop - 1]
+                for name, block in run.config.seed_blocks().items()
+                if len(block)
             },
             "timings_s": run.timings_s,
         }

@@ -25,6 +25,12 @@ from safety_filters.shield import RowMargins
 
 __all__ = ["Rollout", "camera_kwargs", "rollout"]
 
+#: The recorded arrays with a time axis first and a row axis second, and those of one value
+#: per row.
+_STEP_ARRAYS = ("x_true", "x_hat", "valid", "setpoint", "regime", "margin", "risk", "fallback",
+                "intervention", "alive")  # fmt: skip
+_ROW_ARRAYS = ("fail_step", "violated", "infeasible")
+
 
 @dataclass
 class Rollout:
@@ -71,12 +77,18 @@ class Rollout:
         if len(parts) == 1:
             return first
         fields = {}
-        for name in ("x_true", "x_hat", "valid", "setpoint", "regime", "margin", "risk",
-                     "fallback", "intervention", "alive"):  # fmt: skip
+        for name in _STEP_ARRAYS:
             fields[name] = np.concatenate([getattr(p, name) for p in parts], axis=1)
-        for name in ("fail_step", "violated", "infeasible"):
+        for name in _ROW_ARRAYS:
             fields[name] = np.concatenate([getattr(p, name) for p in parts])
         return cls(**fields, dt_s=first.dt_s, safe_set=first.safe_set)
+
+    def take(self, rows: Sequence[int]) -> Rollout:
+        """The rollout of the rows ``rows`` only, in that order."""
+        rows = np.asarray(rows, dtype=int)
+        fields = {name: getattr(self, name)[:, rows] for name in _STEP_ARRAYS}
+        fields.update({name: getattr(self, name)[rows] for name in _ROW_ARRAYS})
+        return Rollout(**fields, dt_s=self.dt_s, safe_set=self.safe_set)
 
     def cut_pairs(self, row: int, follower: int) -> tuple[np.ndarray, np.ndarray]:
         """(x, x_hat) of one row and follower up to (excluding) its first true violation."""

@@ -40,14 +40,32 @@ import numpy as np
 
 from lf_bench.conditions import Condition
 from lf_bench.config import ProtocolConfig
-from lf_bench.metrics import CAUSES, wilson_interval
+from lf_bench.metrics import (
+    CAUSES,
+    coverage_test,
+    guarantee_line,
+    validity_mark,
+    validity_verdict,
+    wilson_interval,
+)
 
-__all__ = ["FORMAT_VERSION", "cell_config", "run_cell", "run_suite", "write_suite"]
+__all__ = [
+    "COSTS",
+    "FORMAT_VERSION",
+    "cell_config",
+    "equal_validity_ranking",
+    "run_cell",
+    "run_suite",
+    "write_suite",
+]
 
 FORMAT_VERSION = 1
 _ABBREV = {"violation": "V", "infeasible": "I", "no_certificate": "C", "estimate_lost": "L",
            "broadcast_lost": "M", "bad_input": "B"}  # fmt: skip
 _MAX_STEP_SCORES = 4000  # per group and cell, for the score figure
+#: What a margin costs, by which the methods certified in a condition are ranked (lower is
+#: better): the tracking errors (successful trials), the mean margin, the mean intervention.
+COSTS = ("e_L_mean", "e_alpha_mean", "mean_margin", "mean_intervention")
 
 
 def cell_config(
@@ -257,6 +275,9 @@ def _pool_methods(cells: list[dict]) -> dict[str, dict]:
                     "rate": [c / v if v else None for c, v in zip(covered, visits, strict=True)],
                 })  # fmt: skip
         fallbacks = {f: sum(p["fallback_steps"][f] for p in per) for f in per[0]["fallback_steps"]}
+        interventions = [p["mean_intervention"] for p in per if p["mean_intervention"] is not None]
+        certs = [c for p in per for c in p["certificate"] or []]
+        calibrated = per[0]["coverage_test"] is not None
         out[m] = {
             "trials": n,
             "success_rate": k / n,
@@ -269,17 +290,75 @@ def _pool_methods(cells: list[dict]) -> dict[str, dict]:
             "e_L_mean": float(np.mean(e_l)) if e_l else None,
             "e_alpha_mean": float(np.mean(e_a)) if e_a else None,
             "coverage_by_group": coverage,
+            "coverage_test": _pool_tests([p["coverage_test"] for p in per]) if calibrated else None,
+            "mean_intervention": float(np.mean(interventions)) if interventions else None,
+            "stated_bound": float(np.mean([p["stated_bound"] for p in per]))
+            if calibrated
+            else None,
+            "certificate": certs or None,
+            "certified": all(c["certified"] for c in certs) if certs else None,
+            "certification": [p["certification"] for p in per if p["certification"]] or None,
             "per_seed": [
                 {
                     "seed": c["seed"],
                     "success_rate": c["summary"][m]["success_rate"],
                     "mean_margin": c["summary"][m]["mean_margin"],
                     "quantiles": _quantiles(c["calibration"][0], m),
+                    "validity": c["summary"][m]["validity"],
                 }
                 for c in cells
             ],
         }
+        out[m]["validity"] = validity_verdict(out[m])
     return out
+
+
+def _pool_tests(per_seed: list[list[list[dict]]]) -> list[list[dict]]:
+    """Coverage tests pooled over seeds: counts summed per follower and group, the test
+    redone on the sums (each seed's coverage meeting its target makes the pooled count
+    stochastically at least Binomial(n, target), so the pooled test keeps its level)."""
+    return [
+        [
+            coverage_test(
+                tests[0]["group"],
+                tests[0]["label"],
+                sum(t["n"] for t in tests),
+                sum(t["covered"] for t in tests),
+                tests[0]["target"],
+            )  # fmt: skip
+            for tests in zip(*followers, strict=True)
+        ]
+        for followers in zip(*per_seed, strict=True)
+    ]
+
+
+def equal_validity_ranking(methods: dict[str, dict]) -> list[dict]:
+    """The methods certified in a condition (every certificate certified, no group's
+    test-trial coverage below target), ranked by what their margin costs.
+
+    Each of :data:`COSTS` ranks the methods (1 = lowest; a missing value ranks last); the
+    order is by the mean of the four ranks, then by name.
+
+    Returns:
+        ``[{method, mean_rank, ranks: {cost: rank}, costs: {cost: value}}]``, best first.
+    """
+    valid = [m for m, e in methods.items() if e.get("validity") == "certified"]
+    ranks: dict[str, dict[str, int]] = {m: {} for m in valid}
+    for cost in COSTS:
+        order = sorted(valid, key=lambda m: (methods[m][cost] is None, methods[m][cost] or 0, m))
+        for r, m in enumerate(order, start=1):
+            ranks[m][cost] = r
+    rows = [
+        {
+            "method": m,
+            "mean_rank": float(np.mean(list(ranks[m].values()))),
+            "ranks": ranks[m],
+            "costs": {cost: methods[m][cost] for cost in COSTS},
+            "success_rate": methods[m]["success_rate"],
+        }
+        for m in valid
+    ]
+    return sorted(rows, key=lambda row: (row["mean_rank"], row["method"]))
 
 
 def _quantiles(calibration: dict, method: str) -> list | None:
@@ -308,6 +387,16 @@ def _score_summary(cells: list[dict]) -> dict[str, list]:
     return out
 
 
+def _condition(cond: Condition, cells: list[dict]) -> dict:
+    methods = _pool_methods(cells)
+    return {
+        **cond.to_dict(),
+        "methods": methods,
+        "ranking_at_equal_validity": equal_validity_ranking(methods),
+        "scores": _score_summary(cells),
+    }
+
+
 def _assemble(conditions, seeds, base: ProtocolConfig, cells: list[dict], wall_s: float) -> dict:
     by_cond: dict[str, list[dict]] = {}
     for c in cells:
@@ -324,14 +413,7 @@ def _assemble(conditions, seeds, base: ProtocolConfig, cells: list[dict], wall_s
         "version": FORMAT_VERSION,
         "complete": True,
         "config": {**config, "seeds": list(seeds)},
-        "conditions": {
-            cond.name: {
-                **cond.to_dict(),
-                "methods": _pool_methods(by_cond[cond.name]),
-                "scores": _score_summary(by_cond[cond.name]),
-            }
-            for cond in conditions
-        },
+        "conditions": {cond.name: _condition(cond, by_cond[cond.name]) for cond in conditions},
         "warnings": [w for c in cells for w in c["warnings"]],
         "timings_s": {"wall": wall_s},
         "_cells": cells,  # kept for the figures; not written
@@ -340,12 +422,16 @@ def _assemble(conditions, seeds, base: ProtocolConfig, cells: list[dict], wall_s
 
 def _cell_text(entry: dict) -> str:
     text = f"{entry['success_rate']:.2f}"
+    mark = validity_mark(entry)
+    text += f" {mark}" if mark else ""
     causes = [f"{_ABBREV[c]}{n}" for c, n in entry["failure_causes"].items() if n]
     return f"{text} ({' '.join(causes)})" if causes else text
 
 
 def format_matrix(result: dict) -> str:
-    """The success matrix (methods x conditions) as Markdown, failure causes in the cells."""
+    """The success matrix (methods x conditions) as Markdown: each cell the success rate,
+    the validity mark (✓ certified, ✗ not certified, ↓ test-trial coverage below target)
+    and the failure causes."""
     conds = list(result["conditions"])
     methods = list(next(iter(result["conditions"].values()))["methods"])
     lines = [
@@ -368,7 +454,17 @@ def _markdown(result: dict) -> str:
         f"{cfg['seeds']}, {cfg['followers']} follower(s). A cell is the success rate (true "
         "state in the safe set for the whole horizon and a feasible QP at every step); in "
         "brackets the failures by cause: V violation, I infeasible QP, C no certificate "
-        "(infinite margin), L estimate lost, M broadcast (messages) lost, B bad input.",
+        "(infinite margin), L estimate lost, M broadcast (messages) lost, B bad input. "
+        "Beside the rate, each calibrated method's validity: ✓ certified in its own closed "
+        + (
+            f"loop ({cfg['certify_runs']} fresh runs per seed, the certified methods on their "
+            "own procedure's runs"
+            if cfg["certify_runs"]
+            else "loop (--no-certify: only the certified methods have a certificate"
+        )
+        + f", each group at confidence {cfg['certification_confidence']:g}), ✗ not certified, "
+        "↓ its coverage on the test trials significantly below target in some group "
+        "(one-sided binomial test, p < 0.01, pooled over the seeds).",
         "",
         format_matrix(result),
         "",
@@ -392,9 +488,10 @@ def _markdown(result: dict) -> str:
             + (f"; pipeline `{json.dumps(cond['pipeline'])}`" if cond["pipeline"] else "")
             + (f"; render `{json.dumps(cond['render'])}`" if cond["render"] else ""),
             "",
-            "| method | success | 95% CI | failures | mean q~ | quantiles (high, med, low) "
-            "| e_L* | e_alpha* |",
-            "|---|---|---|---|---|---|---|---|",
+            "| method | success | valid | 95% CI | failures | mean q~ | quantiles (high, med, "
+            "low) | e_L* | e_alpha* | mean intervention | test-trial coverage (covered/n, "
+            "target) |",
+            "|---|---|---|---|---|---|---|---|---|---|---|",
         ]
         for m, e in cond["methods"].items():
             fails = ", ".join(f"{c} {n}" for c, n in e["failure_causes"].items() if n) or "-"
@@ -402,10 +499,15 @@ def _markdown(result: dict) -> str:
                 v if isinstance(v, str) else f"{v:.3f}" for v in e["quantiles"]
             )  # fmt: skip
             parts.append(
-                f"| {m} | {e['success_rate']:.2f} | [{e['success_ci95'][0]:.2f}, "
-                f"{e['success_ci95'][1]:.2f}] | {fails} | {_fmt(e['mean_margin'])} | {q} | "
-                f"{_fmt(e['e_L_mean'])} | {_fmt(e['e_alpha_mean'])} |"
+                f"| {m} | {e['success_rate']:.2f} | {validity_mark(e)} | "
+                f"[{e['success_ci95'][0]:.2f}, {e['success_ci95'][1]:.2f}] | {fails} | "
+                f"{_fmt(e['mean_margin'])} | {q} | {_fmt(e['e_L_mean'])} | "
+                f"{_fmt(e['e_alpha_mean'])} | {_fmt(e['mean_intervention'])} | "
+                f"{_coverage_text(e)} |"
             )
+        parts += ["", "Guarantees (a union bound only beside its verdict):", ""]
+        parts += [line for m, e in cond["methods"].items() if (line := guarantee_line(m, e))]
+        parts += ["", *_ranking_text(cond["ranking_at_equal_validity"]), ""]
         s = cond["scores"]
         parts += [
             "",
@@ -421,6 +523,36 @@ def _markdown(result: dict) -> str:
         "",
     ]
     return "\n".join(parts)
+
+
+def _coverage_text(entry: dict) -> str:
+    """Follower 1's coverage tests, e.g. ``high -, medium 98/100 (0.90), low 55/100 (0.55)↓``."""
+    tests = (entry.get("coverage_test") or [None])[0]
+    if tests is None:
+        return "-"
+    return ", ".join(
+        f"{t['label']} -" if not t["n"] else
+        f"{t['label']} {t['covered']}/{t['n']} ({t['target']:.2f}){'↓' if t['below'] else ''}"
+        for t in tests
+    )  # fmt: skip
+
+
+def _ranking_text(ranking: list[dict]) -> list[str]:
+    """The methods certified in a condition, ranked by what their margin costs."""
+    if not ranking:
+        return ["Compared at equal validity: no method is certified here (none ranked)."]
+    lines = [
+        "Compared at equal validity (the methods certified here, by the mean of their ranks in "
+        "e_L, e_alpha, mean margin and mean intervention; tracking over successful trials):",
+        "",
+        "| rank | method | e_L* | e_alpha* | mean q~ | mean intervention | success |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for k, row in enumerate(ranking, start=1):
+        c, r = row["costs"], row["ranks"]
+        cells = " | ".join(f"{_fmt(c[cost])} ({r[cost]})" for cost in COSTS)
+        lines.append(f"| {k} | {row['method']} | {cells} | {row['success_rate']:.2f} |")
+    return lines
 
 
 def _fmt(v) -> str:

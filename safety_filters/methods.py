@@ -36,8 +36,10 @@ class Method:
             ``"barrier"``), or None for any.
         equal_miscoverage: The calibration must have one delta for every group.
         paper: One of the paper's four methods.
-        closed_loop_from: The method whose calibration it refits on runs under its own
-            shield (None: calibrated offline only).
+        closed_loop_from: The method whose calibration it starts from and makes again on
+            runs under its own shield (None: calibrated offline only).
+        certified: Its calibration must carry a closed-loop certificate of itself that
+            certifies it (``calibration.certificate_``, docs/conventions.md §11).
     """
 
     name: str
@@ -50,6 +52,7 @@ class Method:
     equal_miscoverage: bool = False
     paper: bool = False
     closed_loop_from: str | None = None
+    certified: bool = False
 
     @property
     def uses_truth(self) -> bool:
@@ -60,6 +63,16 @@ class Method:
 _ONE_GROUP = (
     "Split CP over the trajectories visiting one group (Theorem 1 with one group): it covers "
     "that group's steps at 1 - delta, and promises nothing elsewhere."
+)
+_CERTIFIED = (
+    "Certified in the closed loop that uses it (docs/conventions.md §11): its calibration is "
+    "found on runs under its own shield (a monotone fixed point, PAC rank) and its shield "
+    "certified on fresh runs of that loop along a fixed sequence of inflations, alpha spent "
+    "over the steps. At the certificate's confidence every risk group is covered at "
+    "1 - delta_r among the runs visiting it or visited by at most a delta_r fraction of "
+    "runs, so the margins cover the error at every step of a fresh run of that loop with "
+    "probability >= 1 - sum of delta_r (an exact binomial test, not exchangeability with "
+    "another loop's runs)."
 )
 _MONDRIAN = (
     "Theorem 1: under trajectory exchangeability, P(x(t) in C for all t | visited groups V) "
@@ -145,6 +158,26 @@ METHODS: dict[str, Method] = {
             closed_loop_from="risk_aware",
         ),
         Method(
+            "risk_aware_certified",
+            "cbf",
+            RiskAwareMondrianCP,
+            "risk-aware Mondrian CP found and certified in its own closed loop",
+            _CERTIFIED,
+            score="norm",
+            closed_loop_from="risk_aware",
+            certified=True,
+        ),
+        Method(
+            "risk_aware_barrier_certified",
+            "cbf",
+            RiskAwareMondrianCP,
+            "risk_aware_barrier found and certified in its own closed loop",
+            _CERTIFIED + " Score: max_l |h_l(x) - h_l(x_hat)| / L_l, as risk_aware_barrier.",
+            score="barrier",
+            closed_loop_from="risk_aware_barrier",
+            certified=True,
+        ),
+        Method(
             "oracle",
             "cbf_truth",
             None,
@@ -170,8 +203,10 @@ def check_calibration(method: Method, calibration: Any) -> None:
     """Check that ``calibration`` is what ``method`` needs.
 
     Raises:
-        ValueError: a calibration for a method without margin, a missing one, or one of the
-            wrong class, group, score or miscoverage; the message says what was expected.
+        ValueError: a calibration for a method without margin, a missing one, one of the
+            wrong class, group, score or miscoverage, or, for a certified method, one that
+            carries no certificate of itself or one that does not certify it; the message
+            says what was expected.
     """
     expected = method.calibration
     if expected is None:
@@ -202,4 +237,33 @@ def check_calibration(method: Method, calibration: Any) -> None:
         raise ValueError(
             f"method {method.name!r} (plain Mondrian CP) needs one delta for every group, got "
             f"{calibration.miscoverage}"
+        )
+    if method.certified:
+        _check_certificate(method, calibration)
+
+
+def _check_certificate(method: Method, calibration: Any) -> None:
+    """A certified method's calibration carries a certificate of itself that certifies it."""
+    cert = calibration.certificate_
+    if cert is None:
+        raise ValueError(
+            f"method {method.name!r} needs a calibration that carries its closed-loop "
+            "certificate (calibration.set_certificate(certificate), or a calibration file "
+            "with one, e.g. from lf-bench); this one has none. Certify it first "
+            "(safety_filters.certify, lf-bench certify), or use method "
+            f"{method.closed_loop_from!r} to run it uncertified"
+        )
+    if not cert.matches(calibration):
+        raise ValueError(
+            f"method {method.name!r}: the calibration's certificate is of other margins "
+            f"({cert.margins}, the calibration's {calibration.margins_.tolist()}); certify "
+            "this calibration again"
+        )
+    if not cert.certified:
+        failed = [f"group {g.group}: {g.reason}" for g in cert.groups if not g.certified]
+        raise ValueError(
+            f"method {method.name!r} needs a certified calibration; its certificate "
+            f"({cert.runs} runs at confidence {cert.confidence:g}) does not certify it: "
+            + "; ".join(failed)
+            + f". Use method {method.closed_loop_from!r} to run it uncertified"
         )

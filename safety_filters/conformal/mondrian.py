@@ -723,6 +723,7 @@ class _MondrianCP(MarginSource):
         self.scores_ = scores
         self.source_ = source
         self.created_ = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
+        self.certificate_ = None  # a certificate belongs to the margins it was made for
         empty = [] if counts is None else [r for r in range(self.n_groups) if counts[r] == 0]
         infinite = [r for r in range(self.n_groups) if math.isinf(quantiles[r])]
         messages = []

@@ -1,0 +1,281 @@
+"""Certificates in the protocol's own batched loop: of every calibrated method, and the
+certified methods' calibrations (docs/conventions.md §11).
+
+The runs of a certificate are rows of lf-bench's batched world (:func:`lf_bench.rollout.rollout`),
+never Gymnasium wrappers: every calibrated method's certification rows run in the batch of the
+trials (:func:`lf_bench.report.run_trials`), and a certified method's find iterations and
+inflation steps each run as one batch. :func:`trajectories` reads a row as the shield saw it,
+:func:`row_certificates` certifies a method on its rows, :func:`certify_calibration` a saved
+calibration (``lf-bench certify``), :func:`certified_calibrations` makes a certified method's
+calibrations (:func:`safety_filters.in_loop.certified_calibration` over the rollout, on the
+protocol's find and inflation seed blocks).
+"""
+
+from __future__ import annotations
+
+import time
+import warnings
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import numpy as np
+
+from lf_bench.config import ProtocolConfig
+from lf_bench.methods import fit_margin
+from lf_bench.rollout import Rollout, rollout
+from lf_env.model import LeaderFollowerModel
+from lf_env.safe_set import barriers
+from safety_filters import BarrierScore, Certificate, ConformalWarning
+from safety_filters.conformal import MarginSource
+from safety_filters.conformal.certificate import (
+    Trajectory,
+    calibration_data,
+    certify_trajectories,
+)
+from safety_filters.in_loop import DEFAULT_INFLATIONS, certified_calibration
+from safety_filters.methods import METHODS as REGISTRY
+
+__all__ = [
+    "PAC_CONFIDENCE",
+    "certify_calibration",
+    "certified_calibrations",
+    "row_certificates",
+    "trajectories",
+]
+
+#: The PAC rank's confidence in a certified method's find stage (docs/conventions.md §11).
+PAC_CONFIDENCE = 0.95
+
+
+def trajectories(
+    roll: Rollout, rows: Sequence[int], follower: int, calibration: MarginSource, seeds
+) -> list[Trajectory]:
+    """One follower's runs on some rows of a rollout, as its shield saw them.
+
+    A row's run is its filtered steps (the shield ran until the row failed or the horizon
+    ended); at each the applied margin and the calibration's risk group are those of the
+    risk h(x_hat) the shield saw (NaN margin and group 0 where the estimate was bad, as
+    the shield reports them). The true state is safe where h(x) >= 0, so a run is cut
+    where its calibration data would be.
+
+    Args:
+        roll: The rollout.
+        rows: The rows, all under one method whose follower ``follower`` (0-based) used
+            ``calibration``.
+        follower: The follower's index.
+        calibration: Its calibration.
+        seeds: The rows' world seeds, in order.
+
+    Returns:
+        One :class:`~safety_filters.conformal.certificate.Trajectory` per row.
+    """
+    rows = np.asarray(rows, dtype=int)
+    ran = roll.fallback[:, rows, follower] >= 0  # [T+1, k]; a prefix of each row
+    ends = ran.sum(axis=0)
+    h = roll.risk[:, rows, follower]  # [T+1, k]
+    bad = np.isnan(h)
+    margin, _ = calibration.margin(np.where(bad, 0.0, h))  # [T+1, k] or [T+1, k, n_b]
+    margin = np.where(bad[..., None] if margin.ndim == 3 else bad, np.nan, margin)
+    group = np.where(bad, 0, calibration.group(np.where(bad, 0.0, h)))
+    x = roll.x_true[:, rows, follower]  # [T+1, k, 3]
+    x_hat = roll.x_hat[:, rows, follower]
+    safe = barriers(x, roll.safe_set).min(-1) >= 0  # [T+1, k]
+    out = []
+    for j, seed in enumerate(seeds):
+        t = int(ends[j])
+        out.append(
+            Trajectory(
+                x[: t + 1, j], x_hat[: t + 1, j], safe[: t + 1, j], margin[:t, j],
+                group[:t, j].astype(int), int(seed),
+            )
+        )  # fmt: skip
+    return out
+
+
+def _score(calibration: MarginSource, model: LeaderFollowerModel) -> BarrierScore | None:
+    """The certificate's score for a calibration: its own (None for the norm score)."""
+    if getattr(calibration, "score_", "norm") == "barrier":
+        return BarrierScore(model.barriers, model.lipschitz)
+    return None
+
+
+def row_certificates(
+    config: ProtocolConfig,
+    roll: Rollout,
+    rows: Sequence[int],
+    seeds: Sequence[int],
+    method: str,
+    calibrations: Sequence[MarginSource],
+    provenance: dict[str, Any] | None = None,
+) -> list[Certificate]:
+    """One certificate per follower of a method from its certification rows of a rollout.
+
+    Args:
+        config: The protocol (its confidence, its world).
+        roll: The rollout holding the rows.
+        rows: The method's certification rows.
+        seeds: Their world seeds, in order (fresh: the protocol's certification block).
+        method: The method.
+        calibrations: Its calibration per follower.
+        provenance: Recorded in every certificate (with the follower and the condition).
+
+    Returns:
+        The certificates, follower 1 first.
+    """
+    model = LeaderFollowerModel.from_config(config.world_config())
+    out = []
+    for i, cal in enumerate(calibrations):
+        runs = trajectories(roll, rows, i, cal, seeds)
+        out.append(
+            certify_trajectories(
+                runs,
+                cal,
+                score=_score(cal, model),
+                confidence=config.certification_confidence,
+                method=method,
+                provenance={
+                    **(provenance or {}),
+                    "follower": i + 1,
+                    "condition": config.condition,
+                    "protocol_seed": config.seed,
+                },
+            )
+        )
+    return out
+
+
+def certify_calibration(
+    config: ProtocolConfig,
+    method: str,
+    calibration: MarginSource,
+    progress: Callable[[int], None] | None = None,
+    provenance: dict[str, Any] | None = None,
+) -> Certificate:
+    """Certify one calibration for ``method`` on ``config.certify_runs`` fresh runs.
+
+    The runs are one batch of the protocol's world (one follower, ``config``'s condition,
+    estimator and nominal controller) on its certification seeds, the shield of
+    ``(method, calibration)`` on every row; the calibration is checked against the method
+    as the wrappers check it (a certified method's as its base method's: certifying it is
+    how it gets its certificate).
+
+    Returns:
+        The :class:`~safety_filters.Certificate` at ``config.certification_confidence``.
+
+    Raises:
+        ValueError: a method without a calibration, a calibration the method cannot use,
+            a chain (``config.followers`` > 1), or ``config.certify_runs`` = 0.
+    """
+    from safety_filters.methods import check_calibration
+
+    spec = REGISTRY[method]
+    if spec.calibration is None:
+        raise ValueError(f"method {method!r} uses no calibration: there is nothing to certify")
+    check_calibration(REGISTRY[spec.closed_loop_from] if spec.certified else spec, calibration)
+    if config.followers != 1:
+        raise ValueError(f"certify one follower's calibration, got followers={config.followers}")
+    if config.certify_runs < 1:
+        raise ValueError("certify needs at least one run (certify_runs >= 1)")
+    seeds = config.certification_seeds()
+    roll = rollout(config, seeds, [method] * len(seeds), {method: [calibration]}, progress)
+    (cert,) = row_certificates(
+        config, roll, range(len(seeds)), seeds, method, [calibration],
+        {"block": "certification", **(provenance or {})},
+    )  # fmt: skip
+    return cert
+
+
+def certified_calibrations(
+    config: ProtocolConfig,
+    method: str,
+    initial: Sequence[MarginSource],
+    progress: Callable[[int], None] | None = None,
+) -> tuple[list[MarginSource], dict[str, Any]]:
+    """A certified method's calibrations, found and certified in its own closed loop.
+
+    Find: from ``initial`` (its base method's offline fits, one per follower), iterate "run
+    ``calibration_runs`` rows under the current shield on the next find block, refit every
+    follower with the base method's recipe and the PAC rank at :data:`PAC_CONFIDENCE`",
+    with the monotone update, until no margin moves by more than 2 % or after
+    ``certified_find_iterations``. Certify: the found calibrations along
+    :data:`~safety_filters.in_loop.DEFAULT_INFLATIONS`, each step on
+    ``certified_step_runs`` fresh rows at ``1 - alpha / 5``, stopping at the first step at
+    which every follower is certified.
+
+    Args:
+        config: The protocol.
+        method: A certified method of the registry.
+        initial: The starting calibration per follower.
+        progress: Called with the steps simulated, as by :func:`lf_bench.rollout.rollout`.
+
+    Returns:
+        ``(calibrations, record)``: one calibration per follower carrying its certificate
+        (the certified step's; when no step is certified, the largest inflation tried with
+        its failing certificate), and a JSON-ready record of the procedure (``certified``,
+        ``summary``, ``step``, ``factor``, the find's iterations and margins, the runs and
+        the wall time it took).
+    """
+    spec = REGISTRY[method]
+    if not spec.certified:
+        raise ValueError(f"{method!r} is not a certified method")
+    model = LeaderFollowerModel.from_config(config.world_config())
+    t0 = time.perf_counter()
+    runs_done = [0]
+    source = {"collector": f"{method} (its own loop)", "seed": config.seed}
+
+    def run(calibrations: list, seeds: list[int]) -> list[list[Trajectory]]:
+        runs_done[0] += len(seeds)
+        roll = rollout(config, seeds, [method] * len(seeds), {method: list(calibrations)},
+                       progress)  # fmt: skip
+        rows = range(len(seeds))
+        return [trajectories(roll, rows, i, c, seeds) for i, c in enumerate(calibrations)]
+
+    def fit(runs: list[list[Trajectory]]) -> list[MarginSource]:
+        # A group the shielded loop visits too rarely has no finite quantile: expected, and
+        # the monotone update keeps its last finite margin.
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", ConformalWarning)
+            return [
+                fit_margin(spec.closed_loop_from, config, *calibration_data(r), model,
+                           {**source, "follower": i + 1})
+                for i, r in enumerate(runs)
+            ]  # fmt: skip
+
+    out = certified_calibration(
+        run,
+        fit,
+        list(initial),
+        config.find_seeds(),
+        config.inflation_seeds(),
+        rank="pac",
+        pac_confidence=PAC_CONFIDENCE,
+        confidence=config.certification_confidence,
+        score=_score(initial[0], model),
+        method=method,
+    )
+    search = out.search
+    chosen = search.calibration if search.certified else search.candidates[-1]
+    record = {
+        "certified": search.certified,
+        "summary": search.summary(),
+        "step": search.step,
+        "factor": search.factor,
+        "budget": len(DEFAULT_INFLATIONS),
+        "steps_tried": len(search.candidates),
+        "find_iterations": out.found.iterations,
+        "find_converged": out.found.converged,
+        "find_margins": [_json_margins(np.asarray(m).tolist()) for m in out.found.margins],
+        "rank": out.rank,
+        "pac_confidence": PAC_CONFIDENCE,
+        "confidence": config.certification_confidence,
+        "runs": runs_done[0],
+        "wall_s": time.perf_counter() - t0,
+    }
+    return list(chosen), record
+
+
+def _json_margins(margins: Any) -> Any:
+    """Nested margins with +inf spelled ``"inf"`` (strict JSON)."""
+    if isinstance(margins, list):
+        return [_json_margins(m) for m in margins]
+    return "inf" if np.isinf(margins) else float(margins)

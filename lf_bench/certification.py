@@ -13,7 +13,6 @@ protocol's find and inflation seed blocks).
 
 from __future__ import annotations
 
-import time
 import warnings
 from collections.abc import Callable, Sequence
 from typing import Any
@@ -212,14 +211,13 @@ def certified_calibrations(
         ``(calibrations, record)``: one calibration per follower carrying its certificate
         (the certified step's; when no step is certified, the largest inflation tried with
         its failing certificate), and a JSON-ready record of the procedure (``certified``,
-        ``summary``, ``step``, ``factor``, the find's iterations and margins, the runs and
-        the wall time it took).
+        ``summary``, ``step``, ``factor``, the find's iterations and margins, the runs it
+        took); a function of the protocol alone (its wall time is the caller's to measure).
     """
     spec = REGISTRY[method]
     if not spec.certified:
         raise ValueError(f"{method!r} is not a certified method")
     model = LeaderFollowerModel.from_config(config.world_config())
-    t0 = time.perf_counter()
     runs_done = [0]
     source = {"collector": f"{method} (its own loop)", "seed": config.seed}
 
@@ -269,7 +267,6 @@ def certified_calibrations(
         "pac_confidence": PAC_CONFIDENCE,
         "confidence": config.certification_confidence,
         "runs": runs_done[0],
-        "wall_s": time.perf_counter() - t0,
     }
     return list(chosen), record
 

@@ -362,8 +362,8 @@ def guarantee_line(method: str, entry: dict) -> str | None:
     records = entry.get("certification")
     for record in [records] if isinstance(records, dict) else records or []:
         text += (
-            f"; {record['summary']} after {record['find_iterations']} find iterations, "
-            f"{record['runs']} runs in {record['wall_s']:.1f} s"
+            f"; {record['summary']} after {record['find_iterations']} find iterations "
+            f"({record['runs']} runs)"
         )
     safety = entry.get("safety_rate", 1.0 - entry.get("violation_rate", 0.0))
     return text + f"; empirical safety rate {safety:.2f}, success rate {entry['success_rate']:.2f}."

@@ -20,6 +20,7 @@
 
 from __future__ import annotations
 
+import time
 import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -47,12 +48,14 @@ class Calibrations:
         pairs: Per follower, the cut (x, x_hat) trajectory pairs.
         certified: Certified method -> the record of its find-and-certify procedure
             (:func:`lf_bench.certification.certified_calibrations`).
+        timings_s: Wall time of each certified method's procedure, by method.
     """
 
     by_method: dict[str, list[MarginSource]]
     data: Rollout
     pairs: list[tuple[list[np.ndarray], list[np.ndarray]]]
     certified: dict[str, dict] = field(default_factory=dict)
+    timings_s: dict[str, float] = field(default_factory=dict)
 
 
 def collect(config: ProtocolConfig, progress: Callable[[int], None] | None = None) -> Rollout:
@@ -125,12 +128,14 @@ def fit_calibrations(
                 pooled[m][i][1].extend(ests)
                 refitted.append(fit(m, CLOSED_LOOP.get(m, m), *pooled[m][i], i + 1, src))
             by_method[m] = refitted
-    certified = {}
+    certified, timings = {}, {}
     for m in (m for m in methods if m in CERTIFIED):
+        t0 = time.perf_counter()
         by_method[m], certified[m] = certified_calibrations(config, m, by_method[m], progress)
+        timings[m] = time.perf_counter() - t0
         for i in range(config.followers):  # its start's warnings are its base method's
             notes.pop((m, i + 1), None)
     for (method, follower), messages in notes.items():
         for message in dict.fromkeys(messages):
             warnings.warn(f"{method}, follower {follower}: {message}", ConformalWarning, 2)
-    return Calibrations(by_method, data, pairs, certified)
+    return Calibrations(by_method, data, pairs, certified, timings)

@@ -12,13 +12,18 @@ import pytest
 
 from lf_bench import cli
 from lf_bench.config import ProtocolConfig
+from lf_bench.methods import ALL_METHODS, CERTIFIED
 from lf_bench.metrics import wilson_interval
 from lf_bench.report import run_reproduction, write_outputs
 
-SMALL = dict(trials=6, calibration_runs=30, seed=1)
+#: Every method but the certified ones (tests/test_bench_certified.py runs those), each
+#: calibrated one certified on 20 runs.
+SMALL = dict(trials=6, calibration_runs=30, seed=1, certify_runs=20,
+             methods=tuple(m for m in ALL_METHODS if m not in CERTIFIED))  # fmt: skip
 KEYS = {
     "success_rate", "success_ci95", "violation_rate", "infeasible_rate", "e_L_mean", "e_L_std",
     "e_alpha_mean", "e_alpha_std", "mean_margin", "coverage_by_group", "union_bound",
+    "coverage_test", "certificate", "certified", "validity", "stated_bound", "mean_intervention",
 }  # fmt: skip
 
 
@@ -37,7 +42,7 @@ def test_small_protocol_end_to_end(small_run, tmp_path):
         assert fig in names and (tmp_path / fig).stat().st_size > 5000
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["complete"] is True
-    assert set(summary["methods"]) == set(ProtocolConfig().methods)
+    assert set(summary["methods"]) == set(SMALL["methods"])
     for entry in summary["methods"].values():
         assert KEYS <= set(entry)
         assert 0.0 <= entry["success_rate"] <= 1.0
@@ -48,7 +53,7 @@ def test_small_protocol_end_to_end(small_run, tmp_path):
     assert len(ra["coverage_by_group"][0]["rate"]) == 3
     assert summary["methods"]["no_filter"]["coverage_by_group"] is None
     csv_lines = (tmp_path / "trials.csv").read_text().strip().splitlines()
-    assert len(csv_lines) == 1 + 6 * len(ProtocolConfig().methods)
+    assert len(csv_lines) == 1 + 6 * len(SMALL["methods"])
     md = (tmp_path / "summary.md").read_text()
     assert "survivorship" in md and "| risk_aware |" in md
     assert not list(tmp_path.glob(".partial-*"))

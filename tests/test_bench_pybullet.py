@@ -50,6 +50,7 @@ def test_cli_camera_end_to_end_and_deterministic(tmp_path, capsys):
     args = [
         "reproduce", "--estimator", "camera", "--calibration-runs", "3", "--trials", "2",
         "--methods", "nominal,risk_aware", "--seed", "2", "--set", "horizon_s=5.0", "--quiet",
+        "--certify-runs", "2",
     ]  # fmt: skip
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")

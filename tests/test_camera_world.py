@@ -432,7 +432,7 @@ def test_tiny_camera_chain_protocol_end_to_end(tmp_path):
         "reproduce", "--estimator", "camera", "--followers", "2", "--calibration-runs", "2",
         "--trials", "1", "--methods", "nominal,risk_aware", "--seed", "1",
         "--set", "horizon_s=3.0", "--render-workers", "0", "--quiet", "--no-figures",
-        "--out", str(tmp_path),
+        "--certify-runs", "2", "--out", str(tmp_path),
     ]  # fmt: skip
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")

@@ -19,7 +19,8 @@ from lf_env.config import SENSOR_PRESETS, WorldConfig
 TINY = dict(trials=3, calibration_runs=12, methods=("nominal", "global_low", "risk_aware"),
             world=WorldConfig(horizon_s=8.0))  # fmt: skip
 SUITE_KEYS = {"success_rate", "success_ci95", "failure_causes", "mean_margin", "quantiles",
-              "e_L_mean", "e_alpha_mean", "coverage_by_group", "per_seed"}  # fmt: skip
+              "e_L_mean", "e_alpha_mean", "coverage_by_group", "per_seed", "coverage_test",
+              "certificate", "certified", "validity", "mean_intervention"}  # fmt: skip
 
 
 def test_registry_has_every_condition_with_a_reason_and_a_source():
@@ -122,7 +123,7 @@ def test_tiny_suite_schema_and_files(tiny_suite, tmp_path):
     paths = write_suite(tiny_suite, tmp_path)
     names = {p.name for p in paths}
     assert {"suite.json", "suite.md", "fig_suite_success.png", "fig_suite_margin_tracking.png",
-            "fig_suite_scores.png"} <= names  # fmt: skip
+            "fig_suite_scores.png", "fig_suite_coverage.png"} <= names  # fmt: skip
     data = json.loads((tmp_path / "suite.json").read_text())
     assert data["complete"] and data["config"]["seeds"] == [1, 2]
     assert list(data["conditions"]) == ["paper", "latency_100ms_15hz"]

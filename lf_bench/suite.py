@@ -10,19 +10,26 @@ Outputs (:func:`write_suite`, written into a temporary folder and moved in, ``su
 last):
 
 * ``suite.json``: ``conditions[name]`` = ``{description, source, overrides, pipeline,
-  render, methods, scores}``; each method entry holds ``success_rate``, ``success_ci95``
-  (pooled over the seeds' trials), ``safety_rate`` (no true violation), ``failure_causes``
-  (counts), ``fallback_steps`` (follower-steps by the shield's fallback), ``mean_margin``,
-  ``quantiles`` (follower 1's group quantiles from high to low risk of the first seed, null
-  for a method without a margin; for a margin per barrier, the largest barrier's),
-  ``e_L_mean``, ``e_alpha_mean`` (over successful trials), ``coverage_by_group`` (pooled)
-  and ``per_seed``; ``scores`` summarises the collector's per-step and trajectory-level
-  scores by risk group;
-* ``suite.md``: the matrix, with the failure causes in the cells, and one table per
-  condition;
+  render, methods, ranking_at_equal_validity, scores}``; each method entry holds
+  ``success_rate``, ``success_ci95`` (pooled over the seeds' trials), ``safety_rate`` (no
+  true violation), ``failure_causes`` (counts), ``fallback_steps`` (follower-steps by the
+  shield's fallback), ``mean_margin``, ``mean_intervention``, ``quantiles`` (follower 1's
+  group quantiles from high to low risk of the first seed, null for a method without a
+  margin; for a margin per barrier, the largest barrier's), ``e_L_mean``, ``e_alpha_mean``
+  (over successful trials), ``coverage_by_group`` (pooled), and its validity:
+  ``certificate`` (every seed's and follower's), ``certified``, ``certification`` (a
+  certified method's procedure per seed), ``coverage_test`` (per follower and group: n,
+  covered, target, p-value, pooled over the seeds), ``validity`` (the verdict),
+  ``stated_bound``; then ``per_seed``. ``ranking_at_equal_validity`` ranks the methods
+  certified in the condition by what their margin costs (:func:`equal_validity_ranking`);
+  ``scores`` summarises the collector's per-step and trajectory-level scores by risk group;
+* ``suite.md``: the matrix, with the validity marks and the failure causes in the cells, and
+  per condition a table, the guarantees with their verdicts and the ranking at equal
+  validity;
 * ``fig_suite_success.png`` (heatmap), ``fig_suite_margin_tracking.png`` (mean margin
   against tracking error per condition), ``fig_suite_scores.png`` (score distributions by
-  risk group per condition).
+  risk group per condition), ``fig_suite_coverage.png`` (test-trial coverage against its
+  target per condition, method and group).
 """
 
 from __future__ import annotations
@@ -415,7 +422,10 @@ def _assemble(conditions, seeds, base: ProtocolConfig, cells: list[dict], wall_s
         "config": {**config, "seeds": list(seeds)},
         "conditions": {cond.name: _condition(cond, by_cond[cond.name]) for cond in conditions},
         "warnings": [w for c in cells for w in c["warnings"]],
-        "timings_s": {"wall": wall_s},
+        "timings_s": {
+            "wall": wall_s,
+            "cells": {f"{c['condition']}, seed {c['seed']}": c["timings_s"] for c in cells},
+        },
         "_cells": cells,  # kept for the figures; not written
     }
 

@@ -42,13 +42,14 @@ def _calibrate_task(config):
 
 
 def _trials_task(config, by_method, method: str):
-    """A Ray task: one method's test trials of one protocol."""
+    """A Ray task: one method's test trials (and certification runs) of one protocol."""
+    from lf_bench.report import batch_rows
     from lf_bench.rollout import rollout
 
-    seeds = config.trial_seeds()
+    row_methods, seeds, _ = batch_rows(config, [method])
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        return rollout(config, seeds, [method] * len(seeds), by_method)
+        return rollout(config, seeds, row_methods, by_method)
 
 
 def ray_protocols(

@@ -51,6 +51,7 @@ def test_cli_camera_end_to_end_and_deterministic(tmp_path, capsys):
         "reproduce", "--estimator", "camera", "--calibration-runs", "2", "--trials", "1",
         "--methods", "nominal,risk_aware", "--seed", "2", "--set", "horizon_s=2.0", "--quiet",
         "--render-workers", "0",  # in this process (the workers: the test below)
+        "--certify-runs", "2",
     ]  # fmt: skip
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")

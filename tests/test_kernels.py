@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from lf_env import rng as draws
-from lf_env.config import ControllerGains, SafeSetConfig, SensorConfig
+from lf_env.config import SENSOR_PRESETS, ControllerGains, SafeSetConfig, SensorConfig
 from lf_env.controllers import formation_control
 from lf_env.dynamics import f, g, integrate_unicycle
 from lf_env.geometry import relative_state, wrap_angle
@@ -108,20 +108,22 @@ def test_barriers_groups_and_surrogate_camera(states, rng):
     tau = (0.1, 0.45)
     np.testing.assert_array_equal(risk_group(h, tau), np.searchsorted(tau, h, side="right"))
 
-    sensor = SensorConfig()
     bn, rn, mu = rng.normal(size=len(x)), rng.normal(size=len(x)), rng.uniform(size=(len(x), 2))
-    l_hat, phi_hat, det, cut = measure_camera(x, bn, rn, mu, sensor, s)
-    psi, dist = s.psi_max_rad, x[:, 0]
-    half = np.arctan2(sensor.leader_half_width_m, dist)
-    lo, hi = np.maximum(x[:, 2] - half, -psi), np.minimum(x[:, 2] + half, psi)
-    frac = np.clip((hi - lo) / (2 * half), 0, 1)
-    np.testing.assert_allclose(cut, 1 - frac, **TOL)
-    np.testing.assert_array_equal(det, frac >= sensor.detect_min_visible)
-    sigma_l = sensor.range_noise_m + sensor.range_noise_quad * dist**2
-    want_l = np.maximum(dist * (1 + sensor.range_bias_cut * (1 - frac)) + sigma_l * rn, 0.05)
-    np.testing.assert_allclose(l_hat, want_l, **TOL)
-    width = 2 * psi / sensor.num_bearing_bins
-    assert np.allclose((phi_hat + psi) / width - 0.5, np.round((phi_hat + psi) / width - 0.5))
+    for sensor in (SensorConfig(), SENSOR_PRESETS["paper"]):  # a distance; a z-depth
+        l_hat, phi_hat, det, cut = measure_camera(x, bn, rn, mu, sensor, s)
+        psi, dist = s.psi_max_rad, x[:, 0]
+        half = np.arctan2(sensor.leader_half_width_m, dist)
+        lo, hi = np.maximum(x[:, 2] - half, -psi), np.minimum(x[:, 2] + half, psi)
+        frac = np.clip((hi - lo) / (2 * half), 0, 1)
+        np.testing.assert_allclose(cut, 1 - frac, **TOL)
+        np.testing.assert_array_equal(det, frac >= sensor.detect_min_visible)
+        sigma_l = sensor.range_noise_m + sensor.range_noise_quad * dist**2
+        want_l = dist * (1 + sensor.range_bias_cut * (1 - frac)) + sigma_l * rn
+        want_l = want_l * (np.cos(x[:, 2]) if sensor.range_z_depth else 1.0)
+        want_l = np.maximum(want_l + sensor.range_bias_m, 0.05)
+        np.testing.assert_allclose(l_hat, want_l, **TOL)
+        width = 2 * psi / sensor.num_bearing_bins
+        assert np.allclose((phi_hat + psi) / width - 0.5, np.round((phi_hat + psi) / width - 0.5))
 
 
 def test_counter_based_draws(rng):

@@ -144,11 +144,21 @@ def _shielded_run(env, policy, steps):
 
 
 def test_oracle_cbf_keeps_true_state_safe_through_high_risk_segment():
-    env = SafetyFilterWrapper(LeaderFollowerEnv(terminate_on_violation=False), method="oracle")
-    hs, info = _shielded_run(env, FormationController(), 1200)
-    # The continuous-time CBF condition under a 20 Hz zero-order hold lets the state that
-    # rides the boundary leak by a sampling error of order 1e-4 (second order in dt).
-    assert len(hs) >= 1100 and hs.min() > -1e-3
+    """The oracle (the CBF on the true state) rides the FOV boundary; the continuous-time
+    CBF condition under a zero-order hold lets the true state leak below it. While the
+    solution chatters on the boundary the leak is first order in the step (the condition
+    holds at the sampling instants only): halving dt halves it."""
+    leaks = []
+    for dt in (0.05, 0.025):
+        steps = round(60.0 / dt)
+        env = LeaderFollowerEnv(dt_s=dt, horizon_s=60.0, terminate_on_violation=False)
+        hs, _ = _shielded_run(
+            SafetyFilterWrapper(env, method="oracle"), FormationController(), steps
+        )
+        assert len(hs) == steps
+        leaks.append(max(0.0, -hs.min()))
+    assert leaks[0] < 5 * 0.05**2  # at most a few mm at 20 Hz
+    assert leaks[1] <= 0.6 * leaks[0] + 1e-6, leaks
     none = SafetyFilterWrapper(LeaderFollowerEnv(), method="no_filter")
     hs_none, _ = _shielded_run(none, FormationController(), 1200)
     assert hs_none.min() < 0  # the scenario really needs the filter

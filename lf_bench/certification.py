@@ -6,9 +6,9 @@ never Gymnasium wrappers: every calibrated method's certification rows run in th
 trials (:func:`lf_bench.report.run_trials`), and a certified method's find iterations and
 inflation steps each run as one batch. :func:`trajectories` reads a row as the shield saw it,
 :func:`row_certificates` certifies a method on its rows, :func:`certify_calibration` a saved
-calibration (``lf-bench certify``), :func:`certified_calibrations` makes a certified method's
-calibrations (:func:`safety_filters.in_loop.certified_calibration` over the rollout, on the
-protocol's find and inflation seed blocks).
+calibration (``lf-bench certify``), :func:`certified_steps` makes a certified method's
+calibrations (:func:`safety_filters.in_loop.certified_steps` over the protocol's batches, on
+its find and inflation seed blocks).
 """
 
 from __future__ import annotations
@@ -24,20 +24,19 @@ from lf_bench.methods import fit_margin
 from lf_bench.rollout import Rollout, rollout
 from lf_env.model import LeaderFollowerModel
 from lf_env.safe_set import barriers
-from safety_filters import BarrierScore, Certificate, ConformalWarning
+from safety_filters import BarrierScore, Certificate, ConformalWarning, in_loop
 from safety_filters.conformal import MarginSource
 from safety_filters.conformal.certificate import (
     Trajectory,
     calibration_data,
     certify_trajectories,
 )
-from safety_filters.in_loop import DEFAULT_INFLATIONS, certified_calibration
 from safety_filters.methods import METHODS as REGISTRY
 
 __all__ = [
     "PAC_CONFIDENCE",
     "certify_calibration",
-    "certified_calibrations",
+    "certified_steps",
     "row_certificates",
     "trajectories",
 ]
@@ -184,13 +183,9 @@ def certify_calibration(
     return cert
 
 
-def certified_calibrations(
-    config: ProtocolConfig,
-    method: str,
-    initial: Sequence[MarginSource],
-    progress: Callable[[int], None] | None = None,
-) -> tuple[list[MarginSource], dict[str, Any]]:
-    """A certified method's calibrations, found and certified in its own closed loop.
+def certified_steps(config: ProtocolConfig, method: str, initial: Sequence[MarginSource]):
+    """A certified method's calibrations, found and certified in its own closed loop, as
+    steps of the protocol's batches.
 
     Find: from ``initial`` (its base method's offline fits, one per follower), iterate "run
     ``calibration_runs`` rows under the current shield on the next find block, refit every
@@ -199,34 +194,25 @@ def certified_calibrations(
     ``certified_find_iterations``. Certify: the found calibrations along
     :data:`~safety_filters.in_loop.DEFAULT_INFLATIONS`, each step on
     ``certified_step_runs`` fresh rows at ``1 - alpha / 5``, stopping at the first step at
-    which every follower is certified.
+    which every follower is certified (:func:`safety_filters.in_loop.certified_steps`).
 
-    Args:
-        config: The protocol.
-        method: A certified method of the registry.
-        initial: The starting calibration per follower.
-        progress: Called with the steps simulated, as by :func:`lf_bench.rollout.rollout`.
+    A generator: it yields the rows each step needs as ``[(method, calibrations, seeds)]``,
+    is sent ``[(rollout, rows)]``, the rollout holding those rows (a batch shared with other
+    procedures: :func:`lf_bench.protocol.run_together`), and returns
+    ``(calibrations, record)``: one calibration per follower carrying its certificate (the
+    certified step's; when no step is certified, the largest inflation tried with its
+    failing certificate), and a JSON-ready record of the procedure (``certified``,
+    ``summary``, ``step``, ``factor``, the find's iterations and margins, the runs it took);
+    a function of the protocol alone (its wall time is the caller's to measure).
 
-    Returns:
-        ``(calibrations, record)``: one calibration per follower carrying its certificate
-        (the certified step's; when no step is certified, the largest inflation tried with
-        its failing certificate), and a JSON-ready record of the procedure (``certified``,
-        ``summary``, ``step``, ``factor``, the find's iterations and margins, the runs it
-        took); a function of the protocol alone (its wall time is the caller's to measure).
+    Raises:
+        ValueError: ``method`` is not a certified method (when called).
     """
     spec = REGISTRY[method]
     if not spec.certified:
         raise ValueError(f"{method!r} is not a certified method")
     model = LeaderFollowerModel.from_config(config.world_config())
-    runs_done = [0]
     source = {"collector": f"{method} (its own loop)", "seed": config.seed}
-
-    def run(calibrations: list, seeds: list[int]) -> list[list[Trajectory]]:
-        runs_done[0] += len(seeds)
-        roll = rollout(config, seeds, [method] * len(seeds), {method: list(calibrations)},
-                       progress)  # fmt: skip
-        rows = range(len(seeds))
-        return [trajectories(roll, rows, i, c, seeds) for i, c in enumerate(calibrations)]
 
     def fit(runs: list[list[Trajectory]]) -> list[MarginSource]:
         # A group the shielded loop visits too rarely has no finite quantile: expected, and
@@ -239,8 +225,7 @@ def certified_calibrations(
                 for i, r in enumerate(runs)
             ]  # fmt: skip
 
-    out = certified_calibration(
-        run,
+    steps = in_loop.certified_steps(
         fit,
         list(initial),
         config.find_seeds(),
@@ -251,6 +236,20 @@ def certified_calibrations(
         score=_score(initial[0], model),
         method=method,
     )
+    return _certified_steps(method, steps, config.certification_confidence)
+
+
+def _certified_steps(method: str, steps, confidence: float):
+    runs_done = 0
+    try:
+        calibrations, seeds = next(steps)
+        while True:
+            runs_done += len(seeds)
+            ((roll, rows),) = yield [(method, list(calibrations), seeds)]
+            runs = [trajectories(roll, rows, i, c, seeds) for i, c in enumerate(calibrations)]
+            calibrations, seeds = steps.send(runs)
+    except StopIteration as stop:
+        out = stop.value
     search = out.search
     chosen = search.calibration if search.certified else search.candidates[-1]
     record = {
@@ -258,15 +257,15 @@ def certified_calibrations(
         "summary": search.summary(),
         "step": search.step,
         "factor": search.factor,
-        "budget": len(DEFAULT_INFLATIONS),
+        "budget": len(in_loop.DEFAULT_INFLATIONS),
         "steps_tried": len(search.candidates),
         "find_iterations": out.found.iterations,
         "find_converged": out.found.converged,
         "find_margins": [_json_margins(np.asarray(m).tolist()) for m in out.found.margins],
         "rank": out.rank,
         "pac_confidence": PAC_CONFIDENCE,
-        "confidence": config.certification_confidence,
-        "runs": runs_done[0],
+        "confidence": confidence,
+        "runs": runs_done,
     }
     return list(chosen), record
 

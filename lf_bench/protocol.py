@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from lf_bench.certification import certified_calibrations
+from lf_bench.certification import certified_steps
 from lf_bench.config import ProtocolConfig
 from lf_bench.methods import CERTIFIED, CLOSED_LOOP, MARGIN_METHODS, fit_margin
 from lf_bench.rollout import Rollout, rollout
@@ -30,7 +30,7 @@ from lf_env.model import LeaderFollowerModel
 from safety_filters import ConformalWarning
 from safety_filters.conformal import MarginSource
 
-__all__ = ["Calibrations", "collect", "fit_calibrations"]
+__all__ = ["Calibrations", "collect", "fit_calibrations", "run_together"]
 
 
 @dataclass
@@ -42,8 +42,9 @@ class Calibrations:
         data: The calibration rollout.
         pairs: Per follower, the cut (x, x_hat) trajectory pairs.
         certified: Certified method -> the record of its find-and-certify procedure
-            (:func:`lf_bench.certification.certified_calibrations`).
-        timings_s: Wall time of each certified method's procedure, by method.
+            (:func:`lf_bench.certification.certified_steps`).
+        timings_s: Wall time of the offline fits and of the in-loop calibration (the
+            refinements and the certified methods, in shared batches).
     """
 
     by_method: dict[str, list[MarginSource]]
@@ -76,9 +77,12 @@ def fit_calibrations(
     certified ones is refined that many times the same way (see :class:`ProtocolConfig`);
     ``data`` and ``pairs`` stay those of the collector's runs. A certified method starts
     from its base method's offline fit and is found and certified in its own loop
-    (:func:`~lf_bench.certification.certified_calibrations`). Warnings of the fits are
+    (:func:`~lf_bench.certification.certified_steps`). The refinement rounds and every
+    certified method's iterations run together (:func:`run_together`): the k-th batch holds
+    the k-th round's rows and every certified method's k-th step. Warnings of the fits are
     re-emitted once each, naming the method and the follower.
     """
+    t0 = time.perf_counter()
     model = LeaderFollowerModel.from_config(config.world_config())
     methods = [m for m in config.methods if m in MARGIN_METHODS]
     source = {"collector": config.collector, "runs": config.calibration_runs, "seed": config.seed}
@@ -99,9 +103,30 @@ def fit_calibrations(
             fit(m, recipe, t, e, i + 1, {**source, "iteration": 0})
             for i, (t, e) in enumerate(pairs)
         ]
+    t1 = time.perf_counter()
+    certified_methods = [m for m in methods if m in CERTIFIED]
+    procedures = [_refinement_steps(config, methods, by_method, pairs, fit)]
+    procedures += [certified_steps(config, m, by_method[m]) for m in certified_methods]
+    _, *outcomes = run_together(config, procedures, progress)
+    certified = {}
+    for m, (calibrations, record) in zip(certified_methods, outcomes, strict=True):
+        by_method[m], certified[m] = calibrations, record
+        for i in range(config.followers):  # its start's warnings are its base method's
+            notes.pop((m, i + 1), None)
+    for (method, follower), messages in notes.items():
+        for message in dict.fromkeys(messages):
+            warnings.warn(f"{method}, follower {follower}: {message}", ConformalWarning, 2)
+    timings = {"offline fits": t1 - t0, "in-loop calibration": time.perf_counter() - t1}
+    return Calibrations(by_method, data, pairs, certified, timings)
+
+
+def _refinement_steps(config: ProtocolConfig, methods, by_method, pairs, fit):
+    """The closed-loop refinements of :func:`fit_calibrations` as steps of
+    :func:`run_together`; refits ``by_method`` in place."""
     # Refinements pool their runs with the collector's: a shield that keeps its closed loop
     # out of the high-risk group collects no data there, and dropping the collector's runs
     # would leave that group without a certificate.
+    source = {"runs": config.calibration_runs, "seed": config.seed}
     refined = [m for m in methods if m not in CERTIFIED]
     pooled = {m: [(list(t), list(e)) for t, e in pairs] for m in refined}
     rounds = [(k, refined) for k in range(config.calibration_iterations)]
@@ -110,27 +135,68 @@ def fit_calibrations(
         rounds = [(0, loop)]
     for k, refine in rounds:
         seeds = config.refinement_seeds(k + 1)
-        n = len(seeds)
-        again = rollout(
-            config, seeds * len(refine), [m for m in refine for _ in seeds], by_method, progress
-        )
-        for j, m in enumerate(refine):
+        answers = yield [(m, by_method[m], seeds) for m in refine]
+        for m, (again, rows) in zip(refine, answers, strict=True):
             src = {**source, "collector": f"{config.collector} + {m}", "iteration": k + 1}
             refitted = []
             for i in range(config.followers):
-                trues, ests = _pairs(again, range(j * n, (j + 1) * n), i)
+                trues, ests = _pairs(again, rows, i)
                 pooled[m][i][0].extend(trues)
                 pooled[m][i][1].extend(ests)
                 refitted.append(fit(m, CLOSED_LOOP.get(m, m), *pooled[m][i], i + 1, src))
             by_method[m] = refitted
-    certified, timings = {}, {}
-    for m in (m for m in methods if m in CERTIFIED):
-        t0 = time.perf_counter()
-        by_method[m], certified[m] = certified_calibrations(config, m, by_method[m], progress)
-        timings[m] = time.perf_counter() - t0
-        for i in range(config.followers):  # its start's warnings are its base method's
-            notes.pop((m, i + 1), None)
-    for (method, follower), messages in notes.items():
-        for message in dict.fromkeys(messages):
-            warnings.warn(f"{method}, follower {follower}: {message}", ConformalWarning, 2)
-    return Calibrations(by_method, data, pairs, certified, timings)
+
+
+def run_together(
+    config: ProtocolConfig, procedures: list, progress: Callable[[int], None] | None = None
+) -> list:
+    """Run procedures that need closed-loop runs step by step, each step of all of them in
+    one batched world.
+
+    A procedure is a generator that yields the rows its next step needs as a list of
+    ``(method, calibrations, seeds)`` blocks (``calibrations``: one margin source per
+    follower, or None for a method without one), is sent one ``(rollout, rows)`` per block
+    (the batch's rollout and the block's rows in it) and finally returns its result. Batch k
+    holds the k-th step of every procedure still running, their blocks in order; rows are
+    independent, so the numbers are those of a batch per step.
+
+    Returns:
+        Every procedure's result, in order.
+
+    Raises:
+        ValueError: two blocks of one batch give one method different calibrations.
+    """
+    results: list = [None] * len(procedures)
+    pending: dict[int, list] = {}
+    for j, procedure in enumerate(procedures):
+        try:
+            pending[j] = next(procedure)
+        except StopIteration as stop:
+            results[j] = stop.value
+    while pending:
+        seeds: list[int] = []
+        row_methods: list[str] = []
+        margins: dict[str, list[MarginSource]] = {}
+        spans: dict[int, list[range]] = {}
+        for j, blocks in pending.items():
+            spans[j] = []
+            for method, calibrations, block_seeds in blocks:
+                if calibrations is not None:
+                    given = margins.setdefault(method, list(calibrations))
+                    if any(a is not b for a, b in zip(given, calibrations, strict=True)):
+                        raise ValueError(
+                            f"one batch gives method {method!r} two different calibrations"
+                        )
+                start = len(seeds)
+                seeds += list(block_seeds)
+                row_methods += [method] * len(block_seeds)
+                spans[j].append(range(start, len(seeds)))
+        roll = rollout(config, seeds, row_methods, margins, progress)
+        running = {}
+        for j in pending:
+            try:
+                running[j] = procedures[j].send([(roll, rows) for rows in spans[j]])
+            except StopIteration as stop:
+                results[j] = stop.value
+        pending = running
+    return results

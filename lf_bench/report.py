@@ -212,8 +212,7 @@ def assemble(
         entry["certification"] = cal.certified.get(m)
         entry["validity"] = validity_verdict(entry)
         entry["stated_bound"] = _stated_bound(entry, cal.by_method.get(m))
-    certifying = {f"certify {m}": t for m, t in cal.timings_s.items()}
-    timings = {**(timings or {}), **certifying, "metrics": time.perf_counter() - t0}
+    timings = {**(timings or {}), **cal.timings_s, "metrics": time.perf_counter() - t0}
     return Run(config, cal, trials, methods, seeds, table, summary, certificates, timings)
 
 

@@ -17,6 +17,9 @@ follower's certificate is.
 :func:`find_calibration` iterates run-and-refit with a monotone update until the margins stop
 moving; :func:`certify_inflations` certifies the result on fresh runs along a fixed sequence
 of inflations with the error spent over the budget; :func:`certified_calibration` does both.
+:func:`find_steps`, :func:`certify_steps` and :func:`certified_steps` are the same
+procedures as generators of their runs (``(calibration, seeds)`` out, the runs back in), so
+that a runner can batch the runs of several procedures; :func:`drive` runs one with ``run``.
 :func:`with_margins`, :func:`inflate` and :func:`pac_calibration` rebuild a calibration with
 other margins between the steps.
 """
@@ -26,7 +29,7 @@ from __future__ import annotations
 import math
 import numbers
 import warnings
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Generator, Sequence
 from dataclasses import dataclass
 from fractions import Fraction
 from typing import Any
@@ -53,9 +56,14 @@ __all__ = [
     "CertifiedCalibration",
     "FindResult",
     "InflationSearch",
+    "Steps",
     "certified_calibration",
+    "certified_steps",
     "certify_inflations",
+    "certify_steps",
+    "drive",
     "find_calibration",
+    "find_steps",
     "inflate",
     "pac_calibration",
     "with_margins",
@@ -66,6 +74,8 @@ DEFAULT_INFLATIONS = (1.0, 1.1, 1.25, 1.5, 2.0)
 
 RunFn = Callable[[Any, list[int]], Sequence]
 FitFn = Callable[[Sequence], Any]
+#: A procedure as steps: yields ``(calibration, seeds)``, is sent the runs, returns its result.
+Steps = Generator[tuple[Any, list[int]], Sequence, Any]
 
 _KINDS = (RiskAwareMondrianCP, PerBarrierMondrianCP, GlobalCP)
 
@@ -213,6 +223,17 @@ def _as_given(items: list, multi: bool) -> Any:
     return list(items) if multi else items[0]
 
 
+def drive(steps: Steps, run: RunFn) -> Any:
+    """Run a procedure's steps (:func:`find_steps`, :func:`certify_steps`,
+    :func:`certified_steps`) with ``run(calibration, seeds) -> runs``; its result."""
+    try:
+        request = next(steps)
+        while True:
+            request = steps.send(run(*request))
+    except StopIteration as stop:
+        return stop.value
+
+
 # --------------------------------------------------------------------------- find stage
 
 
@@ -288,18 +309,37 @@ def find_calibration(
     Returns:
         A :class:`FindResult`.
     """
+    return drive(find_steps(fit, initial, seed_blocks, update=update, rtol=rtol), run)
+
+
+def find_steps(
+    fit: FitFn,
+    initial: Any,
+    seed_blocks: Sequence[Sequence[int]],
+    *,
+    update: str = "monotone",
+    rtol: float = 0.02,
+) -> Steps:
+    """:func:`find_calibration` as steps: a generator that yields each run it needs as
+    ``(calibration, seeds)``, is sent the runs, and returns the :class:`FindResult`
+    (driven by :func:`drive`, or by a runner that batches the steps of several procedures).
+    The arguments are checked when it is called."""
     if update not in ("monotone", "naive"):
         raise ValueError(f"update must be 'monotone' or 'naive', got {update!r}")
     if isinstance(rtol, bool) or not isinstance(rtol, numbers.Real) or not rtol >= 0:
         raise ValueError(f"rtol must be a number >= 0, got {rtol!r}")
     blocks = check_seed_blocks(seed_blocks, "seed_blocks")
     current, multi = _agents(initial, "initial")
+    return _find_steps(fit, current, multi, blocks, update, rtol)
+
+
+def _find_steps(fit, current, multi, blocks, update, rtol) -> Steps:
     kinds = [type(c) for c in current]
     history = [_margins(current)]
     fitted_history = []
     converged = False
     for seeds in blocks:
-        fitted = fit(run(_as_given(current, multi), seeds))
+        fitted = fit((yield _as_given(current, multi), seeds))
         fitted = list(fitted) if multi else [fitted]
         if [type(f) for f in fitted] != kinds:
             got = ", ".join(type(f).__name__ for f in fitted)
@@ -448,6 +488,27 @@ def certify_inflations(
         An :class:`InflationSearch`; ``summary()`` says which step, or "not certified
         within the budget".
     """
+    return drive(
+        certify_steps(
+            calibration, seed_blocks, inflations=inflations, confidence=confidence,
+            spending=spending, score=score, method=method,
+        ),
+        run,
+    )  # fmt: skip
+
+
+def certify_steps(
+    calibration: Any,
+    seed_blocks: Sequence[Sequence[int]],
+    *,
+    inflations: Sequence[float] = DEFAULT_INFLATIONS,
+    confidence: float = 0.95,
+    spending: Sequence[float] | None = None,
+    score: Score | None = None,
+    method: str | None = None,
+) -> Steps:
+    """:func:`certify_inflations` as steps (see :func:`find_steps`); returns the
+    :class:`InflationSearch`. The arguments are checked when it is called."""
     factors = [float(c) for c in inflations]
     if (
         not factors
@@ -463,10 +524,14 @@ def certify_inflations(
         )
     found, multi = _agents(calibration, "calibration")
     levels = _spent(confidence, spending, len(factors))
+    return _certify_steps(found, multi, factors, blocks, levels, confidence, score, method)
+
+
+def _certify_steps(found, multi, factors, blocks, levels, confidence, score, method) -> Steps:
     candidates, certificates = [], []
     for j, (factor, seeds, level) in enumerate(zip(factors, blocks, levels, strict=True)):
         step = [inflate(c, factor) for c in found]
-        runs = run(_as_given(step, multi), seeds)
+        runs = yield _as_given(step, multi), seeds
         provenance = {
             "inflation": factor,
             "step": j + 1,
@@ -568,6 +633,35 @@ def certified_calibration(
     Returns:
         A :class:`CertifiedCalibration`.
     """
+    return drive(
+        certified_steps(
+            fit, initial, find_seeds, certify_seeds, rank=rank, pac_confidence=pac_confidence,
+            update=update, rtol=rtol, inflations=inflations, confidence=confidence,
+            spending=spending, score=score, method=method,
+        ),
+        run,
+    )  # fmt: skip
+
+
+def certified_steps(
+    fit: FitFn,
+    initial: Any,
+    find_seeds: Sequence[Sequence[int]],
+    certify_seeds: Sequence[Sequence[int]],
+    *,
+    rank: str = "pac",
+    pac_confidence: float = 0.95,
+    update: str = "monotone",
+    rtol: float = 0.02,
+    inflations: Sequence[float] = DEFAULT_INFLATIONS,
+    confidence: float = 0.95,
+    spending: Sequence[float] | None = None,
+    score: Score | None = None,
+    method: str | None = None,
+) -> Steps:
+    """:func:`certified_calibration` as steps (see :func:`find_steps`): the find stage's
+    runs, then the certify stage's; returns the :class:`CertifiedCalibration`. The arguments
+    are checked when it is called (the certify stage's when the find stage ends)."""
     if rank not in ("marginal", "pac"):
         raise ValueError(f"rank must be 'marginal' or 'pac', got {rank!r}")
     check_seed_blocks([*find_seeds, *certify_seeds], "find_seeds + certify_seeds")
@@ -581,15 +675,14 @@ def certified_calibration(
             return [pac_calibration(f, pac_confidence) for f in fitted]
         return pac_calibration(fitted, pac_confidence)
 
-    found = find_calibration(run, refit, initial, find_seeds, update=update, rtol=rtol)
-    search = certify_inflations(
-        run,
-        found.calibration,
-        certify_seeds,
-        inflations=inflations,
-        confidence=confidence,
-        spending=spending,
-        score=score,
-        method=method,
-    )
+    find = find_steps(refit, initial, find_seeds, update=update, rtol=rtol)
+    return _certified_steps(
+        find, certify_seeds, rank, inflations=inflations, confidence=confidence,
+        spending=spending, score=score, method=method,
+    )  # fmt: skip
+
+
+def _certified_steps(find: Steps, certify_seeds, rank: str, **certify) -> Steps:
+    found = yield from find
+    search = yield from certify_steps(found.calibration, certify_seeds, **certify)
     return CertifiedCalibration(found, search, rank)

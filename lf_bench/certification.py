@@ -23,7 +23,7 @@ from lf_bench.config import ProtocolConfig
 from lf_bench.methods import fit_margin
 from lf_bench.rollout import Rollout, rollout
 from lf_env.model import LeaderFollowerModel
-from lf_env.safe_set import barriers
+from lf_env.safe_set import barriers_and_min
 from safety_filters import BarrierScore, Certificate, ConformalWarning, in_loop
 from safety_filters.conformal import MarginSource
 from safety_filters.conformal.certificate import (
@@ -77,7 +77,7 @@ def trajectories(
     group = np.where(bad, 0, calibration.group(np.where(bad, 0.0, h)))
     x = roll.x_true[:, rows, follower]  # [T+1, k, 3]
     x_hat = roll.x_hat[:, rows, follower]
-    safe = barriers(x, roll.safe_set).min(-1) >= 0  # [T+1, k]
+    safe = barriers_and_min(x, roll.safe_set, check_values=False)[1] >= 0  # [T+1, k]
     out = []
     for j, seed in enumerate(seeds):
         t = int(ends[j])

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 from typing import Any
 
+from lf_env.safe_set import barriers_and_min
 from safety_filters import GlobalCP, RiskAwareMondrianCP
 from safety_filters.conformal import MarginSource
 from safety_filters.methods import METHODS as REGISTRY
@@ -73,7 +74,7 @@ def fit_margin(
     """
 
     def risk_fn(x_hat):
-        return model.barriers(x_hat).min(-1)
+        return barriers_and_min(x_hat, model.safe_set, check_values=False)[1]
 
     tau, buffer = config.thresholds, config.buffer
     if method == "global_low":

@@ -8,7 +8,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from lf_env.geometry import wrap_angle
-from lf_env.safe_set import barriers, risk_group
+from lf_env.safe_set import barriers_and_min, risk_group
 from safety_filters import GlobalCP, RiskAwareMondrianCP
 from safety_filters.conformal import MarginSource
 from safety_filters.shield import FALLBACKS
@@ -101,14 +101,20 @@ def trial_table(rollout, row_methods, seeds) -> TrialTable:
     e = r.x_true[..., :2] - r.setpoint[:, :, None, :]
     e_l = np.abs(e[..., 0]).mean(-1)
     e_a = np.abs(wrap_angle(e[..., 1])).mean(-1)
-    h = barriers(r.x_true, r.safe_set).min(-1).min(-1)  # [T+1, B]
+    h = barriers_and_min(r.x_true, r.safe_set, check_values=False)[1].min(-1)  # [T+1, B]
     with np.errstate(invalid="ignore"):
         masked = np.where(upto, 1.0, np.nan)
         mean_e_l = np.nanmean(e_l * masked, axis=0)
         mean_e_a = np.nanmean(e_a * masked, axis=0)
         marg = np.where(np.isfinite(r.margin), r.margin, np.nan).mean(-1) * masked
-        mean_margin = np.array(
-            [np.nanmean(col) if np.isfinite(col).any() else np.nan for col in marg.T]
+        # Each trial's nanmean over its own contiguous row (the sums of a 1-D nanmean).
+        marg = np.ascontiguousarray(marg.T)  # [B, T+1]
+        counted = ~np.isnan(marg)
+        n_counted = counted.sum(axis=1)
+        mean_margin = np.where(
+            n_counted > 0,
+            np.where(counted, marg, 0.0).sum(axis=1) / np.maximum(n_counted, 1),
+            np.nan,
         )
         min_h = np.nanmin(np.where(upto, h, np.nan), axis=0)
         filtered = (r.fallback >= 0) & upto[..., None]  # [T+1, B, N]
@@ -191,17 +197,28 @@ def summarise(
             # A trial is safe only if every follower is: the bound of a chain sums the
             # miscoverage of every group each follower visits (Theorem 1 per follower plus
             # a union bound over followers).
-            bounds = []
-            for b in rows:
-                total = 0.0
-                for i in range(rollout.x_hat.shape[2]):
-                    _, xh = rollout.cut_pairs(b, i)
-                    h_hat = barriers(xh, rollout.safe_set).min(-1)
-                    total += sum(deltas[g] for g in set(risk_group(h_hat, thresholds).tolist()))
-                bounds.append(1.0 - total)
+            total = np.zeros(rows.size)
+            for i in range(rollout.x_hat.shape[2]):
+                visited = _visited_groups(rollout, rows, i, thresholds, n_groups)  # [R, k]
+                per_follower = np.zeros(rows.size)
+                for g in range(n_groups):
+                    per_follower = per_follower + np.where(visited[g], deltas[g], 0.0)
+                total = total + per_follower
+            bounds = 1.0 - total
             entry["union_bound"] = float(np.mean(bounds))
         out[method] = entry
     return out
+
+
+def _visited_groups(rollout, rows, follower: int, thresholds, n_groups: int) -> np.ndarray:
+    """``[R, k]`` whether each row's cut estimate trajectory of one follower visits each
+    risk group of h(x_hat) (cut at its first true violation, as the calibration data)."""
+    ends = rollout.cut_ends(rows, follower)
+    x_hat = rollout.x_hat[:, rows, follower]  # [T+1, k, 3]
+    h_hat = barriers_and_min(x_hat, rollout.safe_set, check_values=False)[1]
+    groups = risk_group(h_hat, thresholds, check_values=False)  # [T+1, k]
+    kept = np.arange(groups.shape[0])[:, None] < ends[None, :]
+    return np.stack([((groups == g) & kept).any(axis=0) for g in range(n_groups)])
 
 
 def _fallback_steps(rollout, rows) -> dict[str, int]:
@@ -235,13 +252,13 @@ def _coverage(rollout, rows, srcs, thresholds, n_groups) -> list[dict]:
     barrier_score = BarrierScore(model.barriers, model.lipschitz)
 
     def risk_fn(x_hat):
-        return model.barriers(x_hat).min(-1)
+        return barriers_and_min(x_hat, model.safe_set, check_values=False)[1]
 
     result = []
     for i, src in enumerate(srcs):
-        pairs = [rollout.cut_pairs(b, i) for b in rows]
-        trues = [x for x, _ in pairs if len(x)]
-        ests = [xh for x, xh in pairs if len(x)]
+        trues, ests = rollout.cut_pairs(rows, i)
+        ests = [xh for x, xh in zip(trues, ests, strict=True) if len(x)]
+        trues = [x for x in trues if len(x)]
         score = barrier_score if getattr(src, "score_", "norm") == "barrier" else None
         if isinstance(src, PerBarrierMondrianCP):
             cov = src.coverage(trues, ests, risk_fn, score=barrier_score)

@@ -60,11 +60,6 @@ def collect(config: ProtocolConfig, progress: Callable[[int], None] | None = Non
     return rollout(config, seeds, [config.collector] * len(seeds), progress=progress)
 
 
-def _pairs(data: Rollout, rows, follower: int) -> tuple[list, list]:
-    trues, ests = zip(*(data.cut_pairs(j, follower) for j in rows), strict=True)
-    return list(trues), list(ests)
-
-
 def fit_calibrations(
     config: ProtocolConfig, data: Rollout, progress: Callable[[int], None] | None = None
 ) -> Calibrations:
@@ -86,7 +81,7 @@ def fit_calibrations(
     model = LeaderFollowerModel.from_config(config.world_config())
     methods = [m for m in config.methods if m in MARGIN_METHODS]
     source = {"collector": config.collector, "runs": config.calibration_runs, "seed": config.seed}
-    pairs = [_pairs(data, range(data.x_true.shape[1]), i) for i in range(config.followers)]
+    pairs = [data.cut_pairs(range(data.x_true.shape[1]), i) for i in range(config.followers)]
     notes: dict[tuple[str, int], list[str]] = {}
 
     def fit(method: str, recipe: str, trues, ests, follower: int, src: dict) -> MarginSource:
@@ -140,7 +135,7 @@ def _refinement_steps(config: ProtocolConfig, methods, by_method, pairs, fit):
             src = {**source, "collector": f"{config.collector} + {m}", "iteration": k + 1}
             refitted = []
             for i in range(config.followers):
-                trues, ests = _pairs(again, rows, i)
+                trues, ests = again.cut_pairs(rows, i)
                 pooled[m][i][0].extend(trues)
                 pooled[m][i][1].extend(ests)
                 refitted.append(fit(m, CLOSED_LOOP.get(m, m), *pooled[m][i], i + 1, src))

@@ -14,7 +14,7 @@ from lf_bench.policy import nominal_controller
 from lf_env.config import SafeSetConfig
 from lf_env.core import World
 from lf_env.model import LeaderFollowerModel
-from lf_env.safe_set import barriers
+from lf_env.safe_set import barriers_and_min
 from safety_filters import ConformalCBFShield
 from safety_filters.conformal import MarginSource, ZeroMargin
 from safety_filters.methods import METHODS as REGISTRY
@@ -87,12 +87,22 @@ class Rollout:
         fields.update({name: getattr(self, name)[rows] for name in _ROW_ARRAYS})
         return Rollout(**fields, dt_s=self.dt_s, safe_set=self.safe_set)
 
-    def cut_pairs(self, row: int, follower: int) -> tuple[np.ndarray, np.ndarray]:
-        """(x, x_hat) of one row and follower up to (excluding) its first true violation."""
-        h = barriers(self.x_true[:, row, follower], self.safe_set).min(-1)
-        bad = np.flatnonzero(h < 0)
-        end = int(bad[0]) if bad.size else h.shape[0]
-        return self.x_true[:end, row, follower], self.x_hat[:end, row, follower]
+    def cut_ends(self, rows: Sequence[int], follower: int) -> np.ndarray:
+        """``[k]`` the length of each row's trajectory of one follower up to (excluding) its
+        first true violation (h(x) < 0)."""
+        rows = np.asarray(rows, dtype=int)
+        _, h = barriers_and_min(self.x_true[:, rows, follower], self.safe_set, check_values=False)
+        bad = h < 0  # [T+1, k]
+        return np.where(bad.any(axis=0), bad.argmax(axis=0), h.shape[0])
+
+    def cut_pairs(self, rows: Sequence[int], follower: int) -> tuple[list, list]:
+        """Per row, one follower's (x ``[T_j, 3]``, x_hat ``[T_j, 3]``) up to (excluding) its
+        first true violation (:meth:`cut_ends`); two lists in the order of ``rows``."""
+        rows = np.asarray(rows, dtype=int)
+        ends = self.cut_ends(rows, follower)
+        trues = [self.x_true[:end, b, follower] for b, end in zip(rows, ends.tolist(), strict=True)]
+        ests = [self.x_hat[:end, b, follower] for b, end in zip(rows, ends.tolist(), strict=True)]
+        return trues, ests
 
 
 def rollout(
@@ -201,35 +211,35 @@ def _rollout(config, wcfg, model, world, seeds, row_methods, margins, progress):
 
     record(0, snap)
     live = np.ones(bsz, dtype=bool)
-    cut = model.barriers(snap.x_true).min(-1) < 0  # [B, N] trajectory already cut
+    cut = snap.h < 0  # [B, N] trajectory already cut
+    truth_rows = np.flatnonzero(use_truth)
+    follower = np.arange(n)
     chunk = 0
     for t in range(steps):
         # A step that starts unsafe is a violation (checked on the state the filter faces).
-        h_true = model.barriers(snap.x_true).min(-1)  # [B, N]
-        viol_now = live & np.any(h_true < -config.safety_tol, axis=-1)
-        est_x, est_valid, est_since = snap.x_hat, snap.detected, snap.steps_since_detection
+        viol_now = live & np.any(snap.h < -config.safety_tol, axis=-1)  # [B]
         u_nom = controller(snap.obs)
         u = np.zeros_like(u_nom)  # frozen rows stand still
         infeas_now = np.zeros(bsz, dtype=bool)
         act = live & ~viol_now
         rows_f = np.flatnonzero(act & filtered)
         if rows_f.size:
-            inst = (rows_f[:, None] * n + np.arange(n)[None, :]).reshape(-1)
-            xin = np.where(use_truth[:, None, None], snap.x_true, est_x)
+            inst = (rows_f[:, None] * n + follower).reshape(-1)
+            xin = snap.x_hat.reshape(-1, 3)[inst]
+            valid_in = snap.detected.reshape(-1)[inst]
+            since_in = snap.steps_since_detection.reshape(-1)[inst]
+            if truth_rows.size:  # the oracle filters the true state, always fresh
+                truth = np.repeat(use_truth[rows_f], n)
+                xin[truth] = snap.x_true.reshape(-1, 3)[inst[truth]]
+                valid_in[truth], since_in[truth] = True, 0
             uf, rep = shield.filter(
-                xin.reshape(-1, 3)[inst],
+                xin,
                 u_nom.reshape(-1, 2)[inst],
                 snap.u_pred.reshape(-1, 2)[inst],
-                estimate_valid=np.where(
-                    np.repeat(use_truth[rows_f], n), True, est_valid[rows_f].reshape(-1)
-                ),
-                steps_since_valid=np.where(
-                    np.repeat(use_truth[rows_f], n),
-                    0,
-                    est_since[rows_f].reshape(-1),
-                ),
+                estimate_valid=valid_in,
+                steps_since_valid=since_in,
                 margin=row_margins.subset(inst),
-                broadcast_age=snap.broadcast_age_steps[rows_f].reshape(-1),
+                broadcast_age=snap.broadcast_age_steps.reshape(-1)[inst],
             )
             u[rows_f] = uf.reshape(-1, n, 2)
             margin[t, rows_f] = rep.margin.reshape(-1, n)
@@ -245,15 +255,14 @@ def _rollout(config, wcfg, model, world, seeds, row_methods, margins, progress):
         fail_step = np.where(failed & live, t, fail_step)
         live = live & ~failed
         snap = world.step(u, need=live | ~np.all(cut, axis=-1))
-        cut |= model.barriers(snap.x_true).min(-1) < 0
+        cut |= snap.h < 0
         record(t + 1, snap)
         alive[t + 1] = live
         chunk += 1
         if progress is not None and chunk == 50:
             progress(chunk)
             chunk = 0
-    h_last = model.barriers(snap.x_true).min(-1)
-    viol_last = live & np.any(h_last < -config.safety_tol, axis=-1)
+    viol_last = live & np.any(snap.h < -config.safety_tol, axis=-1)
     violated |= viol_last
     fail_step = np.where(viol_last, steps, fail_step)
     if progress is not None and chunk:

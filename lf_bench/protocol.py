@@ -151,7 +151,8 @@ def run_together(
     A procedure is a generator that yields the rows its next step needs as a list of
     ``(method, calibrations, seeds)`` blocks (``calibrations``: one margin source per
     follower, or None for a method without one), is sent one ``(rollout, rows)`` per block
-    (the batch's rollout and the block's rows in it) and finally returns its result. Batch k
+    (the batch's rollout, which ends once every row is frozen and cut, and the block's rows
+    in it: their cut pairs and shield runs are complete) and finally returns its result. Batch k
     holds the k-th step of every procedure still running, their blocks in order; rows are
     independent, so the numbers are those of a batch per step.
 
@@ -186,7 +187,7 @@ def run_together(
                 seeds += list(block_seeds)
                 row_methods += [method] * len(block_seeds)
                 spans[j].append(range(start, len(seeds)))
-        roll = rollout(config, seeds, row_methods, margins, progress)
+        roll = rollout(config, seeds, row_methods, margins, progress, until_cut=True)
         running = {}
         for j in pending:
             try:

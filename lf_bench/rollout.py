@@ -111,6 +111,8 @@ def rollout(
     row_methods: Sequence[str],
     margins: dict[str, list[MarginSource]] | None = None,
     progress: Callable[[int], None] | None = None,
+    *,
+    until_cut: bool = False,
 ) -> Rollout:
     """Run one batch: row b uses method ``row_methods[b]`` and seed ``seeds[b]``.
 
@@ -120,6 +122,11 @@ def rollout(
         row_methods: ``[B]`` method names (:data:`ALL_METHODS`).
         margins: Method -> one margin source per follower, for the margin methods.
         progress: Called with the number of steps done since the last call.
+        until_cut: Stop at the first step at which every row is frozen and every
+            follower's trajectory cut: the arrays end there (a shorter time axis), and
+            hold everything that cut pairs (:meth:`Rollout.cut_pairs`) and the shield's
+            runs (:func:`lf_bench.certification.trajectories`) read. False: the whole
+            horizon.
 
     The estimates come from the world's estimator, ``config.estimator``. Rows that
     are frozen and whose every follower's trajectory is already cut (h(x) < 0 once) are
@@ -134,7 +141,9 @@ def rollout(
     kwargs = camera_kwargs(config) if config.estimator == "camera" else {}
     world = World(wcfg, len(seeds), estimator=config.estimator, estimator_kwargs=kwargs)
     try:
-        return _rollout(config, wcfg, model, world, seeds, row_methods, margins, progress)
+        return _rollout(
+            config, wcfg, model, world, seeds, row_methods, margins, progress, until_cut
+        )
     finally:
         world.close()
 
@@ -165,7 +174,7 @@ def camera_kwargs(config: ProtocolConfig) -> dict:
     }
 
 
-def _rollout(config, wcfg, model, world, seeds, row_methods, margins, progress):
+def _rollout(config, wcfg, model, world, seeds, row_methods, margins, progress, until_cut):
     bsz, n = len(seeds), wcfg.num_followers
     controller = nominal_controller(config.policy, wcfg)
     snap = world.reset(seeds=list(seeds))
@@ -259,6 +268,10 @@ def _rollout(config, wcfg, model, world, seeds, row_methods, margins, progress):
         record(t + 1, snap)
         alive[t + 1] = live
         chunk += 1
+        if until_cut and not live.any() and cut.all():
+            chunk += steps - (t + 1)  # the steps left are done: nothing in them is read
+            steps = t + 1
+            break
         if progress is not None and chunk == 50:
             progress(chunk)
             chunk = 0
@@ -267,7 +280,9 @@ def _rollout(config, wcfg, model, world, seeds, row_methods, margins, progress):
     fail_step = np.where(viol_last, steps, fail_step)
     if progress is not None and chunk:
         progress(chunk)
+    end = steps + 1
     return Rollout(
-        x_true, x_hat, valid, setpoint, regime, margin, risk, fallback, intervention, alive,
-        fail_step, violated, infeasible, wcfg.dt_s, wcfg.safe_set,
+        x_true[:end], x_hat[:end], valid[:end], setpoint[:end], regime[:end], margin[:end],
+        risk[:end], fallback[:end], intervention[:end], alive[:end], fail_step, violated,
+        infeasible, wcfg.dt_s, wcfg.safe_set,
     )  # fmt: skip

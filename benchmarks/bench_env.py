@@ -10,25 +10,19 @@ Run as ``python benchmarks/bench_env.py [--quick]``; :func:`run` returns the num
   (two exact unicycle arcs, the relative state, four normal draws of estimate noise per
   follower and the barrier min), so ``env_over_floor`` says how close the env comes to it;
 * rates are follower-steps per CPU second of this process (best of three): the machine is
-  shared, and the env and the shield run on one core either way;
-* ``lf_bench``: the whole default protocol (its calibration runs and every method's trials,
-  figures) as one process, against the paper's own runs, which were Gazebo simulations
-  in real time.
+  shared, and the env and the shield run on one core either way.
+
+``benchmarks/bench_reproduce.py`` times the whole default protocol as one process.
 """
 
 from __future__ import annotations
 
 import argparse
-import subprocess
-import sys
-import tempfile
 import time
 
 import numpy as np
 
-from lf_bench.config import ProtocolConfig
 from lf_env import FormationController
-from lf_env.core import World
 from lf_env.gym_env import LeaderFollowerVectorEnv
 from safety_filters import RiskAwareMondrianCP, VectorSafetyFilterWrapper
 
@@ -92,7 +86,7 @@ def _floor_rate(batch: int, steps: int) -> float:
     return best
 
 
-def run(quick: bool = False, lf_bench: bool = True) -> dict:
+def run(quick: bool = False) -> dict:
     """Measure and return the rates (follower-steps/s) and ratios."""
     out: dict = {}
     for batch in (1, 10_000):
@@ -113,19 +107,6 @@ def run(quick: bool = False, lf_bench: bool = True) -> dict:
     out["batching_speedup_shielded"] = (
         out["shielded_steps_per_s_b10000"] / out["shielded_steps_per_s_b1"]
     )
-    if lf_bench:
-        with tempfile.TemporaryDirectory() as tmp:
-            t0 = time.perf_counter()
-            subprocess.run(
-                [sys.executable, "-m", "lf_bench.cli", "reproduce", "--quiet", "--out", tmp],
-                check=True, capture_output=True,
-            )  # fmt: skip
-            wall = time.perf_counter() - t0
-        protocol = ProtocolConfig()
-        runs = protocol.calibration_runs + len(protocol.methods) * protocol.trials
-        real_time_s = runs * World().horizon_steps * World().config.dt_s
-        out["lf_bench_wall_s"] = wall
-        out["lf_bench_speedup_vs_real_time"] = real_time_s / wall
     return out
 
 
@@ -145,9 +126,6 @@ def main() -> None:
     print()
     for goal, met in verdicts.items():
         print(f"{goal}: {'met' if met else 'NOT met'}")
-    if "lf_bench_wall_s" in res:
-        verdict = "met" if res["lf_bench_wall_s"] < 10 else "NOT met"
-        print(f"lf-bench default protocol < 10 s: {verdict}")
 
 
 if __name__ == "__main__":

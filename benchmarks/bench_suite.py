@@ -99,6 +99,8 @@ def main() -> None:
         print(f"{key:32s} {value:12.2f}")
     verdict = "met" if res["certify_ratio"] <= 2 else "NOT met"
     print(f"\ncertification at most 2x the suite without it: {verdict}")
+    verdict = "met" if res["parallel_wall_s"] <= 60 else "NOT met"
+    print(f"default suite (certification on, {res['jobs']} jobs) at most 60 s: {verdict}")
 
 
 if __name__ == "__main__":

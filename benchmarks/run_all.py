@@ -33,6 +33,7 @@ def main() -> int:
         "bench_env",
         "bench_jit",
         "bench_rl",
+        "bench_reproduce",
         "bench_suite",
         "bench_soak",
         "bench_camera",

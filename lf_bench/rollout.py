@@ -227,10 +227,15 @@ def _rollout(config, wcfg, model, world, seeds, row_methods, margins, progress, 
     for t in range(steps):
         # A step that starts unsafe is a violation (checked on the state the filter faces).
         viol_now = live & np.any(snap.h < -config.safety_tol, axis=-1)  # [B]
-        u_nom = controller(snap.obs)
+        act = live & ~viol_now
+        rows_a = np.flatnonzero(act)
+        u_nom = np.zeros((bsz, n, 2))
+        if rows_a.size == bsz:
+            u_nom[:] = controller(snap.obs)
+        elif rows_a.size:  # the controller acts for the rows that move
+            u_nom[rows_a] = controller(snap.obs[rows_a])
         u = np.zeros_like(u_nom)  # frozen rows stand still
         infeas_now = np.zeros(bsz, dtype=bool)
-        act = live & ~viol_now
         rows_f = np.flatnonzero(act & filtered)
         if rows_f.size:
             inst = (rows_f[:, None] * n + follower).reshape(-1)

@@ -18,10 +18,16 @@ from scipy import stats
 
 import lf_env  # noqa: F401
 from lf_bench import cli
-from lf_bench.certification import certify_calibration, row_certificates, trajectories
+from lf_bench.certification import (
+    certified_steps,
+    certify_calibration,
+    row_certificates,
+    trajectories,
+)
 from lf_bench.conditions import CONDITIONS
 from lf_bench.config import ProtocolConfig
 from lf_bench.metrics import COVERAGE_TEST_LEVEL, guarantee_line, validity_verdict
+from lf_bench.protocol import run_together
 from lf_bench.report import _markdown, batch_rows, run_reproduction, write_outputs
 from lf_bench.rollout import rollout
 from lf_bench.suite import cell_config, equal_validity_ranking
@@ -141,6 +147,51 @@ def test_certificates_are_the_same_batched_or_not(run, tmp_path):
     for a, b in zip(mine, theirs, strict=True):
         for name in ("x_true", "x_hat", "safe", "margin", "group"):
             np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
+
+
+def test_a_batch_that_ends_once_every_row_is_cut_gives_the_same_runs(run):
+    """rollout(until_cut=True) ends at the first step at which every row is frozen and every
+    follower cut; the cut pairs and the shield's runs are those of the whole horizon."""
+    cfg = run.config
+    cal = inflate(run.calibrations.by_method["risk_aware"][0], 20.0)  # an infeasible QP
+    seeds = cfg.certification_seeds()[:30]
+    methods = ["nominal"] * 15 + ["risk_aware"] * 15
+    full = rollout(cfg, seeds, methods, {"risk_aware": [cal]})
+    short = rollout(cfg, seeds, methods, {"risk_aware": [cal]}, until_cut=True)
+    assert short.x_true.shape[0] < full.x_true.shape[0]  # every row fails and is cut
+    np.testing.assert_array_equal(short.fail_step, full.fail_step)
+    (short_x, short_xh), (full_x, full_xh) = (r.cut_pairs(range(30), 0) for r in (short, full))
+    for a, b in zip(short_x + short_xh, full_x + full_xh, strict=True):
+        np.testing.assert_array_equal(a, b)
+    rows = range(15, 30)
+    for a, b in zip(
+        trajectories(short, rows, 0, cal, seeds[15:]),
+        trajectories(full, rows, 0, cal, seeds[15:]),
+        strict=True,
+    ):
+        for name in ("x_true", "x_hat", "safe", "margin", "group"):
+            np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
+
+
+def test_a_certified_method_sharing_its_batches_finds_the_same_calibration(run):
+    """The certified method's procedure with another procedure's rows in each of its
+    batches gives the record and margins it gave in the protocol."""
+    cfg = run.config
+    initial = run.calibrations.by_method["risk_aware"]  # its base method's offline fit
+
+    def other():  # a procedure of two steps, its rows in the first two batches
+        for k in range(2):
+            yield [("nominal", None, cfg.trial_seeds()[: 7 + k])]
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        (calibrations, record), _ = run_together(
+            cfg, [certified_steps(cfg, "risk_aware_certified", initial), other()]
+        )
+    assert record == run.calibrations.certified["risk_aware_certified"]
+    protocol = run.calibrations.by_method["risk_aware_certified"]
+    np.testing.assert_array_equal(calibrations[0].margins_, protocol[0].margins_)
+    assert calibrations[0].certificate_ == protocol[0].certificate_
 
 
 def test_trajectories_record_the_margins_the_shield_applied(run):

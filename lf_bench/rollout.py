@@ -238,13 +238,17 @@ def _rollout(config, wcfg, model, world, seeds, row_methods, margins, progress, 
         infeas_now = np.zeros(bsz, dtype=bool)
         rows_f = np.flatnonzero(act & filtered)
         if rows_f.size:
-            inst = (rows_f[:, None] * n + follower).reshape(-1)
+            every = rows_f.size == bsz  # the common case: views of the snapshot, no gathers
+            sel = slice(None) if every else rows_f
+            inst = slice(None) if every else (rows_f[:, None] * n + follower).reshape(-1)
             xin = snap.x_hat.reshape(-1, 3)[inst]
             valid_in = snap.detected.reshape(-1)[inst]
             since_in = snap.steps_since_detection.reshape(-1)[inst]
             if truth_rows.size:  # the oracle filters the true state, always fresh
-                truth = np.repeat(use_truth[rows_f], n)
-                xin[truth] = snap.x_true.reshape(-1, 3)[inst[truth]]
+                if every:
+                    xin, valid_in, since_in = xin.copy(), valid_in.copy(), since_in.copy()
+                truth = np.repeat(use_truth[sel], n)
+                xin[truth] = snap.x_true.reshape(-1, 3)[inst][truth]
                 valid_in[truth], since_in[truth] = True, 0
             uf, rep = shield.filter(
                 xin,
@@ -252,15 +256,15 @@ def _rollout(config, wcfg, model, world, seeds, row_methods, margins, progress, 
                 snap.u_pred.reshape(-1, 2)[inst],
                 estimate_valid=valid_in,
                 steps_since_valid=since_in,
-                margin=row_margins.subset(inst),
+                margin=row_margins if every else row_margins.subset(inst),
                 broadcast_age=snap.broadcast_age_steps.reshape(-1)[inst],
             )
-            u[rows_f] = uf.reshape(-1, n, 2)
-            margin[t, rows_f] = rep.margin.reshape(-1, n)
-            risk[t, rows_f] = rep.risk.reshape(-1, n)
-            fallback[t, rows_f] = rep.fallback.reshape(-1, n)
-            intervention[t, rows_f] = rep.intervention.reshape(-1, n)
-            infeas_now[rows_f] = ~np.all(rep.feasible.reshape(-1, n), axis=-1)
+            u[sel] = uf.reshape(-1, n, 2)
+            margin[t, sel] = rep.margin.reshape(-1, n)
+            risk[t, sel] = rep.risk.reshape(-1, n)
+            fallback[t, sel] = rep.fallback.reshape(-1, n)
+            intervention[t, sel] = rep.intervention.reshape(-1, n)
+            infeas_now[sel] = ~np.all(rep.feasible.reshape(-1, n), axis=-1)
         rows_u = np.flatnonzero(act & ~filtered)
         u[rows_u] = u_nom[rows_u]
         failed = viol_now | infeas_now

@@ -54,7 +54,10 @@ from safety_filters.conformal.ranks import (
 )
 from safety_filters.in_loop import (
     certified_calibration,
+    certified_steps,
     certify_inflations,
+    certify_steps,
+    drive,
     find_calibration,
     inflate,
     pac_calibration,
@@ -594,6 +597,47 @@ def test_the_naive_update_oscillates_and_the_monotone_one_converges():
     np.testing.assert_array_equal(mono.margins[1], mono.fitted[0])  # the start is no floor
     assert 0.2 < mono.calibration.quantiles_[0] < np.inf  # the large margin was kept
     assert np.isinf(mono.fitted[-1][0])  # though its last fit had no finite quantile
+
+
+def test_procedures_as_steps_interleaved_give_what_each_gives_alone():
+    """certified_steps yields the runs certified_calibration makes, block by block; two
+    procedures stepped in turn (as a batching runner steps them) end as each does alone."""
+    run = functools.partial(synthetic_run, oscillating_law())
+    blocks = [[range(10_000 * (k + 1) + 400 * p, 10_000 * (k + 1) + 400 * p + 300)
+               for k in range(9)] for p in range(2)]  # fmt: skip
+    starts = [quantiles([0.05, 0.1, 0.1]), quantiles([0.3, 0.1, 0.1])]
+    alone = [
+        certified_calibration(run, fit_synthetic, start, b[:4], b[4:], rank="pac")
+        for start, b in zip(starts, blocks, strict=True)
+    ]
+    steps = [
+        certified_steps(fit_synthetic, start, b[:4], b[4:], rank="pac")
+        for start, b in zip(starts, blocks, strict=True)
+    ]
+    requests = [next(s) for s in steps]
+    results, seen = [None, None], [[], []]
+    while any(r is not None for r in requests):
+        for p, s in enumerate(steps):
+            if requests[p] is None:
+                continue
+            calibration, seeds = requests[p]
+            seen[p].append(list(seeds))
+            try:
+                requests[p] = s.send(run(calibration, seeds))
+            except StopIteration as stop:
+                results[p], requests[p] = stop.value, None
+    for p, (mine, theirs) in enumerate(zip(results, alone, strict=True)):
+        want = [list(b) for b in blocks[p][: theirs.found.iterations]]
+        want += [list(b) for b in blocks[p][4 : 4 + len(theirs.search.candidates)]]
+        assert seen[p] == want
+        assert mine.search.summary() == theirs.search.summary()
+        np.testing.assert_array_equal(mine.found.margins, theirs.found.margins)
+        assert [c.certificate_ for c in mine.search.candidates] == [
+            c.certificate_ for c in theirs.search.candidates
+        ]
+    assert drive(certify_steps(starts[0], blocks[0][4:]), run).summary() == (
+        certify_inflations(run, starts[0], blocks[0][4:]).summary()
+    )
 
 
 def test_find_validates_its_arguments():

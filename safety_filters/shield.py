@@ -650,6 +650,12 @@ class RowMargins:
                 f"index must be [B] ints in 0..{len(self.sources) - 1}, got {self.index!r}"
             )
         self.thresholds: tuple[float, ...] = ()
+        # The instances of each source that has some, in order (found once, used per call).
+        self._parts = [
+            (src, rows)
+            for k, src in enumerate(self.sources)
+            if (rows := np.flatnonzero(self.index == k)).size
+        ]
 
     def subset(self, rows: np.ndarray) -> RowMargins:
         """The same assignment for the instances ``rows`` only."""
@@ -660,26 +666,23 @@ class RowMargins:
         if h.shape != self.index.shape:
             raise ValueError(f"h must have shape {self.index.shape}, got {h.shape}")
         parts = []
-        for k, src in enumerate(self.sources):
-            sel = self.index == k
-            if sel.any():
-                qk, dqk = (np.asarray(v, dtype=float) for v in src.margin(h[sel]))
-                parts.append((sel, qk, dqk))
+        for src, rows in self._parts:
+            qk, dqk = (np.asarray(v, dtype=float) for v in src.margin(h[rows]))
+            parts.append((rows, qk, dqk))
         widths = {qk.shape[1] for _, qk, _ in parts if qk.ndim == 2}
         if len(widths) > 1:
             raise ValueError(f"the sources give margins for different barrier counts {widths}")
         shape = h.shape + tuple(widths)
         q, dq = np.zeros(shape), np.zeros(shape)
-        for sel, qk, dqk in parts:
+        for rows, qk, dqk in parts:
             if widths and qk.ndim == 1:  # a scalar margin applies to every barrier
                 qk, dqk = qk[:, None], dqk[:, None]
-            q[sel], dq[sel] = qk, dqk
+            q[rows], dq[rows] = qk, dqk
         return q, dq
 
     def group(self, h: np.ndarray) -> np.ndarray:
         out = np.zeros(np.shape(h), dtype=int)
-        for k, src in enumerate(self.sources):
-            sel = self.index == k
-            if sel.any() and callable(getattr(src, "group", None)):
-                out[sel] = src.group(np.asarray(h)[sel])
+        for src, rows in self._parts:
+            if callable(getattr(src, "group", None)):
+                out[rows] = src.group(np.asarray(h)[rows])
         return out

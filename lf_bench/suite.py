@@ -316,8 +316,9 @@ def equal_validity_ranking(methods: dict[str, dict]) -> list[dict]:
     """The methods certified in a condition (every certificate certified, no group's
     test-trial coverage below target), ranked by what their margin costs.
 
-    Each of :data:`COSTS` ranks the methods (1 = lowest; a missing value ranks last); the
-    order is by the mean of the four ranks, then by name.
+    Each of :data:`COSTS` ranks the methods (1 = lowest, ties share a rank; the methods
+    without a value, e.g. tracking errors of a method with no successful trial, share the
+    rank after every value); the order is by the mean of the four ranks, then by name.
 
     Returns:
         ``[{method, mean_rank, ranks: {cost: rank}, costs: {cost: value}}]``, best first.
@@ -325,9 +326,10 @@ def equal_validity_ranking(methods: dict[str, dict]) -> list[dict]:
     valid = [m for m, e in methods.items() if e.get("validity") == "certified"]
     ranks: dict[str, dict[str, int]] = {m: {} for m in valid}
     for cost in COSTS:
-        order = sorted(valid, key=lambda m: (methods[m][cost] is None, methods[m][cost] or 0, m))
-        for r, m in enumerate(order, start=1):
-            ranks[m][cost] = r
+        values = [methods[m][cost] for m in valid if methods[m][cost] is not None]
+        for m in valid:
+            v = methods[m][cost]
+            ranks[m][cost] = 1 + sum(w < v for w in values) if v is not None else 1 + len(values)
     rows = [
         {
             "method": m,

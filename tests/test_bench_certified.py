@@ -236,6 +236,12 @@ def test_the_ranking_at_equal_validity_takes_only_certified_methods():
     assert ranking[0]["ranks"] == {"e_L_mean": 1, "e_alpha_mean": 1, "mean_margin": 1,
                                    "mean_intervention": 2}  # fmt: skip
     assert equal_validity_ranking({"c": methods["c"]}) == []
+    # Methods without a value share the rank after every value, whatever their names.
+    none = {m: entry("certified", None, None, q, 1.0) for m, q in (("a", 0.9), ("z", 0.5))}
+    ranking = equal_validity_ranking({**none, "m": entry("certified", 0.2, 0.3, 0.7, 1.0)})
+    assert [r["method"] for r in ranking] == ["m", "z", "a"]
+    assert [r["ranks"]["e_L_mean"] for r in ranking] == [1, 2, 2]
+    assert [r["ranks"]["mean_intervention"] for r in ranking] == [1, 1, 1]
 
 
 # --------------------------------------------------------------------------- in the wrappers

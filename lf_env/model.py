@@ -9,12 +9,17 @@ derivatives). Use :mod:`lf_env.dynamics` and :mod:`lf_env.safe_set` to check val
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING, Any
+
 import numpy as np
 
 from lf_env import checks as check
 from lf_env import dynamics, paper, safe_set
 from lf_env.config import RobotLimits, SafeSetConfig, WorldConfig
 from lf_env.jit import as_rows, jit
+
+if TYPE_CHECKING:
+    from lf_env.core import World
 
 __all__ = ["LeaderFollowerModel", "ProvidesControlAffineModel"]
 
@@ -132,10 +137,12 @@ class LeaderFollowerModel:
 
 class ProvidesControlAffineModel:
     """Mixin of the environments: the documented attributes that safety-filter wrappers read,
-    ``control_affine_model`` (the followers' model of the env's ``config``) and
-    ``risk_thresholds`` (the thresholds of its true risk groups)."""
+    ``control_affine_model`` (the followers' model of the env's ``config``),
+    ``risk_thresholds`` (the thresholds of its true risk groups) and ``world_fingerprint``
+    (the world its estimates come from, of its ``world``)."""
 
     config: WorldConfig
+    world: World
 
     @property
     def control_affine_model(self) -> LeaderFollowerModel:
@@ -148,3 +155,12 @@ class ProvidesControlAffineModel:
         what ``info["risk_group"]`` is labelled with); a safety-filter wrapper checks its
         calibration's thresholds against them."""
         return tuple(self.config.risk_thresholds)
+
+    @property
+    def world_fingerprint(self) -> dict[str, Any]:
+        """The fingerprint of the world the env's estimates come from
+        (:func:`lf_env.config.world_fingerprint`: its configuration and estimator, a camera
+        pipeline's provenance included), JSON data. A calibration fitted on this env's runs
+        records it (``cp.fit(..., world=env.unwrapped.world_fingerprint)``) and a
+        safety-filter wrapper checks a calibration's against it."""
+        return self.world.world_fingerprint

@@ -53,7 +53,7 @@ from typing import Any
 import numpy as np
 
 from lf_env.config import WorldConfig
-from lf_env.estimation import FrameEstimator, GroundTruth
+from lf_env.estimation import IMU_FIELDS, FrameEstimator, GroundTruth
 
 __all__ = ["CameraEstimator", "ENGINES", "default_workers"]
 
@@ -318,6 +318,9 @@ class CameraEstimator(FrameEstimator):
         RuntimeError: a render worker failed to start or died, or Ray is missing.
     """
 
+    name = "camera"
+    sensor_fields = IMU_FIELDS
+
     def __init__(
         self,
         config: WorldConfig,
@@ -331,6 +334,8 @@ class CameraEstimator(FrameEstimator):
     ) -> None:
         super().__init__(config, num_worlds)
         from perception.pipeline import PipelineConfig
+
+        self._pipeline, self._render_config = pipeline, render_config
 
         b = self.num_worlds
         workers = default_workers(b) if workers is None else workers
@@ -396,6 +401,14 @@ class CameraEstimator(FrameEstimator):
         except BaseException:
             self.close()
             raise
+
+    def world_fingerprint(self) -> dict[str, Any]:
+        """The fingerprint of its world, with the pipeline's configuration, its weights'
+        sha256 and the render configuration
+        (:func:`perception.analysis.provenance.camera_world_fingerprint`)."""
+        from perception.analysis.provenance import camera_world_fingerprint
+
+        return camera_world_fingerprint(self.config, self._pipeline, self._render_config)
 
     @staticmethod
     def _recv(conn):

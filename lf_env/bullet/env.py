@@ -157,6 +157,11 @@ class CameraView(ProvidesControlAffineModel):
         self._poses = None
 
     @property
+    def world(self):
+        """The batched core (one world) this env renders."""
+        return self._inner.world
+
+    @property
     def camera(self):
         """The followers' (shared) :class:`~lf_env.bullet.camera.CameraModel`."""
         return self.rig.camera
@@ -277,11 +282,6 @@ class LeaderFollowerCameraEnv(CameraView, gym.Env):
         )
         self.action_space = self._inner.action_space
         self.frame: Frame | None = None
-
-    @property
-    def world(self):
-        """The batched core (one world) this env renders."""
-        return self._inner.world
 
     def check_action(self, action) -> np.ndarray:
         """:meth:`lf_env.gym_env.LeaderFollowerEnv.check_action` (the same check)."""

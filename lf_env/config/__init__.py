@@ -3,13 +3,14 @@
 Each class checks its values in ``__post_init__`` (ValueError saying what was received and
 what is allowed); defaults are the paper's where it gives them (:mod:`lf_env.paper`).
 :func:`override` applies ``"part.field"`` overrides; :data:`SENSOR_PRESETS` names the
-surrogate's fitted error models.
+surrogate's fitted error models; :func:`world_fingerprint` names a world as JSON data.
 """
 
 from __future__ import annotations
 
 from lf_env.config.camera import CameraConfig, SafeSetConfig
 from lf_env.config.faults import FaultConfig
+from lf_env.config.fingerprint import FINGERPRINT_PARTS, world_fingerprint
 from lf_env.config.robot import ControllerGains, RobotLimits
 from lf_env.config.scenario import ScenarioConfig, Segment
 from lf_env.config.sensor import (
@@ -24,6 +25,7 @@ from lf_env.config.world import WorldConfig, override
 __all__ = [
     "CameraConfig",
     "ControllerGains",
+    "FINGERPRINT_PARTS",
     "FaultConfig",
     "RobotLimits",
     "SafeSetConfig",
@@ -36,4 +38,5 @@ __all__ = [
     "TimingConfig",
     "WorldConfig",
     "override",
+    "world_fingerprint",
 ]

@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 
 from lf_env import checks as check
 from lf_env import rng
-from lf_env.config import RobotLimits, WorldConfig
+from lf_env.config import RobotLimits, WorldConfig, world_fingerprint
 from lf_env.core.actions import check_action, follower_name
 from lf_env.core.observation import OBS_DIM, OBS_INDEX, Snapshot
 from lf_env.dynamics import integrate_unicycle
@@ -96,6 +98,17 @@ class World:
     def seeds(self) -> list[int | None]:
         """Each world's seed (None before its first reset)."""
         return list(self._seeds)
+
+    @property
+    def world_fingerprint(self) -> dict[str, Any]:
+        """The fingerprint of this world (:func:`lf_env.config.world_fingerprint`): its
+        estimator's own (``estimator.world_fingerprint()``), else the config with the
+        estimator's class as its name and every sensor field."""
+        own = getattr(self.estimator, "world_fingerprint", None)
+        if callable(own):
+            return own()
+        kind = type(self.estimator)
+        return world_fingerprint(self.config, f"{kind.__module__}:{kind.__qualname__}")
 
     def close(self) -> None:
         """Release the estimator's resources (render processes of the camera estimator)."""

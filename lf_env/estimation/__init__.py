@@ -9,7 +9,7 @@ hold-last-valid every camera stack needs (docs/estimation.md).
 from __future__ import annotations
 
 from lf_env.estimation.builtin import NullEstimator, SurrogateEstimator
-from lf_env.estimation.frame import FrameEstimator
+from lf_env.estimation.frame import IMU_FIELDS, FrameEstimator
 from lf_env.estimation.protocol import Estimate, Estimator, GroundTruth
 from lf_env.estimation.registry import (
     ENTRY_POINT_GROUP,
@@ -23,6 +23,7 @@ from lf_env.estimation.registry import EstimatorFactory as EstimatorFactory
 
 __all__ = [
     "ENTRY_POINT_GROUP",
+    "IMU_FIELDS",
     "Estimate",
     "Estimator",
     "FrameEstimator",

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from lf_env import rng
-from lf_env.estimation.frame import FrameEstimator
+from lf_env.estimation.frame import IMU_FIELDS, FrameEstimator
 from lf_env.sensors import measure_camera
 
 __all__ = ["NullEstimator", "SurrogateEstimator"]
@@ -21,6 +21,8 @@ class SurrogateEstimator(FrameEstimator):
         config: The world's configuration.
         num_worlds: B.
     """
+
+    name = "surrogate"
 
     def _measure(self, truth, rows, noise):
         cfg = self.config
@@ -39,6 +41,9 @@ class NullEstimator(FrameEstimator):
     For environments that hand out raw sensor data and leave perception to the user
     (``LeaderFollowerCamera-v0``): the estimate is the reset prior, never valid.
     """
+
+    name = "none"
+    sensor_fields = IMU_FIELDS
 
     def _measure(self, truth, rows, noise):
         shape = (truth.poses.shape[0], self.config.num_followers)

@@ -6,17 +6,22 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from typing import Any, ClassVar
 
 import numpy as np
 
 from lf_env import checks as check
 from lf_env import rng
-from lf_env.config import WorldConfig
+from lf_env.config import WorldConfig, world_fingerprint
 from lf_env.estimation.protocol import Estimate, GroundTruth
 from lf_env.geometry import wrap_angle
 from lf_env.sensors import NoiseState, leader_bearing, measure_headings
 
-__all__ = ["FrameEstimator"]
+__all__ = ["IMU_FIELDS", "FrameEstimator"]
+
+#: The :class:`~lf_env.config.SensorConfig` fields every frame estimator reads: the IMU and
+#: broadcast heading noise and the AR(1) correlation of its error processes.
+IMU_FIELDS = ("heading_noise_rad", "correlation")
 
 
 class FrameEstimator:
@@ -29,6 +34,11 @@ class FrameEstimator:
         config: The world's configuration (``timing``, ``sensor``, ``dt_s``).
         num_worlds: B.
     """
+
+    #: The estimator's name in a world fingerprint (empty: its class's import path).
+    name: ClassVar[str] = ""
+    #: The SensorConfig fields its errors depend on (None: all of them).
+    sensor_fields: ClassVar[tuple[str, ...] | None] = None
 
     def __init__(self, config: WorldConfig, num_worlds: int) -> None:
         if not isinstance(config, WorldConfig):
@@ -85,6 +95,12 @@ class FrameEstimator:
 
     def close(self) -> None:
         """Nothing to release by default."""
+
+    def world_fingerprint(self) -> dict[str, Any]:
+        """The fingerprint of the world its estimates come from
+        (:func:`lf_env.config.world_fingerprint` of its config, name and sensor fields)."""
+        name = self.name or f"{type(self).__module__}:{type(self).__qualname__}"
+        return world_fingerprint(self.config, name, sensor_fields=self.sensor_fields)
 
     # --------------------------------------------------------------- schedule
     def _schedule(self, t_max: int) -> tuple[np.ndarray, np.ndarray]:

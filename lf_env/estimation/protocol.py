@@ -89,6 +89,11 @@ class Estimator(Protocol):
 
     Both methods return the :class:`Estimate` of ALL B worlds; worlds outside ``mask``
     keep what they had. Neither may change the arrays of an Estimate it returned earlier.
+
+    Optional: ``world_fingerprint() -> dict``, the fingerprint of the world its estimates
+    come from (:func:`lf_env.config.world_fingerprint`; :class:`FrameEstimator` has it).
+    Without it the world records the config and the estimator's class
+    (:attr:`lf_env.core.World.world_fingerprint`).
     """
 
     num_worlds: int

@@ -8,6 +8,8 @@ the render and camera configuration, the pipeline configuration, the sha256 of t
 network weights, the command and its seed. :func:`preset_mismatches` compares such a
 record with today's defaults and weights, so that retraining a network or changing a
 default without refitting the preset is seen (``tests/test_sensor_presets.py``).
+:func:`camera_world_fingerprint` is the same record of a running camera estimator, as
+the world fingerprint a calibration made on its runs carries.
 """
 
 from __future__ import annotations
@@ -22,7 +24,13 @@ from typing import Any
 from lf_env.config import SensorConfig, WorldConfig
 from lf_env.config.sensor import SENSOR_PRESETS_FILE
 
-__all__ = ["fitted_to", "preset_mismatches", "record_preset", "weights_record"]
+__all__ = [
+    "camera_world_fingerprint",
+    "fitted_to",
+    "preset_mismatches",
+    "record_preset",
+    "weights_record",
+]
 
 
 def _plain(value: Any) -> Any:
@@ -75,6 +83,49 @@ def weights_record(config, camera) -> dict[str, dict[str, str]]:
         name = path.name if path.parent == shipped else str(path)
         out[net] = {"file": name, "sha256": hashlib.sha256(path.read_bytes()).hexdigest()}
     return out
+
+
+def camera_world_fingerprint(world: WorldConfig, pipeline=None, render=None) -> dict[str, Any]:
+    """The world fingerprint (:func:`lf_env.config.world_fingerprint`) of the camera
+    estimator: the world's configuration, the sensor fields every frame estimator reads
+    (the IMU's) and, as ``perception``, the pipeline configuration, the network weights'
+    sha256 (:func:`weights_record`) and the render configuration.
+
+    Args:
+        world: The world's configuration.
+        pipeline: A :class:`perception.pipeline.PipelineConfig`, a built
+            :class:`~perception.pipeline.PerceptionPipeline` (its config; a network it was
+            given as an object, not loaded from a file, is recorded as such, without a
+            sha256) or None (the default pipeline).
+        render: The :class:`lf_env.bullet.RenderConfig` (None: the default).
+    """
+    from lf_env.bullet import RenderConfig
+    from lf_env.config import world_fingerprint
+    from lf_env.estimation import IMU_FIELDS
+    from perception.pipeline import PerceptionPipeline, PipelineConfig
+
+    given: set[str] = set()
+    if isinstance(pipeline, PerceptionPipeline):
+        config = pipeline.config
+        given = {
+            net
+            for net, used, meta in (
+                ("bearing", config.bearing == "net", pipeline.meta),
+                ("detector", config.detector == "net", pipeline.detector_meta),
+            )
+            if used and not meta
+        }
+    else:
+        config = pipeline or PipelineConfig()
+    weights = weights_record(config, world.camera)
+    for net in given:
+        weights[net] = {"file": "a network object given in code", "sha256": None}
+    perception = {
+        "pipeline": _plain(config),
+        "weights": weights,
+        "render": _plain(render or RenderConfig()),
+    }
+    return world_fingerprint(world, "camera", sensor_fields=IMU_FIELDS, perception=perception)
 
 
 def fitted_to(

@@ -91,8 +91,8 @@ def with_margins(calibration: Any, margins: Any, *, source: dict | None = None) 
         source: The new calibration's provenance (default the old one's).
 
     Returns:
-        A new calibration built from quantiles (thresholds, targets, buffer, score, counts
-        and provenance kept; no scores, no certificate). Its warnings about infinite groups
+        A new calibration built from quantiles (thresholds, targets, buffer, score, counts,
+        provenance and world kept; no scores, no certificate). Its warnings about infinite groups
         are not repeated.
 
     Raises:
@@ -117,16 +117,17 @@ def with_margins(calibration: Any, margins: Any, *, source: dict | None = None) 
             scales = np.where(inf_rows[:, None], 1.0, np.maximum(m, SCALE_FLOOR))
             return PerBarrierMondrianCP.from_quantiles(
                 cp.thresholds, cp.miscoverage, q, scales, cp.buffer, cp.counts_,
-                cp.scale_counts_, source=source,
+                cp.scale_counts_, source=source, world=cp.world_,
             )  # fmt: skip
         if isinstance(cp, RiskAwareMondrianCP):
             return RiskAwareMondrianCP.from_quantiles(
                 cp.thresholds, cp.miscoverage, m, cp.buffer, cp.counts_, score=cp.score_,
-                source=source,
+                source=source, world=cp.world_,
             )  # fmt: skip
         return GlobalCP.from_quantile(
             cp.miscoverage, float(m[0]), cp.count_, group=cp.calibration_group_,
             thresholds=cp.calibration_thresholds_, score=cp.score_, source=source,
+            world=cp.world_,
         )  # fmt: skip
 
 
@@ -183,7 +184,7 @@ def pac_calibration(calibration: Any, confidence: float) -> Any:
             warnings.simplefilter("ignore", ConformalWarning)
             return PerBarrierMondrianCP.from_quantiles(
                 cp.thresholds, cp.miscoverage, q, cp.scales_, cp.buffer, cp.counts_,
-                cp.scale_counts_, source=source,
+                cp.scale_counts_, source=source, world=cp.world_,
             )  # fmt: skip
     return with_margins(cp, q, source=source)
 

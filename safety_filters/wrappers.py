@@ -14,6 +14,7 @@ from __future__ import annotations
 import copy
 import inspect
 import os
+import warnings
 from collections.abc import Callable
 from dataclasses import replace
 from typing import Any, ClassVar
@@ -24,7 +25,13 @@ from gymnasium.envs.registration import EnvSpec, WrapperSpec
 from pettingzoo.utils.wrappers import BaseParallelWrapper
 
 from safety_filters.cbf import ControlAffineModel
-from safety_filters.conformal import MarginSource, ZeroMargin, load_calibration
+from safety_filters.conformal import (
+    ConformalWarning,
+    MarginSource,
+    ZeroMargin,
+    load_calibration,
+    world_differences,
+)
 from safety_filters.methods import Method, check_calibration, get_method
 from safety_filters.shield import FALLBACK_ACTIONS, FALLBACKS, ConformalCBFShield
 
@@ -141,6 +148,54 @@ def _check_thresholds(env: Any, calibrations: list, check: bool) -> None:
                 f"risk_thresholds {list(want)}, so its groups are not the env's; recalibrate, "
                 "or pass check_thresholds=False to use it anyway"
             )
+
+
+#: The most differing fields a world mismatch lists.
+_MAX_LISTED = 12
+
+
+def _check_world(env: Any, calibrations: list[tuple[str, Any]], check: bool) -> None:
+    """Each calibration that records its world (``world_``) was fitted in the env's world
+    (``world_fingerprint``), if ``check``; else warn that it goes unchecked.
+
+    ``calibrations``: ``(who, calibration)`` pairs, ``who`` naming it in a message.
+    """
+    if not isinstance(check, bool):
+        raise ValueError(f"check_world must be True or False, got {check!r}")
+    recorded = [(who, c) for who, c in calibrations if getattr(c, "world_", None) is not None]
+    if not recorded:
+        return  # nothing to check: no margin, or a calibration made without its world
+    if not check:
+        warnings.warn(
+            "check_world=False: the world the calibration was fitted in is not checked "
+            "against the env's; its margins cover the errors of that world only",
+            ConformalWarning,
+            stacklevel=3,
+        )
+        return
+    target = getattr(env, "unwrapped", env)
+    env_world = getattr(target, "world_fingerprint", None)
+    if env_world is None:
+        raise ValueError(
+            f"the calibration records the world it was fitted in, which cannot be checked: "
+            f"{type(target).__name__} has no world_fingerprint attribute. Pass "
+            "check_world=False to use the calibration unchecked"
+        )
+    for who, calibration in recorded:
+        diffs = world_differences(calibration.world_, env_world)
+        if not diffs:
+            continue
+        condition = (calibration.source_ or {}).get("condition")
+        made = "" if condition is None else f" (made under the condition {condition!r})"
+        listed = diffs[:_MAX_LISTED]
+        if len(diffs) > len(listed):
+            listed.append(f"... and {len(diffs) - len(listed)} more")
+        raise ValueError(
+            f"{who}{made} was fitted in another world than the env's; these fields of the "
+            "world fingerprints differ:\n  " + "\n  ".join(listed) + "\nIts margins cover "
+            "the errors of its own world only: calibrate on runs of this env, or pass "
+            "check_world=False to use it anyway"
+        )
 
 
 def _model_of(env: Any, model: ControlAffineModel | None) -> ControlAffineModel:
@@ -405,6 +460,7 @@ class _ShieldedWrapper:
         calibration: MarginSource | str | os.PathLike | None = None,
         model: ControlAffineModel | None = None,
         check_thresholds: bool = True,
+        check_world: bool = True,
         report_timing: bool = False,
         **shield_kwargs: Any,
     ) -> None:
@@ -425,6 +481,7 @@ class _ShieldedWrapper:
         spec = _check_method(method, calibration)
         _required_info(self.env, spec.uses_truth)
         _check_thresholds(self.env, [calibration], check_thresholds)
+        _check_world(self.env, [("the calibration", calibration)], check_world)
         _, timing = _with_timing({"report_timing": report_timing})
         self._space = space
         found = _model_of(self.env, model)
@@ -436,7 +493,8 @@ class _ShieldedWrapper:
         self._autoreset = None
         gym.utils.RecordConstructorArgs.__init__(
             self, method=spec.name, calibration=given, model=model,
-            check_thresholds=check_thresholds, report_timing=report_timing, **shield_kwargs,
+            check_thresholds=check_thresholds, check_world=check_world,
+            report_timing=report_timing, **shield_kwargs,
         )  # fmt: skip
 
     @property
@@ -554,6 +612,11 @@ class SafetyFilterWrapper(_ShieldedWrapper, gym.Wrapper, gym.utils.RecordConstru
     ``risk_thresholds``        the thresholds tau of the env's risk groups: a
                                calibration's thresholds must equal them
                                (``check_thresholds=False`` opts out)
+    ``world_fingerprint``      the fingerprint of the env's world (JSON data; lf_env's
+                               :func:`lf_env.config.world_fingerprint`): a calibration
+                               that records the world it was fitted in (``world_``) must
+                               have been fitted in this one (``check_world=False`` opts
+                               out); needed only for such a calibration
     ``check_action``           optional: the env's own check of an action
                                (``check_action(action)``; PettingZoo:
                                ``check_action(agent, action)``), so that a wrong action
@@ -597,6 +660,12 @@ class SafetyFilterWrapper(_ShieldedWrapper, gym.Wrapper, gym.utils.RecordConstru
         model: The control-affine model; default ``env.unwrapped.control_affine_model``.
         check_thresholds: Check the calibration's risk thresholds against the env's
             ``risk_thresholds`` (default). False uses a calibration of other groups as is.
+        check_world: Check the world a calibration was fitted in (its ``world_``, when it
+            records one) against the env's ``world_fingerprint`` (default): every field
+            equal, floats to a relative :data:`~safety_filters.conformal.WORLD_RTOL`
+            (docs/conventions.md §12). False uses a calibration of another world, with a
+            :class:`~safety_filters.ConformalWarning`. A calibration without a world is
+            used unchecked (a file without one warns when it loads).
         report_timing: Add ``shield_solve_time_s``, the shield's wall time (which makes
             info differ between runs of the same seed).
         **shield_kwargs: ``cbf_gain``, ``backend``, ``max_hold_steps``,
@@ -604,8 +673,10 @@ class SafetyFilterWrapper(_ShieldedWrapper, gym.Wrapper, gym.utils.RecordConstru
             (:class:`~safety_filters.shield.ConformalCBFShield`); none for ``no_filter``.
 
     Raises:
-        ValueError: an unknown method, a calibration of the wrong kind or thresholds, an
-            env without the info the filter reads, or a non-Box action space. At a step,
+        ValueError: an unknown method, a calibration of the wrong kind or thresholds, one
+            fitted in another world (the message lists the differing fields, e.g.
+            ``sensor.range_bias_m: calibration 0.118, env -0.0062``), an env without the
+            info the filter reads, or a non-Box action space. At a step,
             an action of the wrong type or shape (the env's own message where it has
             ``check_action``).
         TypeError: an unknown shield argument.
@@ -631,8 +702,8 @@ class VectorSafetyFilterWrapper(
     Args:
         env: A vector env whose infos carry the keys of :class:`SafetyFilterWrapper` as
             ``[B, ...]`` arrays.
-        method, calibration, model, check_thresholds, report_timing, **shield_kwargs: as
-            for :class:`SafetyFilterWrapper`.
+        method, calibration, model, check_thresholds, check_world, report_timing,
+            **shield_kwargs: as for :class:`SafetyFilterWrapper`.
     """
 
     _batched = True
@@ -675,15 +746,16 @@ class ParallelSafetyFilterWrapper(BaseParallelWrapper, gym.utils.RecordConstruct
             it (lf_env's: every follower), else the keys of a dict ``calibration``, else
             every agent whose first info has the state key (found at the first reset; none
             found raises ValueError there).
-        model, check_thresholds, report_timing, **shield_kwargs: as for
-            :class:`SafetyFilterWrapper`.
+        model, check_thresholds, check_world, report_timing, **shield_kwargs: as for
+            :class:`SafetyFilterWrapper` (each agent's calibration checked against the
+            env's world).
 
     Each shielded agent's info gets the report's entries after every reset and step.
 
     Raises:
         ValueError: at construction, an unknown method, agent or calibration key, an agent
-            without a calibration, a calibration of the wrong kind or thresholds, or an env
-            without the info the filter reads.
+            without a calibration, a calibration of the wrong kind or thresholds or fitted in
+            another world, or an env without the info the filter reads.
         TypeError: an unknown shield argument.
     """
 
@@ -695,6 +767,7 @@ class ParallelSafetyFilterWrapper(BaseParallelWrapper, gym.utils.RecordConstruct
         agents: list[str] | None = None,
         model: ControlAffineModel | None = None,
         check_thresholds: bool = True,
+        check_world: bool = True,
         report_timing: bool = False,
         **shield_kwargs: Any,
     ) -> None:
@@ -702,7 +775,8 @@ class ParallelSafetyFilterWrapper(BaseParallelWrapper, gym.utils.RecordConstruct
         # Recorded first: BaseParallelWrapper's __init__ would record no arguments.
         gym.utils.RecordConstructorArgs.__init__(
             self, method=method, calibration=calibration, agents=agents, model=model,
-            check_thresholds=check_thresholds, report_timing=report_timing, **shield_kwargs,
+            check_thresholds=check_thresholds, check_world=check_world,
+            report_timing=report_timing, **shield_kwargs,
         )  # fmt: skip
         super().__init__(env)
         _, self._timing = _with_timing({"report_timing": report_timing})
@@ -727,6 +801,12 @@ class ParallelSafetyFilterWrapper(BaseParallelWrapper, gym.utils.RecordConstruct
         _check_thresholds(
             env, list(calibration.values()) if per_agent else [calibration], check_thresholds
         )
+        named = (
+            [(f"the calibration of {a!r}", c) for a, c in calibration.items()]
+            if per_agent
+            else [("the calibration", calibration)]
+        )
+        _check_world(env, named, check_world)
         if agents is None:
             agents = getattr(getattr(env, "unwrapped", env), "control_affine_agents", None)
         if agents is None and per_agent:

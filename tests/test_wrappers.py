@@ -242,8 +242,8 @@ def test_every_registry_name_resolves_in_the_wrappers():
     good = {"global_low": low, "global_high": high, "mondrian": mondrian, "risk_aware": CP,
             "risk_aware_closed_loop": CP}  # fmt: skip
     for name, spec in METHODS.items():
-        if name in ("risk_aware_per_barrier", "risk_aware_barrier"):
-            continue  # their calibrations are tested with their classes
+        if name in ("risk_aware_per_barrier", "risk_aware_barrier") or spec.certified:
+            continue  # their calibrations (and certificates) are tested with their classes
         env = SafetyFilterWrapper(EchoEnv(), method=name, calibration=good.get(name))
         assert env.method == name
         obs, info = env.reset()

@@ -3,9 +3,10 @@
 :mod:`~safety_filters.conformal.mondrian` holds the engine and the calibrations,
 :mod:`~safety_filters.conformal.scores` the per-step scores,
 :mod:`~safety_filters.conformal.ranks` the exact rank and binomial arithmetic,
-:mod:`~safety_filters.conformal.certificate` a calibration's closed-loop certificate and
-:mod:`~safety_filters.conformal.io` the file format (docs/conventions.md §4-5, §11). Numpy
-and scipy only.
+:mod:`~safety_filters.conformal.certificate` a calibration's closed-loop certificate,
+:mod:`~safety_filters.conformal.world` the world it was fitted in and
+:mod:`~safety_filters.conformal.io` the file format (docs/conventions.md §4-5, §11-12).
+Numpy and scipy only.
 """
 
 from __future__ import annotations
@@ -28,10 +29,12 @@ from safety_filters.conformal.mondrian import (
 )
 from safety_filters.conformal.ranks import conformal_rank, min_calibration_size
 from safety_filters.conformal.scores import BarrierScore, NormScore, Score
+from safety_filters.conformal.world import WORLD_RTOL, world_differences
 
 __all__ = [
     "FORMAT_TAG",
     "FORMAT_VERSION",
+    "WORLD_RTOL",
     "BarrierScore",
     "CalibrationFileError",
     "Certificate",
@@ -52,4 +55,5 @@ __all__ = [
     "risk_group",
     "smooth_margin",
     "trajectory_scores",
+    "world_differences",
 ]

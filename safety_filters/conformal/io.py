@@ -4,10 +4,11 @@ A file is a JSON object: ``format`` (:data:`FORMAT_TAG`), ``version``
 (:data:`FORMAT_VERSION`) and the keys of :data:`READERS`, each read by its reader (types,
 lengths); a kind's required keys are :data:`REQUIRED`, any other key of :data:`READERS` is
 optional and reads as None when absent, and a key no reader knows is ignored. So a new
-optional key (a fingerprint of the world the calibration was fitted in, a closed-loop
-certificate) is one entry of :data:`READERS`, and older files stay readable. JSON has no
-infinity: an infinite quantile is spelled ``"inf"``. What the values mean is checked where
-the calibration is built (:func:`~safety_filters.conformal.load_calibration`).
+optional key (``world``, the fingerprint of the world the calibration was fitted in;
+``certificate``, its closed-loop certificate) is one entry of :data:`READERS`, and older
+files stay readable. JSON has no infinity: an infinite quantile is spelled ``"inf"``. What
+the values mean is checked where the calibration is built
+(:func:`~safety_filters.conformal.load_calibration`).
 """
 
 from __future__ import annotations
@@ -141,6 +142,7 @@ READERS: dict[str, Callable[[Any, str], Any]] = {
     "scales": _matrix,
     "scale_counts": _counts,
     "certificate": _object_or_null,
+    "world": _object_or_null,
 }
 _COMMON = (
     "kind", "score", "thresholds", "miscoverage", "buffer", "quantiles", "counts",

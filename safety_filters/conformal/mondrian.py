@@ -19,7 +19,7 @@ import numbers
 import os
 import sys
 import warnings
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from decimal import Decimal
 from pathlib import Path
 from typing import Any, ClassVar, Protocol, TypeVar, runtime_checkable
@@ -41,6 +41,7 @@ from safety_filters.conformal.ranks import (
     min_calibration_size,
 )
 from safety_filters.conformal.scores import SCORE_NAMES, BarrierScore, NormScore, Score
+from safety_filters.conformal.world import check_world
 from safety_filters.jit import jit
 
 __all__ = [
@@ -653,6 +654,7 @@ class _MondrianCP(MarginSource):
         self.source_: dict[str, Any] | None = None
         self.created_: str | None = None
         self.certificate_: Certificate | None = None
+        self.world_: dict[str, Any] | None = None
 
     @property
     def n_groups(self) -> int:
@@ -735,6 +737,7 @@ class _MondrianCP(MarginSource):
         scores: Any,
         source: dict[str, Any] | None,
         *,
+        world: dict[str, Any] | None = None,
         table: np.ndarray | None = None,
         data: str = "trajectories",
         notes: Sequence[str] = (),
@@ -751,6 +754,7 @@ class _MondrianCP(MarginSource):
         self.score_ = score
         self.scores_ = scores
         self.source_ = source
+        self.world_ = world
         self.created_ = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
         self.certificate_ = None  # a certificate belongs to the margins it was made for
         empty = [] if counts is None else [r for r in range(self.n_groups) if counts[r] == 0]
@@ -871,6 +875,7 @@ class _MondrianCP(MarginSource):
             "source": self.source_,
             "created": self.created_,
             "certificate": None if self.certificate_ is None else self.certificate_.to_dict(),
+            "world": self.world_,
         }
         for key, attr in self._file_keys:
             value = getattr(self, attr)
@@ -921,6 +926,8 @@ class RiskAwareMondrianCP(_MondrianCP):
         created_: ISO-8601 UTC time the calibration was made.
         certificate_: The closed-loop :class:`~safety_filters.Certificate` it carries
             (:meth:`set_certificate`), or None.
+        world_: The fingerprint of the world it was fitted in (``world=`` of :meth:`fit`),
+            JSON data, or None.
     """
 
     kind = "risk_aware_mondrian"
@@ -933,6 +940,7 @@ class RiskAwareMondrianCP(_MondrianCP):
         *,
         score: Score | None = None,
         source: dict[str, Any] | None = None,
+        world: Mapping[str, Any] | None = None,
     ) -> RiskAwareMondrianCP:
         """Calibrate the group quantiles on trajectory pairs.
 
@@ -943,17 +951,21 @@ class RiskAwareMondrianCP(_MondrianCP):
             score: The per-step score: ``None`` for :class:`NormScore` (the paper's) or a
                 :class:`BarrierScore` (never larger quantiles, see there).
             source: Free-form JSON-serialisable provenance (scenario, seed, controller...).
+            world: The fingerprint of the world the trajectories come from
+                (``env.unwrapped.world_fingerprint`` of the env they were collected on),
+                kept in ``world_``; a safety-filter wrapper then refuses an env of another
+                world. None: no world, unchecked.
 
         Returns:
             self, with the fitted attributes set. Emits a :class:`ConformalWarning` for every
             group with an infinite quantile and for non-monotone quantiles.
         """
-        src = _check_source(source)
+        src, fingerprint = _check_source(source), check_world(world)
         _check_risk_fn(risk_fn)
         score = _check_score(score)
         pairs = _check_pairs(true_trajectories, estimated_trajectories)
         scores = _visited(_group_maxima(pairs, self._tau, risk_fn, score))
-        self._record(*self._group_quantiles(scores), score.name, scores, src)
+        self._record(*self._group_quantiles(scores), score.name, scores, src, world=fingerprint)
         self.report_["n_trajectories"] = len(pairs)
         return self
 
@@ -968,6 +980,7 @@ class RiskAwareMondrianCP(_MondrianCP):
         *,
         score: str = "norm",
         source: dict[str, Any] | None = None,
+        world: Mapping[str, Any] | None = None,
     ) -> RiskAwareMondrianCP:
         """Build a calibration from known quantiles (no scores); warns like :meth:`fit`.
 
@@ -979,11 +992,15 @@ class RiskAwareMondrianCP(_MondrianCP):
             counts: Optional ``[R]`` n_r, kept for the record.
             score: Name of the score the quantiles bound, ``"norm"`` or ``"barrier"``.
             source: Optional JSON-serialisable provenance.
+            world: Optional world fingerprint, as for :meth:`fit`.
         """
         cp = cls(thresholds, miscoverage, buffer)
         q = _check_quantiles(quantiles, cp.n_groups)
         n = cp._check_counts(counts, "counts")
-        cp._record(q.copy(), n, _check_score_name(score), None, _check_source(source))
+        cp._record(
+            q.copy(), n, _check_score_name(score), None, _check_source(source),
+            world=check_world(world),
+        )  # fmt: skip
         return cp
 
     def coverage(
@@ -1085,7 +1102,7 @@ class PerBarrierMondrianCP(_MondrianCP):
         report_: dict with ``empty_groups`` (no calibration-half data), ``infinite_groups``,
             ``non_monotone`` (``[l, r, r + 1]`` with ``q[r + 1, l] > q[r, l]``),
             ``scale_fallback_groups``, ``floored_scales`` (``[r, l]``) and the warnings.
-        source_, created_, certificate_: As for :class:`RiskAwareMondrianCP`.
+        source_, created_, certificate_, world_: As for :class:`RiskAwareMondrianCP`.
     """
 
     kind = "per_barrier_mondrian"
@@ -1111,6 +1128,7 @@ class PerBarrierMondrianCP(_MondrianCP):
         *,
         score: BarrierScore,
         source: dict[str, Any] | None = None,
+        world: Mapping[str, Any] | None = None,
     ) -> PerBarrierMondrianCP:
         """Fit the scales on the even-indexed and the quantiles on the odd-indexed half.
 
@@ -1121,12 +1139,13 @@ class PerBarrierMondrianCP(_MondrianCP):
             risk_fn: ``x_hat [T_j, n] -> h [T_j]``, the min barrier of the estimate.
             score: The :class:`BarrierScore` (barriers and Lipschitz constants).
             source: Free-form JSON-serialisable provenance.
+            world: The world fingerprint, as for :meth:`RiskAwareMondrianCP.fit`.
 
         Returns:
             self. Warns (:class:`ConformalWarning`) for infinite groups, pooled scales and
             non-monotone margins.
         """
-        src = _check_source(source)
+        src, fingerprint = _check_source(source), check_world(world)
         _check_risk_fn(risk_fn)
         score = _check_barrier_score(score)
         pairs = _check_pairs(true_trajectories, estimated_trajectories)
@@ -1137,7 +1156,7 @@ class PerBarrierMondrianCP(_MondrianCP):
         normalised = (maxima[~even] / scales).max(axis=-1)  # [N_odd, R]
         odd_visits = visited[~even]
         scores = [normalised[odd_visits[:, r], r] for r in range(self.n_groups)]
-        self._set(*self._group_quantiles(scores), scales, scale_counts, scores, src)
+        self._set(*self._group_quantiles(scores), scales, scale_counts, scores, src, fingerprint)
         self.report_["n_trajectories"] = len(pairs)
         self.report_["n_scale_trajectories"] = int(even.sum())
         self.report_["n_calibration_trajectories"] = int((~even).sum())
@@ -1167,6 +1186,7 @@ class PerBarrierMondrianCP(_MondrianCP):
         scale_counts: Sequence[int] | None = None,
         *,
         source: dict[str, Any] | None = None,
+        world: Mapping[str, Any] | None = None,
     ) -> PerBarrierMondrianCP:
         """Build a calibration from known normalised quantiles and scales; warns like :meth:`fit`.
 
@@ -1180,6 +1200,7 @@ class PerBarrierMondrianCP(_MondrianCP):
             counts: Optional ``[R]`` calibration-half counts n_r.
             scale_counts: Optional ``[R]`` scale-half counts.
             source: Optional JSON-serialisable provenance.
+            world: Optional world fingerprint, as for :meth:`fit`.
         """
         cp = cls(thresholds, miscoverage, buffer)
         q = _check_quantiles(quantiles, cp.n_groups)
@@ -1193,10 +1214,10 @@ class PerBarrierMondrianCP(_MondrianCP):
             raise ValueError(f"scales must be positive and finite, got {s.tolist()}")
         n = cp._check_counts(counts, "counts")
         n_scale = cp._check_counts(scale_counts, "scale_counts")
-        cp._set(q.copy(), n, s, n_scale, None, _check_source(source))
+        cp._set(q.copy(), n, s, n_scale, None, _check_source(source), check_world(world))
         return cp
 
-    def _set(self, quantiles, counts, scales, scale_counts, scores, source) -> None:
+    def _set(self, quantiles, counts, scales, scale_counts, scores, source, world) -> None:
         """Record a fit: the margins are ``scales * quantiles`` (+inf where q_hat is)."""
         self.scales_ = scales
         self.scale_counts_ = scale_counts
@@ -1209,7 +1230,7 @@ class PerBarrierMondrianCP(_MondrianCP):
             if not math.isinf(quantiles[r])
         ]
         self._record(
-            quantiles, counts, "barrier", scores, source,
+            quantiles, counts, "barrier", scores, source, world=world,
             table=scales * quantiles[:, None],  # s > 0: an infinite q_hat gives +inf, no NaN
             data="trajectories in the calibration (odd-indexed) half", notes=notes,
             scale_fallback_groups=fallback,
@@ -1271,7 +1292,8 @@ class GlobalCP(_MondrianCP):
         scores_: ``[n]`` trajectory-level scores (``None`` from a quantile).
         calibration_group_: Group the scores were restricted to, or ``None`` (all steps).
         calibration_thresholds_: Thresholds used to define that group, or ``None``.
-        report_, score_, source_, created_, certificate_: As for :class:`RiskAwareMondrianCP`.
+        report_, score_, source_, created_, certificate_, world_: As for
+            :class:`RiskAwareMondrianCP`.
     """
 
     kind = "global"
@@ -1312,6 +1334,7 @@ class GlobalCP(_MondrianCP):
         thresholds: Sequence[float] | None = None,
         score: Score | None = None,
         source: dict[str, Any] | None = None,
+        world: Mapping[str, Any] | None = None,
     ) -> GlobalCP:
         """Calibrate the pooled quantile.
 
@@ -1324,11 +1347,12 @@ class GlobalCP(_MondrianCP):
             score: The per-step score: ``None`` for :class:`NormScore` or a
                 :class:`BarrierScore`.
             source: Optional JSON-serialisable provenance.
+            world: The world fingerprint, as for :meth:`RiskAwareMondrianCP.fit`.
 
         Returns:
             self (warns if the quantile is infinite).
         """
-        src = _check_source(source)
+        src, fingerprint = _check_source(source), check_world(world)
         score = _check_score(score)
         pairs = _check_pairs(true_trajectories, estimated_trajectories)
         if group is None:
@@ -1349,7 +1373,7 @@ class GlobalCP(_MondrianCP):
         scores = _visited(_group_maxima(pairs, tau, risk_fn, score))[column]
         self.calibration_group_ = None if group is None else column
         self.calibration_thresholds_ = None if group is None else tuple(float(t) for t in tau)
-        self._record(*self._group_quantiles([scores]), score.name, scores, src)
+        self._record(*self._group_quantiles([scores]), score.name, scores, src, world=fingerprint)
         return self
 
     @classmethod
@@ -1363,10 +1387,12 @@ class GlobalCP(_MondrianCP):
         thresholds: Sequence[float] | None = None,
         score: str = "norm",
         source: dict[str, Any] | None = None,
+        world: Mapping[str, Any] | None = None,
     ) -> GlobalCP:
         """Build a global calibration from a known quantile (+inf allowed).
 
-        ``score`` names the score the quantile bounds (``"norm"`` or ``"barrier"``).
+        ``score`` names the score the quantile bounds (``"norm"`` or ``"barrier"``);
+        ``source`` and ``world`` are as for :meth:`fit`.
         """
         cp = cls(miscoverage)
         name = _check_score_name(score)
@@ -1375,7 +1401,7 @@ class GlobalCP(_MondrianCP):
         tau = None if thresholds is None else tuple(float(t) for t in _check_thresholds(thresholds))
         cp.calibration_group_ = _check_group(group, tau)
         cp.calibration_thresholds_ = tau
-        cp._record(q, n, name, None, _check_source(source))
+        cp._record(q, n, name, None, _check_source(source), world=check_world(world))
         return cp
 
     def union_bound(self, visited_groups: ArrayLike | None = None) -> float:
@@ -1408,14 +1434,14 @@ def load_calibration(
             cp = GlobalCP.from_quantile(
                 f["miscoverage"][0], f["quantiles"][0], None if counts is None else counts[0],
                 group=f["calibration_group"], thresholds=f["calibration_thresholds"],
-                score=f["score"], source=f["source"],
+                score=f["score"], source=f["source"], world=f["world"],
             )  # fmt: skip
         elif buffer is None:
             raise ValueError("'buffer' must be a number, got None")
         elif kind == "risk_aware_mondrian":
             cp = RiskAwareMondrianCP.from_quantiles(
                 f["thresholds"], f["miscoverage"], f["quantiles"], buffer, counts,
-                score=f["score"], source=f["source"],
+                score=f["score"], source=f["source"], world=f["world"],
             )  # fmt: skip
         elif f["score"] != "barrier":
             raise ValueError(
@@ -1424,7 +1450,7 @@ def load_calibration(
         else:
             cp = PerBarrierMondrianCP.from_quantiles(
                 f["thresholds"], f["miscoverage"], f["quantiles"], f["scales"], buffer, counts,
-                f["scale_counts"], source=f["source"],
+                f["scale_counts"], source=f["source"], world=f["world"],
             )  # fmt: skip
         expected = [int(m) for m in cp._min_n]
         if f["min_n_for_finite"] != expected:
@@ -1440,4 +1466,11 @@ def load_calibration(
         except ValueError as err:  # CertificateFileError included
             raise CalibrationFileError(f"{path}: its certificate: {err}") from err
     cp.created_ = f["created"]
+    if cp.world_ is None:
+        _warn(
+            f"{path} carries no world (the fingerprint of the world it was fitted in): a "
+            "safety-filter wrapper cannot check it against the env it shields and uses it "
+            "unchecked. Fit it with fit(..., world=env.unwrapped.world_fingerprint) to "
+            "record its world"
+        )
     return cp

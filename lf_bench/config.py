@@ -18,7 +18,7 @@ from lf_env.estimation import available_estimators
 from perception.estimator import ENGINES
 from safety_filters.in_loop import DEFAULT_INFLATIONS
 
-__all__ = ["COLLECTORS", "ProtocolConfig"]
+__all__ = ["COLLECTORS", "ProtocolConfig", "camera_kwargs"]
 
 COLLECTORS = ("no_filter", "nominal", "oracle")
 
@@ -193,6 +193,24 @@ class ProtocolConfig:
         """The world of this run (its followers, no termination: rows freeze instead)."""
         return replace(self.world, num_followers=self.followers, terminate_on_violation=False)
 
+    def world_fingerprint(self) -> dict:
+        """The fingerprint of this run's world (:func:`lf_env.config.world_fingerprint`),
+        what every calibration it fits records: that of its world's estimator, the camera
+        pipeline's provenance included, without starting it."""
+        world = self.world_config()
+        if self.estimator == "camera":
+            from perception.analysis.provenance import camera_world_fingerprint
+
+            kwargs = camera_kwargs(self)
+            return camera_world_fingerprint(world, kwargs["pipeline"], kwargs["render_config"])
+        from lf_env.core import World
+
+        core = World(world, 1, estimator=self.estimator)
+        try:
+            return core.world_fingerprint
+        finally:
+            core.close()
+
     def seed_blocks(self) -> dict[str, range]:
         """Every block of world seeds the protocol may run, by name (pairwise disjoint,
         checked at construction; a row's numbers depend only on its seed and method).
@@ -256,6 +274,32 @@ class ProtocolConfig:
         out = asdict(self)
         out["methods"] = list(self.methods)
         return out
+
+
+def camera_kwargs(config: ProtocolConfig) -> dict:
+    """The camera estimator's arguments: workers, pipeline and render configuration."""
+    from dataclasses import replace as dc_replace
+
+    from lf_env.bullet import RenderConfig
+    from lf_env.config import override
+    from perception.pipeline import PIPELINE_PRESETS, PipelineConfig
+
+    pipe = config.pipeline
+    if isinstance(pipe, str):
+        if pipe not in PIPELINE_PRESETS:
+            raise ValueError(
+                f"unknown pipeline {pipe!r}; expected one of {sorted(PIPELINE_PRESETS)}"
+            )
+        pipe = PIPELINE_PRESETS[pipe]
+    elif isinstance(pipe, dict):
+        pipe = dc_replace(PipelineConfig(), **pipe)
+    render = override(RenderConfig(), dict(config.render)) if config.render else None
+    return {
+        "workers": config.render_workers,
+        "engine": config.render_engine,
+        "pipeline": pipe,
+        "render_config": render,
+    }
 
 
 def _check_disjoint(blocks: dict[str, range]) -> None:

@@ -65,36 +65,45 @@ def fit_margin(
 
     Args:
         method: A name of :data:`MARGIN_METHODS`.
-        config: The :class:`~lf_bench.protocol.ProtocolConfig` (its thresholds, deltas,
-            buffer).
+        config: The :class:`~lf_bench.config.ProtocolConfig` (its thresholds, deltas,
+            buffer; its world).
         trues, ests: The follower's true and estimated trajectories ``[T_j, 3]``.
         model: The followers' :class:`lf_env.LeaderFollowerModel` (barriers, Lipschitz).
-        source: Provenance recorded in the calibration.
+        source: Provenance recorded in the calibration, with the protocol's ``condition``.
+
+    The calibration records the protocol's world (``world_``,
+    :meth:`~lf_bench.config.ProtocolConfig.world_fingerprint`), so a safety-filter wrapper
+    refuses it on an env of another world.
     """
 
     def risk_fn(x_hat):
         return model.barriers(x_hat).min(-1)
 
+    source = {**source, "condition": config.condition}
+    world = config.world_fingerprint()
+
     tau, buffer = config.thresholds, config.buffer
     if method == "global_low":
         cp = GlobalCP(config.global_low_miscoverage)
-        return cp.fit(trues, ests, risk_fn, group=len(tau), thresholds=tau, source=source)
+        return cp.fit(
+            trues, ests, risk_fn, group=len(tau), thresholds=tau, source=source, world=world
+        )
     if method == "global_high":
         cp = GlobalCP(config.global_high_miscoverage)
-        return cp.fit(trues, ests, risk_fn, group=0, thresholds=tau, source=source)
+        return cp.fit(trues, ests, risk_fn, group=0, thresholds=tau, source=source, world=world)
     if method == "mondrian":
         cp = RiskAwareMondrianCP(tau, config.mondrian_miscoverage, buffer)
-        return cp.fit(trues, ests, risk_fn, source=source)
+        return cp.fit(trues, ests, risk_fn, source=source, world=world)
     if method in ("risk_aware", "risk_aware_closed_loop"):
         cp = RiskAwareMondrianCP(tau, config.miscoverage, buffer)
-        return cp.fit(trues, ests, risk_fn, source=source)
+        return cp.fit(trues, ests, risk_fn, source=source, world=world)
     from safety_filters import BarrierScore, PerBarrierMondrianCP
 
     score = BarrierScore(model.barriers, model.lipschitz)
     if method == "risk_aware_barrier":
         cp = RiskAwareMondrianCP(tau, config.miscoverage, buffer)
-        return cp.fit(trues, ests, risk_fn, score=score, source=source)
+        return cp.fit(trues, ests, risk_fn, score=score, source=source, world=world)
     if method == "risk_aware_per_barrier":
         cp = PerBarrierMondrianCP(tau, config.miscoverage, buffer)
-        return cp.fit(trues, ests, risk_fn, score=score, source=source)
+        return cp.fit(trues, ests, risk_fn, score=score, source=source, world=world)
     raise ValueError(f"{method!r} is not a margin method; expected one of {MARGIN_METHODS}")

@@ -336,7 +336,7 @@ def _stated_bound(summary_entry: dict, srcs) -> float | None:
 
 def _camera_world(cfg: ProtocolConfig) -> str:
     """The camera world of a camera-estimator run in words: scene, detector, bearing, range."""
-    from lf_bench.rollout import camera_kwargs
+    from lf_bench.config import camera_kwargs
     from lf_env.bullet import RenderConfig
     from perception.pipeline import PipelineConfig
 

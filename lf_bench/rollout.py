@@ -9,7 +9,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from lf_bench.config import ProtocolConfig
+from lf_bench.config import ProtocolConfig, camera_kwargs
 from lf_bench.policy import nominal_controller
 from lf_env.config import SafeSetConfig
 from lf_env.core import World
@@ -20,7 +20,7 @@ from safety_filters.conformal import MarginSource, ZeroMargin
 from safety_filters.methods import METHODS as REGISTRY
 from safety_filters.shield import RowMargins
 
-__all__ = ["Rollout", "camera_kwargs", "rollout"]
+__all__ = ["Rollout", "rollout"]
 
 #: The recorded arrays with a time axis first and a row axis second, and those of one value
 #: per row.
@@ -127,32 +127,6 @@ def rollout(
         return _rollout(config, wcfg, model, world, seeds, row_methods, margins, progress)
     finally:
         world.close()
-
-
-def camera_kwargs(config: ProtocolConfig) -> dict:
-    """The camera estimator's arguments: workers, pipeline and render configuration."""
-    from dataclasses import replace as dc_replace
-
-    from lf_env.bullet import RenderConfig
-    from lf_env.config import override
-    from perception.pipeline import PIPELINE_PRESETS, PipelineConfig
-
-    pipe = config.pipeline
-    if isinstance(pipe, str):
-        if pipe not in PIPELINE_PRESETS:
-            raise ValueError(
-                f"unknown pipeline {pipe!r}; expected one of {sorted(PIPELINE_PRESETS)}"
-            )
-        pipe = PIPELINE_PRESETS[pipe]
-    elif isinstance(pipe, dict):
-        pipe = dc_replace(PipelineConfig(), **pipe)
-    render = override(RenderConfig(), dict(config.render)) if config.render else None
-    return {
-        "workers": config.render_workers,
-        "engine": config.render_engine,
-        "pipeline": pipe,
-        "render_config": render,
-    }
 
 
 def _rollout(config, wcfg, model, world, seeds, row_methods, margins, progress):

@@ -30,8 +30,8 @@ from safety_filters.conformal import (
     MarginSource,
     ZeroMargin,
     load_calibration,
-    world_differences,
 )
+from safety_filters.conformal.world import check_same_world
 from safety_filters.methods import Method, check_calibration, get_method
 from safety_filters.shield import FALLBACK_ACTIONS, FALLBACKS, ConformalCBFShield
 
@@ -150,19 +150,15 @@ def _check_thresholds(env: Any, calibrations: list, check: bool) -> None:
             )
 
 
-#: The most differing fields a world mismatch lists.
-_MAX_LISTED = 12
-
-
 def _check_world(env: Any, calibrations: list[tuple[str, Any]], check: bool) -> None:
     """Each calibration that records its world (``world_``) was fitted in the env's world
     (``world_fingerprint``), if ``check``; else warn that it goes unchecked.
 
-    ``calibrations``: ``(who, calibration)`` pairs, ``who`` naming it in a message.
+    ``calibrations``: ``(agent, calibration)`` pairs (agent None for one policy).
     """
     if not isinstance(check, bool):
         raise ValueError(f"check_world must be True or False, got {check!r}")
-    recorded = [(who, c) for who, c in calibrations if getattr(c, "world_", None) is not None]
+    recorded = [(a, c) for a, c in calibrations if getattr(c, "world_", None) is not None]
     if not recorded:
         return  # nothing to check: no margin, or a calibration made without its world
     if not check:
@@ -181,21 +177,12 @@ def _check_world(env: Any, calibrations: list[tuple[str, Any]], check: bool) -> 
             f"{type(target).__name__} has no world_fingerprint attribute. Pass "
             "check_world=False to use the calibration unchecked"
         )
-    for who, calibration in recorded:
-        diffs = world_differences(calibration.world_, env_world)
-        if not diffs:
-            continue
-        condition = (calibration.source_ or {}).get("condition")
-        made = "" if condition is None else f" (made under the condition {condition!r})"
-        listed = diffs[:_MAX_LISTED]
-        if len(diffs) > len(listed):
-            listed.append(f"... and {len(diffs) - len(listed)} more")
-        raise ValueError(
-            f"{who}{made} was fitted in another world than the env's; these fields of the "
-            "world fingerprints differ:\n  " + "\n  ".join(listed) + "\nIts margins cover "
-            "the errors of its own world only: calibrate on runs of this env, or pass "
-            "check_world=False to use it anyway"
-        )
+    for agent, calibration in recorded:
+        where = "the env's" if agent is None else f"the env's (agent {agent!r})"
+        check_same_world(
+            calibration, env_world, where=where,
+            remedy="calibrate on runs of this env, or pass check_world=False to use it anyway",
+        )  # fmt: skip
 
 
 def _model_of(env: Any, model: ControlAffineModel | None) -> ControlAffineModel:
@@ -481,7 +468,7 @@ class _ShieldedWrapper:
         spec = _check_method(method, calibration)
         _required_info(self.env, spec.uses_truth)
         _check_thresholds(self.env, [calibration], check_thresholds)
-        _check_world(self.env, [("the calibration", calibration)], check_world)
+        _check_world(self.env, [(None, calibration)], check_world)
         _, timing = _with_timing({"report_timing": report_timing})
         self._space = space
         found = _model_of(self.env, model)
@@ -801,11 +788,7 @@ class ParallelSafetyFilterWrapper(BaseParallelWrapper, gym.utils.RecordConstruct
         _check_thresholds(
             env, list(calibration.values()) if per_agent else [calibration], check_thresholds
         )
-        named = (
-            [(f"the calibration of {a!r}", c) for a, c in calibration.items()]
-            if per_agent
-            else [("the calibration", calibration)]
-        )
+        named = list(calibration.items()) if per_agent else [(None, calibration)]
         _check_world(env, named, check_world)
         if agents is None:
             agents = getattr(getattr(env, "unwrapped", env), "control_affine_agents", None)

@@ -14,7 +14,7 @@ import math
 from collections.abc import Mapping
 from typing import Any
 
-__all__ = ["WORLD_RTOL", "check_world", "world_differences"]
+__all__ = ["WORLD_RTOL", "check_same_world", "check_world", "world_differences"]
 
 #: Relative tolerance of a float in a world comparison. A fingerprint's floats are
 #: configuration values, and a JSON file gives back exactly the float that was written,
@@ -93,3 +93,41 @@ def world_differences(calibration: Mapping[str, Any], env: Mapping[str, Any]) ->
     found: list[tuple[str, Any, Any]] = []
     _walk(check_world(calibration, "calibration"), check_world(env, "env"), "", found)
     return [f"{path}: calibration {_text(a)}, env {_text(b)}" for path, a, b in found]
+
+
+#: The most differing fields a mismatch lists.
+_MAX_LISTED = 12
+
+
+def check_same_world(
+    calibration: Any, world: Mapping[str, Any], *, where: str, remedy: str
+) -> None:
+    """Refuse a calibration fitted in another world than ``world``.
+
+    Args:
+        calibration: A calibration; one without a world (``world_`` None) passes.
+        world: The fingerprint of the world it would be used in.
+        where: Whose world that is, for the message (``"the env's"``).
+        remedy: What to do instead, for the message.
+
+    Raises:
+        ValueError: the fingerprints differ; the message lists the differing fields (at
+            most 12, then how many more) and names the condition the calibration was made
+            under when its ``source_`` says.
+    """
+    recorded = getattr(calibration, "world_", None)
+    if recorded is None:
+        return
+    diffs = world_differences(recorded, world)
+    if not diffs:
+        return
+    condition = (getattr(calibration, "source_", None) or {}).get("condition")
+    made = "" if condition is None else f" (made under the condition {condition!r})"
+    listed = diffs[:_MAX_LISTED]
+    if len(diffs) > len(listed):
+        listed.append(f"... and {len(diffs) - len(listed)} more")
+    raise ValueError(
+        f"the calibration{made} was fitted in another world than {where}; these fields of "
+        "the world fingerprints differ:\n  " + "\n  ".join(listed) + "\nIts margins cover "
+        f"the errors of its own world only: {remedy}"
+    )

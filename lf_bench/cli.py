@@ -209,7 +209,11 @@ def _parser() -> argparse.ArgumentParser:
         help="certify a saved calibration in the closed loop that uses it",
         formatter_class=fmt,
     )
-    ce.add_argument("--calibration", type=Path, required=True, help="the calibration file")
+    ce.add_argument(
+        "--calibration", type=Path, required=True,
+        help="the calibration file (one that records its world must be of this world: the "
+        "condition with --set, --estimator and the camera options)",
+    )  # fmt: skip
     ce.add_argument("--method", required=True, help="the method whose shield uses it")
     ce.add_argument("--condition", default=DEFAULT_CONDITION, help="the condition of the world")
     ce.add_argument(

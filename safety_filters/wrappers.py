@@ -25,12 +25,7 @@ from gymnasium.envs.registration import EnvSpec, WrapperSpec
 from pettingzoo.utils.wrappers import BaseParallelWrapper
 
 from safety_filters.cbf import ControlAffineModel
-from safety_filters.conformal import (
-    ConformalWarning,
-    MarginSource,
-    ZeroMargin,
-    load_calibration,
-)
+from safety_filters.conformal import ConformalWarning, MarginSource, ZeroMargin, load_calibration
 from safety_filters.conformal.world import check_same_world
 from safety_filters.methods import Method, check_calibration, get_method
 from safety_filters.shield import FALLBACK_ACTIONS, FALLBACKS, ConformalCBFShield
@@ -150,7 +145,7 @@ def _check_thresholds(env: Any, calibrations: list, check: bool) -> None:
             )
 
 
-def _check_world(env: Any, calibrations: list[tuple[str, Any]], check: bool) -> None:
+def _check_world(env: Any, calibrations: list[tuple[str | None, Any]], check: bool) -> None:
     """Each calibration that records its world (``world_``) was fitted in the env's world
     (``world_fingerprint``), if ``check``; else warn that it goes unchecked.
 

@@ -285,6 +285,9 @@ def test_estimator_names_and_errors():
         make_estimator(est, WorldConfig(), 2, workers=1)
     with pytest.raises(ValueError, match="must be a name, a factory"):
         World(estimator=3.5)
+    # An estimator class is a factory (it has the instance's methods, unbound).
+    built = make_estimator(SurrogateEstimator, WorldConfig(), 3)
+    assert isinstance(built, SurrogateEstimator) and built.num_worlds == 3
 
 
 def test_registered_factory_is_used_by_every_face():

@@ -93,7 +93,12 @@ def make_estimator(
                 )
             factory = eps[spec].load()
         return factory(config, num_worlds, **kwargs)
-    if callable(getattr(spec, "estimate", None)) and callable(getattr(spec, "reset", None)):
+    is_instance = not isinstance(spec, type)  # a class has the methods too: it is a factory
+    if (
+        is_instance
+        and callable(getattr(spec, "estimate", None))
+        and callable(getattr(spec, "reset", None))
+    ):
         if kwargs:
             raise ValueError(
                 f"estimator_kwargs {sorted(kwargs)} were given with an estimator instance; "

@@ -218,13 +218,16 @@ def _check_score_name(name: object) -> str:
     return name
 
 
+_LAYOUT = (
+    "the expected layout is a list of trajectories, each a [T_j, n] array (T_j steps, n "
+    "state components, e.g. [L, alpha, phi]): [x_0, x_1, ...]"
+)
+
+
 def _check_pairs(
     true_trajectories: Sequence[ArrayLike], estimated_trajectories: Sequence[ArrayLike]
 ) -> list[tuple[np.ndarray, np.ndarray]]:
-    layout = (
-        "the expected layout is a list of trajectories, each a [T_j, n] array (T_j steps, n "
-        "state components, e.g. [L, alpha, phi]): [x_0, x_1, ...]"
-    )
+    layout = _LAYOUT
     for name, given in (("true_trajectories", true_trajectories),
                         ("estimated_trajectories", estimated_trajectories)):  # fmt: skip
         if isinstance(given, np.ndarray) and given.ndim != 3:
@@ -238,7 +241,8 @@ def _check_pairs(
     if len(true_list) != len(est_list):
         raise ValueError(
             f"got {len(true_list)} true and {len(est_list)} estimated trajectories; "
-            "they must pair up one to one"
+            f"they must pair up one to one: {layout}, for each (collect_calibration_data "
+            "returns the two lists: trues, ests)"
         )
     pairs = []
     dim = None
@@ -252,14 +256,15 @@ def _check_pairs(
             )
         if x.shape != x_hat.shape:
             raise ValueError(
-                f"trajectory {j}: true shape {x.shape} and estimated shape {x_hat.shape} differ"
+                f"trajectory {j}: true shape {x.shape} and estimated shape {x_hat.shape} "
+                f"differ (one estimate per true state); {layout}"
             )
         if dim is None:
             dim = x.shape[1]
         elif x.shape[1] != dim:
             raise ValueError(
-                f"trajectory {j}: state dimension {x.shape[1]} differs from the first "
-                f"trajectory's {dim}"
+                f"trajectory {j}: state dimension {x.shape[1]} (shape {x.shape}) differs from "
+                f"the first trajectory's {dim}; {layout} (transposed [n, T_j] arrays: x.T)"
             )
         for label, arr in (("true", x), ("estimated", x_hat)):
             bad = ~np.isfinite(arr)
@@ -270,11 +275,24 @@ def _check_pairs(
                     f"component {i}"
                 )
         pairs.append((x, x_hat))
+    steps = max((x.shape[0] for x, _ in pairs), default=0)
+    if dim is not None and dim > 3 and steps < dim:
+        raise ValueError(
+            f"every trajectory has fewer steps than state components (at most {steps} steps "
+            f"of {dim}, trajectory 0 has shape {pairs[0][0].shape}): transposed [n, T_j] "
+            f"arrays? {layout}; pass [x.T for x in trajectories]"
+        )
     return pairs
 
 
 def _risk_of(risk_fn: RiskFn, x_hat: np.ndarray, j: int) -> np.ndarray:
-    h = np.asarray(risk_fn(x_hat), dtype=float)
+    try:
+        h = np.asarray(risk_fn(x_hat), dtype=float)
+    except (ValueError, IndexError) as err:
+        raise ValueError(
+            f"trajectory {j}: risk_fn failed on the estimated trajectory of shape "
+            f"{x_hat.shape} ({err}); {_LAYOUT}"
+        ) from err
     if h.shape != (x_hat.shape[0],):
         raise ValueError(
             f"trajectory {j}: risk_fn returned shape {h.shape}, expected ({x_hat.shape[0]},) "

@@ -204,31 +204,80 @@ class _BarQueue:
         self.bar.update(n)
 
 
+def _cell_worker(tasks, results) -> None:
+    """A process of :func:`_run_parallel`: runs cells until told to stop. Ctrl-C is the
+    parent's to handle (it stops this process), so it is ignored here."""
+    import pickle
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+    class Progress:
+        def put(self, n: int) -> None:
+            results.put(("steps", None, n))
+
+    while (task := tasks.get()) is not None:
+        index, config = task
+        try:
+            results.put(("cell", index, run_cell(config, Progress())))
+        except BaseException as exc:  # noqa: BLE001 - the parent re-raises it
+            try:
+                pickle.dumps(exc)
+            except Exception:  # noqa: BLE001 - an exception that cannot travel: its text
+                exc = RuntimeError(f"{type(exc).__name__}: {exc}")
+            results.put(("error", index, exc))
+            return
+
+
 def _run_parallel(configs: list[ProtocolConfig], jobs: int, bar) -> list[dict]:
+    """Every cell in ``jobs`` processes (results in ``configs`` order). On an error or
+    Ctrl-C in this process, the processes are stopped at once (their cells are lost)."""
     import multiprocessing as mp
     import queue as queue_module
     import sys
-    from concurrent.futures import ProcessPoolExecutor
 
     method = "fork" if "torch" not in sys.modules and os.name == "posix" else "spawn"
     ctx = mp.get_context(method)
-    with ctx.Manager() as manager:
-        q = manager.Queue()
-        with ProcessPoolExecutor(max_workers=jobs, mp_context=ctx) as pool:
-            futures = [pool.submit(run_cell, cfg, q) for cfg in configs]
-            pending = set(futures)
-            while pending:
-                try:
-                    bar.update(q.get(timeout=0.2))
-                except queue_module.Empty:
-                    pass
-                pending = {f for f in pending if not f.done()}
-            while True:
-                try:
-                    bar.update(q.get_nowait())
-                except queue_module.Empty:
-                    break
-            return [f.result() for f in futures]
+    tasks, results = ctx.Queue(), ctx.Queue()
+    for index, config in enumerate(configs):
+        tasks.put((index, config))
+    procs = [
+        ctx.Process(target=_cell_worker, args=(tasks, results))
+        for _ in range(min(jobs, len(configs)))
+    ]
+    for _ in procs:
+        tasks.put(None)
+    cells: list[dict | None] = [None] * len(configs)
+    try:
+        for proc in procs:
+            proc.start()
+        left = len(configs)
+        while left:
+            try:
+                kind, index, value = results.get(timeout=0.2)
+            except queue_module.Empty:
+                if not any(proc.is_alive() for proc in procs):
+                    raise RuntimeError(
+                        "the suite's worker processes died (out of memory?)"
+                    ) from None
+                continue
+            if kind == "steps":
+                bar.update(value)
+            elif kind == "error":
+                raise value
+            else:
+                cells[index] = value
+                left -= 1
+    finally:
+        for proc in procs:
+            if proc.is_alive():
+                proc.terminate()
+        for proc in procs:
+            proc.join(timeout=5)
+        for q in (tasks, results):
+            q.cancel_join_thread()
+            q.close()
+    return cells
 
 
 def _pool_methods(cells: list[dict]) -> dict[str, dict]:

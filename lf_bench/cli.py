@@ -1,8 +1,12 @@
 """``lf-bench``: the paper's comparison, and the benchmark of conditions, from the command line.
 
-Commands and examples: the README ("Usage") and ``lf-bench --help``. Bad options give a
-one-line error and exit code 2 before any work; a failure while running one line and exit
-code 1 (``--debug`` shows the traceback); Ctrl-C exit code 130, with no half-written results.
+Commands and examples: the README ("Usage") and ``lf-bench --help``. Bad options, and an
+output folder that cannot be created or written, give a one-line error and exit code 2
+before any work; a failure while running one line and exit code 1 (``--debug`` shows the
+traceback); results that cannot be written at the end go to a temporary folder that the
+error names (exit code 1, the table printed); Ctrl-C stops within a moment, says so in one
+line and exits with code 130, with no half-written results. Warnings are summarised once
+per method and kind after the table.
 """
 
 from __future__ import annotations
@@ -10,6 +14,8 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
+import signal
 import sys
 import warnings
 from pathlib import Path
@@ -46,17 +52,61 @@ def _floats(text: str) -> tuple[float, ...]:
         ) from None
 
 
+def _shown(value: Any) -> str:
+    """A default as the option takes it: ``0.1,0.45`` for a tuple, ``0 1 2`` for a list."""
+    if isinstance(value, tuple):
+        return ",".join(f"{v:g}" if isinstance(v, float) else str(v) for v in value)
+    if isinstance(value, list):
+        return " ".join(str(v) for v in value)
+    return str(value)
+
+
+class _HelpFormatter(argparse.HelpFormatter):
+    """Each option's default once, as the option takes it, unless its help already says what
+    the default is; none for flags and for options without a value by default."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        default = action.default
+        if (
+            "default" in text
+            or default is None
+            or default is False
+            or default == []
+            or default is argparse.SUPPRESS
+        ):
+            return text
+        return f"{text} (default: {_shown(default).replace('%', '%%')})"
+
+
+def _version() -> str:
+    from lf_bench import __version__
+
+    return f"lf-bench (lf-env) {__version__}"
+
+
+_CONDITIONS_FILE_HELP = "TOML or JSON file of extra conditions (default: the built-in ones only)"
+
+
 def _parser() -> argparse.ArgumentParser:
     from lf_bench.conditions import DEFAULT_CONDITION
     from lf_bench.config import COLLECTORS, ProtocolConfig
     from lf_bench.methods import ALL_METHODS
 
     d = ProtocolConfig()
-    fmt = argparse.ArgumentDefaultsHelpFormatter
+    fmt = _HelpFormatter
     parser = argparse.ArgumentParser(
-        prog="lf-bench", description=__doc__.split("\n\n")[0], formatter_class=fmt
+        prog="lf-bench",
+        description="The paper's comparison of safety filters, and the benchmark of "
+        "conditions, from the command line.",
+        epilog="Each command's options: lf-bench COMMAND --help. Exit codes: 0 done, 1 failed "
+        "while running, 2 bad options, 130 interrupted.",
+        formatter_class=fmt,
     )
-    sub = parser.add_subparsers(dest="command", required=True)
+    parser.add_argument(
+        "--version", action="version", version=_version(), help="print the version and exit"
+    )
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     def common(p):
         add = p.add_argument
@@ -129,8 +179,8 @@ def _parser() -> argparse.ArgumentParser:
             default=None,
             metavar="NAME",
             help="perception pipeline of --estimator camera, replacing the condition's: a "
-            "perception.pipeline.PIPELINE_PRESETS name (default, improved_range, paper, "
-            "edge_bias, hsv)",
+            "name in perception.pipeline.PIPELINE_PRESETS, one of: default, improved_range, "
+            "paper, edge_bias, hsv (default: the condition's)",
         )
         add(
             "--render",
@@ -145,7 +195,7 @@ def _parser() -> argparse.ArgumentParser:
             "--conditions-file",
             type=Path,
             default=None,
-            help="TOML or JSON file of extra conditions",
+            help=_CONDITIONS_FILE_HELP,
         )
         add(
             "--policy",
@@ -236,24 +286,25 @@ def _parser() -> argparse.ArgumentParser:
     )  # fmt: skip
     ce.add_argument(
         "--render-workers", type=_non_negative_int, default=None,
-        help="render workers of --estimator camera",
+        help="render workers of --estimator camera (default: one per core, at most one per "
+        "world; 0: in process)",
     )  # fmt: skip
     ce.add_argument("--set", dest="overrides", action="append", default=[],
                     metavar="PART.FIELD=VALUE", help="override a world setting")  # fmt: skip
     ce.add_argument("--pipeline", default=None, metavar="NAME",
-                    help="perception pipeline of --estimator camera")  # fmt: skip
+                    help="perception pipeline of --estimator camera (default: the "
+                    "condition's)")  # fmt: skip
     ce.add_argument("--render", dest="render", action="append", default=[],
                     metavar="PART.FIELD=VALUE", help="RenderConfig overrides (camera)")  # fmt: skip
     ce.add_argument("--conditions-file", type=Path, default=None,
-                    help="TOML or JSON file of extra conditions")  # fmt: skip
+                    help=_CONDITIONS_FILE_HELP)  # fmt: skip
     ce.add_argument("--policy", default=None, metavar="PATH.zip",
-                    help="a stable-baselines3 model as the nominal controller")  # fmt: skip
+                    help="a stable-baselines3 model as the nominal controller (default: the "
+                    "scripted formation controller)")  # fmt: skip
     ce.add_argument("--quiet", action="store_true", help="no progress bar")
     ce.add_argument("--debug", action="store_true", help="show tracebacks of failures")
     co = sub.add_parser("conditions", help="list the conditions", formatter_class=fmt)
-    co.add_argument(
-        "--conditions-file", type=Path, default=None, help="TOML or JSON file of extra conditions"
-    )
+    co.add_argument("--conditions-file", type=Path, default=None, help=_CONDITIONS_FILE_HELP)
     co.add_argument("--debug", action="store_true", help="show tracebacks of failures")
     return parser
 
@@ -342,12 +393,13 @@ def _config(args, seed: int, condition=None, sets: bool = True):
     )
 
 
-def _certify(args, condition) -> int:
+def _certify(args, condition, dest) -> int:
     """``lf-bench certify``: one calibration file, one method, N fresh runs."""
     from tqdm.auto import tqdm
 
     from lf_bench.certification import certify_calibration
     from lf_bench.config import ProtocolConfig
+    from lf_bench.outputs import publish
     from lf_env.core import World
     from safety_filters import load_calibration
 
@@ -368,6 +420,7 @@ def _certify(args, condition) -> int:
         render=render,
         policy=args.policy,
     )
+    _check_out(args.out)
     steps = World(config.world_config()).horizon_steps
     with tqdm(total=steps, desc="lf-bench certify", unit="step", disable=args.quiet,
               leave=False) as bar:  # fmt: skip
@@ -376,11 +429,16 @@ def _certify(args, condition) -> int:
             {"calibration_file": str(args.calibration)},
         )  # fmt: skip
     calibration.set_certificate(cert)
-    args.out.mkdir(parents=True, exist_ok=True)
-    cert.save(args.out / "certificate.json")
-    calibration.save(args.out / "calibration.json")
     print(cert.summary())
-    print(f"\nwritten to {args.out}/ (certificate.json, calibration.json)")
+
+    def files(tmp: Path) -> list[Path]:
+        cert.save(tmp / "certificate.json")
+        calibration.save(tmp / "calibration.json")
+        return [tmp / "calibration.json", tmp / "certificate.json"]
+
+    names = ("certificate.json", "calibration.json")
+    dest.write(lambda folder: publish(folder, files, "certificate.json", names))
+    print(f"\nwritten to {dest.folder}/ (certificate.json, calibration.json)")
     return 0
 
 
@@ -412,42 +470,40 @@ def _camera_options(args, condition) -> tuple[dict, Any]:
 
 
 def _check_out(out: Path) -> None:
-    """``--out`` must be a folder this process can write (checked before any work)."""
-    if out.exists() and not out.is_dir():
-        raise ValueError(f"--out {out} exists and is not a folder")
-    probe = out
-    while not probe.exists():
-        probe = probe.parent
-    if not os.access(probe, os.W_OK | os.X_OK):
-        raise ValueError(f"--out {out}: {probe} is not writable")
+    """Create ``--out`` and write a test file in it, before any work (a usage error if it
+    cannot be created or written)."""
+    from lf_bench.outputs import check_writable
+
+    try:
+        check_writable(out)
+    except ValueError as exc:
+        raise ValueError(f"--out {exc}") from None
 
 
-def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
-    """Warnings as one line, without an internal source line."""
-    print(f"lf-bench: {category.__name__}: {message}", file=sys.stderr)
-
-
-def _run_one(args, seed: int, out: Path, condition) -> dict:
+def _run_one(args, seed: int, dest, sub: str, condition) -> dict:
     from lf_bench.report import run_reproduction
 
     run = run_reproduction(_config(args, seed, condition), progress=not args.quiet)
-    return _report(args, run, out)
+    return _report(args, run, dest, sub)
 
 
-def _report(args, run, out: Path) -> dict:
-    """Write a finished run's outputs and print its table."""
+def _report(args, run, dest, sub: str = "") -> dict:
+    """Print a finished run's table, then write its outputs (into ``dest``'s ``sub``)."""
     from lf_bench.report import format_table, write_outputs
 
-    paths = write_outputs(run, out, figures=not args.no_figures)
-    print(format_table(run.summary))
+    print(format_table(run.summary), flush=True)
+    paths = dest.write(lambda folder: write_outputs(run, folder, figures=not args.no_figures), sub)
     names = ", ".join(sorted({p.name for p in paths if p.suffix in (".json", ".md", ".csv")}))
     figs = [p for p in paths if p.suffix == ".png"]
-    print(f"\nwritten to {out}/ ({names}" + (f", {len(figs)} figures)" if figs else ")"))
+    print(
+        f"\nwritten to {dest.folder / sub}/ ({names}" + (f", {len(figs)} figures)" if figs else ")")
+    )
     return run.summary
 
 
 def _run(args) -> int:
     from lf_bench.conditions import CONDITIONS, get_condition
+    from lf_bench.outputs import Destination
 
     extra = _extra_conditions(args)
     if args.command == "conditions":
@@ -457,7 +513,7 @@ def _run(args) -> int:
                 f"    overrides: {json.dumps(dict(c.overrides))}"
             )
         return 0
-    _check_out(args.out)
+    dest = Destination(args.out)
     if args.command == "certify":
         from lf_bench.methods import MARGIN_METHODS
 
@@ -466,44 +522,54 @@ def _run(args) -> int:
                 f"--method {args.method!r}: expected a method with a calibration, one of "
                 f"{list(MARGIN_METHODS)}"
             )
-        return _certify(args, get_condition(args.condition, extra))
-    if args.command == "suite":
-        names = (
-            [n for n in args.conditions.split(",") if n]
-            if args.conditions
-            else [*CONDITIONS, *extra]
-        )
-        conds = [get_condition(n, extra) for n in names]
-        if len(set(names)) != len(names):
-            raise ValueError(f"--conditions must not repeat, got {names}")
-        if len(set(args.seeds)) != len(args.seeds):
-            raise ValueError(f"--seeds must not repeat, got {args.seeds}")
-        from lf_bench.suite import cell_config, format_matrix, run_suite, write_suite
+        _certify(args, get_condition(args.condition, extra), dest)
+    elif args.command == "suite":
+        _suite(args, extra, dest)
+    else:
+        _reproduce_or_sweep(args, get_condition(args.condition, extra), dest)
+    dest.check()
+    return 0
 
-        base = _config(args, 0, None, sets=False)
-        sets = _parse_sets(args.overrides)
-        for c in conds:  # validates every cell's options before any work
-            try:
-                cell_config(base, c, 0, sets)
-            except ValueError as exc:
-                raise ValueError(f"--set on condition {c.name!r}: {exc}") from None
-        result = run_suite(
-            conds, args.seeds, base, jobs=args.jobs, progress=not args.quiet, overrides=sets,
-            engine=args.engine, address=args.address,
-        )  # fmt: skip
-        paths = write_suite(result, args.out, figures=not args.no_figures)
-        print(format_matrix(result))
-        print(f"\nwritten to {args.out}/ ({', '.join(p.name for p in paths)})")
-        return 0
-    condition = get_condition(args.condition, extra)
+
+def _suite(args, extra: dict, dest) -> None:
+    from lf_bench.conditions import CONDITIONS, get_condition
+    from lf_bench.suite import cell_config, format_matrix, run_suite, write_suite
+
+    names = (
+        [n for n in args.conditions.split(",") if n] if args.conditions else [*CONDITIONS, *extra]
+    )
+    conds = [get_condition(n, extra) for n in names]
+    if len(set(names)) != len(names):
+        raise ValueError(f"--conditions must not repeat, got {names}")
+    if len(set(args.seeds)) != len(args.seeds):
+        raise ValueError(f"--seeds must not repeat, got {args.seeds}")
+    base = _config(args, 0, None, sets=False)
+    sets = _parse_sets(args.overrides)
+    for c in conds:  # validates every cell's options before any work
+        try:
+            cell_config(base, c, 0, sets)
+        except ValueError as exc:
+            raise ValueError(f"--set on condition {c.name!r}: {exc}") from None
+    _check_out(args.out)
+    result = run_suite(
+        conds, args.seeds, base, jobs=args.jobs, progress=not args.quiet, overrides=sets,
+        engine=args.engine, address=args.address,
+    )  # fmt: skip
+    print(format_matrix(result), flush=True)
+    paths = dest.write(lambda folder: write_suite(result, folder, figures=not args.no_figures))
+    print(f"\nwritten to {dest.folder}/ ({', '.join(p.name for p in paths)})")
+
+
+def _reproduce_or_sweep(args, condition, dest) -> None:
     seeds = args.seeds if args.command == "sweep" else [args.seed]
     if len(set(seeds)) != len(seeds):
         raise ValueError(f"--seeds must not repeat, got {seeds}")
     for s in seeds:
         _config(args, s, condition)  # validates every run's options before any work
+    _check_out(args.out)
     if args.command == "reproduce":
-        _run_one(args, args.seed, args.out, condition)
-        return 0
+        _run_one(args, args.seed, dest, "", condition)
+        return
     summaries = {}
     if args.engine == "ray":
         from lf_bench.engines import ray_protocols
@@ -513,67 +579,211 @@ def _run(args) -> int:
             for message in notes:
                 warnings.warn(f"seed {cfg.seed}: {message}", stacklevel=1)
             print(f"\n## seed {cfg.seed}")
-            summaries[cfg.seed] = _report(args, run, args.out / f"seed{cfg.seed}")
+            summaries[cfg.seed] = _report(args, run, dest, f"seed{cfg.seed}")
     else:
         for seed in seeds:
             print(f"\n## seed {seed}")
-            summaries[seed] = _run_one(args, seed, args.out / f"seed{seed}", condition)
-    _write_sweep(summaries, args.out)
-    return 0
+            with warnings.catch_warnings(record=True) as caught:
+                warnings.simplefilter("always")
+                summaries[seed] = _run_one(args, seed, dest, f"seed{seed}", condition)
+            for w in caught:  # each seed's warnings, naming it
+                warnings.warn(f"seed {seed}: {w.message}", w.category, stacklevel=1)
+    _write_sweep(summaries, dest)
+
+
+#: The one line Ctrl-C prints on arrival.
+INTERRUPTED = "lf-bench: interrupted, stopping; no results are half-written"
+
+
+class _Interrupt:
+    """Ctrl-C while a command runs: one line on arrival, then KeyboardInterrupt (which stops
+    the work, its worker processes included, in the handlers on the way out)."""
+
+    def __init__(self) -> None:
+        self.arrived = False
+        self._previous = None
+
+    def __enter__(self) -> _Interrupt:
+        import threading
+
+        if threading.current_thread() is threading.main_thread():
+            self._previous = signal.signal(signal.SIGINT, self._handle)
+        return self
+
+    def _handle(self, signum, frame) -> None:
+        if not self.arrived:
+            self.arrived = True
+            # Below a progress bar's line, when there is one.
+            print(("\n" if sys.stderr.isatty() else "") + INTERRUPTED, file=sys.stderr, flush=True)
+        raise KeyboardInterrupt
+
+    def __exit__(self, *exc) -> None:
+        if self._previous is not None:
+            signal.signal(signal.SIGINT, self._previous)
+
+
+#: A warning attributed to a method and follower, optionally after its cell or seed.
+_ATTRIBUTED = re.compile(
+    r"(?:(?P<where>[^:]*?seed \d+): )?(?P<method>[a-z][a-z0-9_]*), follower (?P<follower>\d+): "
+    r"(?P<text>.*)",
+    re.S,
+)
+
+
+def _kind(text: str) -> str:
+    """What a calibration warning is about, without its numbers."""
+    if text.startswith("non-monotone quantiles"):
+        return "non-monotone quantiles"
+    if "q_hat = +inf" in text:
+        return "infinite quantile in " + re.split(r" has | was ", text, maxsplit=1)[0]
+    return text
+
+
+def _warning_summary(caught: list) -> list[str]:
+    """Warnings once per method and kind, each with how often and where it arose."""
+    groups: dict[tuple[str, str, str], dict] = {}
+    for w in caught:
+        message = str(w.message)
+        match = _ATTRIBUTED.fullmatch(message)
+        method = match["method"] if match else ""
+        kind = _kind(match["text"]) if match else message
+        entry = groups.setdefault((method, w.category.__name__, kind), {"n": 0, "where": {}})
+        entry["n"] += 1
+        if match:
+            where = ", ".join(v for v in (match["where"], f"follower {match['follower']}") if v)
+            entry["where"][where] = None
+    lines = []
+    for (method, category, kind), entry in groups.items():
+        where = list(entry["where"])
+        shown = "; ".join(where[:4]) + (f"; {len(where) - 4} more" if len(where) > 4 else "")
+        times = "once" if entry["n"] == 1 else f"{entry['n']} times"
+        lines.append(
+            f"  {method + ': ' if method else ''}{category}: {kind} ({times}"
+            + (f": {shown})" if shown else ")")
+        )
+    return lines
+
+
+def _print_warnings(caught: list, debug: bool) -> None:
+    if not caught:
+        return
+    sys.stdout.flush()
+    head = f"lf-bench: {len(caught)} warning{'s' if len(caught) > 1 else ''}, by method and kind"
+    if debug:
+        lines = [f"  {w.category.__name__}: {w.message}" for w in caught]
+    else:
+        lines = _warning_summary(caught)
+        head += " (what they mean: the README, 'Warnings'; each in full: --debug)"
+    print("\n".join([head + ":", *lines]), file=sys.stderr)
 
 
 def main(argv: list[str] | None = None) -> int:
+    from lf_bench.outputs import WriteError
+
     parser = _parser()
     args = parser.parse_args(argv)
-    with warnings.catch_warnings():
-        warnings.simplefilter("default")
-        warnings.showwarning = _show_warning
+    debug = getattr(args, "debug", False)
+    with warnings.catch_warnings(record=True) as caught, _Interrupt() as interrupt:
+        warnings.simplefilter("always")
         try:
-            return _run(args)
+            code = _run(args)
         except (ValueError, TypeError) as exc:
-            if getattr(args, "debug", False):
+            if debug:
                 raise
+            _print_warnings(caught, debug)
             parser.exit(2, f"lf-bench: error: {exc}\n")
         except KeyboardInterrupt:
-            print("lf-bench: interrupted; no results were half-written", file=sys.stderr)
+            if not interrupt.arrived:
+                print(INTERRUPTED, file=sys.stderr)
             return 130
         except BrokenPipeError:  # the output's reader left (e.g. `| head`)
             sys.stderr.close()
             return 0
+        except WriteError as exc:
+            _print_warnings(caught, debug)
+            print(f"lf-bench: failed: {exc}", file=sys.stderr)
+            return 1
         except Exception as exc:  # noqa: BLE001 - one line for the user, --debug for more
-            if getattr(args, "debug", False):
+            if debug:
                 raise
+            _print_warnings(caught, debug)
             print(f"lf-bench: failed: {type(exc).__name__}: {exc}", file=sys.stderr)
             return 1
-    return 0
+        _print_warnings(caught, debug)
+    return code
 
 
-def _write_sweep(summaries: dict, out: Path) -> None:
+def _write_sweep(summaries: dict, dest) -> None:
+    """sweep.json and sweep.md: the spread over seeds per method, with each seed's validity;
+    the table printed."""
     import numpy as np
 
+    from lf_bench.metrics import validity_mark
+    from lf_bench.outputs import publish
+
+    seeds = list(summaries)
     methods = list(next(iter(summaries.values())))
     rows = {}
     for m in methods:
-        rates = np.array([s[m]["success_rate"] for s in summaries.values()])
-        margins = [
-            s[m]["mean_margin"] for s in summaries.values() if s[m]["mean_margin"] is not None
-        ]
+        per = [summaries[s][m] for s in seeds]
+        rates = np.array([e["success_rate"] for e in per])
+        margins = [e["mean_margin"] for e in per if e["mean_margin"] is not None]
         rows[m] = {
             "success_rates": rates.tolist(),
             "success_mean": float(rates.mean()),
             "success_min": float(rates.min()),
             "success_max": float(rates.max()),
             "mean_margin_mean": float(np.mean(margins)) if margins else None,
+            "validity": [e.get("validity") for e in per],
+            "marks": [validity_mark(e) for e in per],
         }
-    out.mkdir(parents=True, exist_ok=True)
-    tmp = out / "sweep.json.tmp"
-    tmp.write_text(json.dumps({"seeds": list(summaries), "methods": rows}, indent=2))
-    tmp.replace(out / "sweep.json")
-    print("\n| method | success per seed | mean | min | max |\n|---|---|---|---|---|")
+    text = _sweep_markdown(seeds, rows)
+    print("\n" + text.split("\n\n", 2)[2], flush=True)
+
+    def files(tmp: Path) -> list[Path]:
+        (tmp / "sweep.md").write_text(text)
+        (tmp / "sweep.json").write_text(json.dumps({"seeds": seeds, "methods": rows}, indent=2))
+        return [tmp / "sweep.md", tmp / "sweep.json"]
+
+    dest.write(lambda folder: publish(folder, files, "sweep.json", ("sweep.json", "sweep.md")))
+    print(f"\nwritten to {dest.folder}/ (sweep.json, sweep.md, seed*/)")
+
+
+def _sweep_markdown(seeds: list[int], rows: dict) -> str:
+    """sweep.md: per method the success rate of each seed with its validity mark (as the
+    suite prints them), the mean, min and max, then each calibrated method's verdicts."""
+    lines = [
+        "# lf-bench sweep",
+        "",
+        f"Seeds {', '.join(map(str, seeds))}: each a whole protocol (its own calibration runs, "
+        "trials and certification runs; the seed's folder holds its summary). Beside each "
+        "rate, the method's validity in that seed: ✓ certified in its own closed loop, ✗ not "
+        "certified, ↓ its test-trial coverage significantly below target in some group "
+        "(one-sided binomial test, p < 0.01).",
+        "",
+        "| method | success per seed | mean | min | max |",
+        "|---|---|---|---|---|",
+    ]
     for m, r in rows.items():
-        per = ", ".join(f"{v:.2f}" for v in r["success_rates"])
+        per = ", ".join(
+            f"{v:.2f}{' ' + mark if mark else ''}"
+            for v, mark in zip(r["success_rates"], r["marks"], strict=True)
+        )
         stats = f"{r['success_mean']:.2f} | {r['success_min']:.2f} | {r['success_max']:.2f}"
-        print(f"| {m} | {per} | {stats} |")
+        lines.append(f"| {m} | {per} | {stats} |")
+    verdicts = []
+    for m, r in rows.items():
+        if all(v is None for v in r["validity"]):
+            continue
+        by: dict[str, list[str]] = {}
+        for seed, verdict in zip(seeds, r["validity"], strict=True):
+            by.setdefault(verdict or "no calibration", []).append(str(seed))
+        verdicts.append(
+            f"- `{m}`: " + "; ".join(f"**{v}** (seed {', '.join(s)})" for v, s in by.items())
+        )
+    if verdicts:
+        lines += ["", "Validity per seed:", "", *verdicts]
+    return "\n".join(lines) + "\n"
 
 
 if __name__ == "__main__":

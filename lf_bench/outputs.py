@@ -13,7 +13,7 @@ import tempfile
 from collections.abc import Callable
 from pathlib import Path
 
-__all__ = ["publish"]
+__all__ = ["Destination", "WriteError", "check_writable", "publish"]
 
 
 def publish(
@@ -57,3 +57,70 @@ def publish(
         return final
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
+
+
+def check_writable(out: str | os.PathLike) -> None:
+    """Create the folder ``out`` and write (then remove) a test file in it, before any work.
+
+    Raises:
+        ValueError: ``out`` exists and is not a folder, or cannot be created or written
+            (the message names the folder and the system's reason).
+    """
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"{out} exists and is not a folder")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        fd, probe = tempfile.mkstemp(prefix=".write-test-", dir=out)
+        try:
+            os.write(fd, b"lf-bench write test\n")
+        finally:
+            os.close(fd)
+            os.unlink(probe)
+    except OSError as exc:
+        raise ValueError(f"{out} cannot be written ({exc.strerror or exc})") from None
+
+
+class Destination:
+    """Where a command's results go: its output folder or, once writing there has failed
+    (disk full, folder removed or made read-only mid-run), a new temporary folder that
+    receives everything written from then on, so that no result is lost.
+
+    Args:
+        out: The output folder.
+    """
+
+    def __init__(self, out: str | os.PathLike) -> None:
+        self.out = Path(out)
+        self.rescue: Path | None = None
+        self.error: OSError | None = None
+
+    def write(self, write: Callable[[Path], list[Path]], sub: str = "") -> list[Path]:
+        """``write(folder)`` into ``out / sub``, or into the temporary folder's ``sub`` if
+        that fails with an OSError (or failed before); returns what ``write`` returns."""
+        if self.rescue is None:
+            try:
+                return write(self.out / sub)
+            except OSError as exc:
+                self.error = exc
+                self.rescue = Path(tempfile.mkdtemp(prefix="lf-bench-results-"))
+        return write(self.rescue / sub)
+
+    @property
+    def folder(self) -> Path:
+        """The folder the results are in: ``out``, or the temporary folder."""
+        return self.out if self.rescue is None else self.rescue
+
+    def check(self) -> None:
+        """Raise :class:`WriteError` if the results went to the temporary folder."""
+        if self.error is not None:
+            raise WriteError(self.out, self.error, self.rescue)
+
+
+class WriteError(OSError):
+    """The results could not be written to their folder and are in a temporary one."""
+
+    def __init__(self, out: Path, cause: OSError, rescue: Path | None) -> None:
+        reason = cause.strerror or str(cause)
+        super().__init__(f"could not write the results to {out}/ ({reason}); they are in {rescue}/")
+        self.out, self.cause, self.rescue = out, cause, rescue

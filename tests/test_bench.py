@@ -274,7 +274,7 @@ def test_cli_out_is_checked_before_any_work(tmp_path, capsys):
             pytest.skip("this user can write any folder")
         with pytest.raises(SystemExit) as exc:
             cli.main(["suite", "--out", str(locked / "sub")])
-        assert exc.value.code == 2 and "is not writable" in capsys.readouterr().err
+        assert exc.value.code == 2 and "cannot be written" in capsys.readouterr().err
     finally:
         locked.chmod(0o700)
 
@@ -288,7 +288,7 @@ def test_cli_ctrl_c_is_one_line_and_exit_130(tmp_path, capsys, monkeypatch):
     monkeypatch.setattr(report, "run_reproduction", interrupted)
     assert cli.main(["reproduce", "--quiet", "--out", str(tmp_path / "o")]) == 130
     err = capsys.readouterr().err.strip().splitlines()
-    assert err == ["lf-bench: interrupted; no results were half-written"]
+    assert err == [cli.INTERRUPTED]
     assert not (tmp_path / "o" / "summary.json").exists()
 
 

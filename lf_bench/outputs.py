@@ -1,7 +1,9 @@
 """Writing a run's files into its output folder so that nothing is lost or half-written.
 
 Written into a temporary folder, moved in when complete, the index file last; stale files
-of an earlier run are removed (docs/benchmark.md, "Outputs").
+of an earlier run are removed (docs/benchmark.md, "Outputs"). The folder is checked before
+any work (:func:`check_writable`), and results that cannot be written there at the end go
+to a temporary folder instead (:class:`Destination`).
 """
 
 from __future__ import annotations

@@ -13,6 +13,7 @@ from pathlib import Path
 
 __all__ = [
     "add_rl_options",
+    "check_batch_size",
     "check_out",
     "check_rollouts",
     "non_negative_float",
@@ -79,8 +80,9 @@ def add_rl_options(p, *, timesteps: int, worlds: int, episodes: int, what: str, 
     p.add_argument(
         "--batch-size",
         type=positive_int,
-        default=1024,
-        help="PPO minibatch size (at most one rollout)",
+        default=None,
+        help="PPO minibatch size, at most one rollout (default: 1024, or one rollout if that "
+        "is shorter)",
     )
     p.add_argument("--n-epochs", type=positive_int, default=5, help="PPO epochs per rollout")
     p.add_argument(
@@ -143,6 +145,18 @@ def check_rollouts(parser: argparse.ArgumentParser, timesteps: int, rollout: int
             f"--timesteps {timesteps:,} is not a whole number of PPO rollouts of {rollout:,} "
             f"steps (--worlds x --n-steps, x the agents); use {' or '.join(f'{n:,}' for n in near)}"
             ", or change --worlds / --n-steps"
+        )
+
+
+def check_batch_size(parser: argparse.ArgumentParser, args, rollout: int) -> None:
+    """``--batch-size`` at most one rollout of ``rollout`` steps (a usage error otherwise,
+    never a silent cut); without it, 1024 or one rollout if that is shorter."""
+    if args.batch_size is None:
+        args.batch_size = min(1024, rollout)
+    elif args.batch_size > rollout:
+        parser.error(
+            f"--batch-size {args.batch_size:,} is larger than one PPO rollout of {rollout:,} "
+            "steps (--worlds x --n-steps, x the agents); use at most that, or more worlds"
         )
 
 

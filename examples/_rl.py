@@ -137,7 +137,7 @@ def train(venv: VecEnv, args, label: str):
         counters,
         n_steps=args.n_steps,
         n_epochs=args.n_epochs,
-        batch_size=min(args.batch_size, args.n_steps * counters.num_envs),
+        batch_size=args.batch_size,
         seed=args.seed,
         device="cpu",
     )
@@ -273,13 +273,11 @@ def print_row(row: dict, header: bool = False) -> None:
 def plot(rows: list[dict], path: Path, title: str) -> None:
     """Training curves of every run in ``rows``: violations, interventions, and the episode
     length and tracking reward per step (the env's reward) of recent episodes."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure  # no pyplot: the caller's backend stays as it is
     from matplotlib.ticker import FuncFormatter
 
-    fig, axes = plt.subplots(1, 4, figsize=(16, 3.6), constrained_layout=True)
+    fig = Figure(figsize=(16, 3.6), layout="constrained")
+    axes = fig.subplots(1, 4)
     panels = (
         ("cumulative safety violations", lambda r: r["violations"]),
         ("cumulative interventions (steps)", lambda r: r["interventions"]),
@@ -297,4 +295,3 @@ def plot(rows: list[dict], path: Path, title: str) -> None:
     axes[0].legend()
     fig.suptitle(title)
     fig.savefig(path, dpi=110)
-    plt.close(fig)

@@ -65,6 +65,7 @@ def main(argv=None):
     trues, ests = collect_calibration_data(
         collector, policy, args.runs, seed=10_000, progress=not args.quiet
     )
+    collector.close()
     cp = RiskAwareMondrianCP(**paper.RISK_AWARE)  # tau, delta, epsilon of the paper
     cp.fit(trues, ests, risk_fn=lambda xh: model.barriers(xh).min(-1))
     print("risk-aware quantiles (high, medium, low risk):", np.round(cp.quantiles_, 3))
@@ -73,6 +74,7 @@ def main(argv=None):
             gym.make("lf_env:LeaderFollower-v0"), method=method, calibration=cal
         )
         rate = evaluate(env, policy, args.episodes, seed=0, label=method, quiet=args.quiet)
+        env.close()
         print(f"{method:10s} safe episodes: {rate:.2f}", flush=True)
 
 

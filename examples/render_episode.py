@@ -20,6 +20,18 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _cli  # noqa: E402
 
 
+def _steps(parser, option: str, seconds: float, dt: float) -> int:
+    """``seconds`` as whole control steps of ``dt`` (a usage error otherwise, never a
+    silent rounding)."""
+    steps = round(seconds / dt)
+    if abs(steps * dt - seconds) > 1e-9 * max(1.0, seconds):
+        parser.error(
+            f"{option} {seconds:g} is not a whole number of control steps of {dt:g} s; use "
+            f"{int(seconds // dt) * dt:g} or {(int(seconds // dt) + 1) * dt:g}"
+        )
+    return steps
+
+
 def main(argv=None) -> int:
     p = _cli.parser(__doc__)
     p.add_argument("--out", type=Path, default=Path("docs/figures/shielded_episode.gif"),
@@ -34,10 +46,16 @@ def main(argv=None) -> int:
     p.add_argument("--episodes", type=_cli.positive_int, default=120,
                    help="calibration runs under the nominal shield")  # fmt: skip
     args = p.parse_args(argv)
+    from lf_env.config import WorldConfig
+
+    dt = WorldConfig().dt_s  # the control period of the env below
+    first = _steps(p, "--start-s", args.start_s, dt)
+    last = first + _steps(p, "--seconds", args.seconds, dt)
+    partial = args.out.with_name(f".{args.out.name}.partial")  # written, then moved in
     try:
         args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.with_suffix(".tmp").write_bytes(b"")
-        args.out.with_suffix(".tmp").unlink()
+        partial.write_bytes(b"")
+        partial.unlink()
     except OSError as exc:
         p.error(f"--out {args.out}: {exc.strerror or exc}")
     _cli.one_line_warnings("render_episode")
@@ -60,6 +78,7 @@ def main(argv=None) -> int:
     trues, ests = collect_calibration_data(
         VectorSafetyFilterWrapper(venv, method="nominal"), policy, args.episodes, seed=10_000
     )
+    venv.close()
     model = LeaderFollowerModel()
     cp = RiskAwareMondrianCP(**paper.RISK_AWARE)
     cp.fit(trues, ests, risk_fn=lambda xh: model.barriers(xh).min(-1))
@@ -68,8 +87,6 @@ def main(argv=None) -> int:
         calibration=cp,
     )  # fmt: skip
     obs, info = env.reset(seed=args.seed)
-    dt = env.unwrapped.config.dt_s
-    first, last = int(args.start_s / dt), int((args.start_s + args.seconds) / dt)
     frames, changed = [], 0
     for t in range(last):
         obs, _, terminated, truncated, info = env.step(policy(obs))
@@ -81,10 +98,14 @@ def main(argv=None) -> int:
         if terminated or truncated:
             break
     env.close()
+    if not frames:
+        p.exit(1, f"render_episode: the episode ended at {(t + 1) * dt:g} s, before --start-s "
+               f"{args.start_s:g}: no frame to show\n")  # fmt: skip
     frames[0].save(
-        args.out, save_all=True, append_images=frames[1:], duration=int(1000 * dt * args.every),
-        loop=0, optimize=True,
+        partial, format="GIF", save_all=True, append_images=frames[1:],
+        duration=round(1000 * dt * args.every), loop=0, optimize=True,
     )  # fmt: skip
+    partial.replace(args.out)  # a complete GIF or none
     size_kb = args.out.stat().st_size / 1000
     print(
         f"{args.out}: {len(frames)} frames, {size_kb:.0f} kB; the shield changed {changed} of "

@@ -58,6 +58,7 @@ def parse_args(argv=None):
                    help="followers in each chain (the agents)")  # fmt: skip
     args = p.parse_args(argv)
     _cli.check_rollouts(p, args.timesteps, args.worlds * args.n_steps * args.followers)
+    _cli.check_batch_size(p, args, args.worlds * args.n_steps * args.followers)
     _cli.check_out(p, args.out)
     return p, args
 

@@ -56,6 +56,7 @@ def parse_args(argv=None):
     if args.calibration is not None and not args.calibration.is_file():
         p.error(f"--calibration {args.calibration}: no such file")
     _cli.check_rollouts(p, args.timesteps, args.worlds * args.n_steps)
+    _cli.check_batch_size(p, args, args.worlds * args.n_steps)
     _cli.check_out(p, args.out)
     return p, args
 

@@ -115,3 +115,104 @@ def test_bad_arguments_of_every_example_exit_2_in_one_line(name, tmp_path):
         (tmp_path / "file").write_text("")
         proc = _script(name, "--out", str(tmp_path / "file" / "x"))
         assert proc.returncode == 2 and "--out" in proc.stderr.splitlines()[-1]
+
+
+@pytest.mark.parametrize(
+    ("name", "rollout"), [("train_ppo_shielded.py", 128), ("train_marl_shielded.py", 256)]
+)
+def test_a_batch_size_larger_than_a_rollout_is_an_error_not_a_silent_cut(name, rollout):
+    proc = _script(name, "--worlds", "4", "--n-steps", "32", "--timesteps", str(rollout),
+                   "--batch-size", "1024")  # fmt: skip
+    assert proc.returncode == 2
+    assert f"--batch-size 1,024 is larger than one PPO rollout of {rollout} steps" in proc.stderr
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["--start-s", "28.03"], "--start-s 28.03 is not a whole number of control steps"),
+        (["--seconds", "0.125"], "--seconds 0.125 is not a whole number of control steps"),
+        (["--size", "2.5"], "argument --size: expected a positive integer, got '2.5'"),
+        (["--every", "2.0"], "argument --every: expected a positive integer, got '2.0'"),
+    ],
+)
+def test_render_episode_never_rounds_an_argument(argv, message, tmp_path):
+    proc = _script("render_episode.py", *argv, "--out", str(tmp_path / "x.gif"))
+    assert proc.returncode == 2
+    assert message in proc.stderr.strip().splitlines()[-1]
+    assert not any(tmp_path.iterdir())
+
+
+@pytest.fixture
+def made_envs(monkeypatch):
+    """Every env ``gym.make`` and ``gym.make_vec`` return while the test runs, each marked
+    when closed (``closed`` in the list of the test's records)."""
+    import gymnasium as gym
+
+    records: list[dict] = []
+
+    def tracking(make):
+        def wrapped(*args, **kwargs):
+            env = make(*args, **kwargs)
+            record = {"env": env, "closed": False}
+            close = env.close
+
+            def marking_close(*a, **k):
+                record["closed"] = True
+                return close(*a, **k)
+
+            env.close = marking_close
+            records.append(record)
+            return env
+
+        return wrapped
+
+    monkeypatch.setattr(gym, "make", tracking(gym.make))
+    monkeypatch.setattr(gym, "make_vec", tracking(gym.make_vec))
+    return records
+
+
+@pytest.mark.parametrize(
+    ("name", "argv"),
+    [
+        ("quickstart.py", ["--runs", "3", "--episodes", "1", "--quiet"]),
+        (
+            "render_episode.py",
+            [
+                "--episodes",
+                "4",
+                "--start-s",
+                "0",
+                "--seconds",
+                "0.5",
+                "--every",
+                "5",
+                "--size",
+                "48",
+            ],
+        ),  # fmt: skip
+    ],
+)
+def test_the_examples_close_their_envs_and_leave_only_their_outputs(
+    name, argv, made_envs, tmp_path, monkeypatch
+):
+    import tempfile
+
+    import matplotlib
+
+    backend = matplotlib.get_backend()
+    scratch = tmp_path / "system_tmp"
+    scratch.mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", str(scratch))
+    out = tmp_path / "out"
+    out.mkdir()
+    monkeypatch.chdir(out)
+    if name == "render_episode.py":
+        argv = [*argv, "--out", "episode.gif"]
+    proc = _script(name, *argv)
+    assert proc.returncode == 0, proc.stderr
+    assert made_envs and all(r["closed"] for r in made_envs), made_envs
+    assert not any(scratch.iterdir())  # no temporary file or folder left
+    left = sorted(p.name for p in out.iterdir())
+    assert left == (["episode.gif"] if name == "render_episode.py" else [])
+    assert matplotlib.get_backend() == backend

@@ -602,6 +602,7 @@ class _Interrupt:
     def __init__(self) -> None:
         self.arrived = False
         self._previous = None
+        self._pid = os.getpid()
 
     def __enter__(self) -> _Interrupt:
         import threading
@@ -611,7 +612,9 @@ class _Interrupt:
         return self
 
     def _handle(self, signum, frame) -> None:
-        if not self.arrived:
+        # A forked worker inherits this handler: it stops as Python's default handler would,
+        # the parent says so.
+        if not self.arrived and os.getpid() == self._pid:
             self.arrived = True
             # Below a progress bar's line, when there is one.
             print(("\n" if sys.stderr.isatty() else "") + INTERRUPTED, file=sys.stderr, flush=True)

@@ -204,13 +204,27 @@ class _BarQueue:
         self.bar.update(n)
 
 
+def _stop_worker(signum, frame) -> None:
+    """SIGTERM in a cell's process: stop its own workers (a camera's render processes, which
+    would otherwise wait for it on their pipes), then exit at once."""
+    import multiprocessing as mp
+
+    children = mp.active_children()
+    for child in children:
+        child.terminate()
+    for child in children:
+        child.join(timeout=1)
+    os._exit(1)
+
+
 def _cell_worker(tasks, results) -> None:
     """A process of :func:`_run_parallel`: runs cells until told to stop. Ctrl-C is the
-    parent's to handle (it stops this process), so it is ignored here."""
+    parent's to handle (it terminates this process), so it is ignored here."""
     import pickle
     import signal
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, _stop_worker)
 
     class Progress:
         def put(self, n: int) -> None:

@@ -265,6 +265,10 @@ class _Renderer:
 
 
 def _worker(conn, world: WorldConfig, count: int, render_config, pipeline, threads) -> None:
+    import signal
+
+    # Ctrl-C is the parent's: it stops this worker through close() (or the pipe's end).
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     try:
         renderer = _Renderer(world, count, render_config, pipeline, threads, own_process=True)
         conn.send(("ok", None))

@@ -284,25 +284,24 @@ def _interrupt_when_running(argv: list[str], tmp_path: Path) -> tuple[float, flo
     return started, stopped, "".join(seen), code
 
 
+#: A camera protocol with render worker processes (in each cell's process in a suite).
+CAMERA = ["reproduce", "--estimator", "camera", "--render-workers", "2", "--calibration-runs",
+          "20", "--trials", "3", "--certify-runs", "5", "--methods", "nominal,risk_aware",
+          "--no-figures"]  # fmt: skip
+
+
 @pytest.mark.parametrize(
     "argv",
     [
         ["reproduce", "--trials", "20", "--calibration-runs", "200"],
-        [
-            "suite",
-            "--jobs",
-            "2",
-            "--conditions",
-            "paper,latency_50ms",
-            "--trials",
-            "20",
-            "--calibration-runs",
-            "200",
-            "--no-figures",
-        ],  # fmt: skip
+        ["suite", "--jobs", "2", "--conditions", "paper,latency_50ms", "--trials", "20",
+         "--calibration-runs", "200", "--no-figures"],
+        pytest.param(CAMERA, marks=pytest.mark.slow),
+        pytest.param(["suite", "--jobs", "2", "--conditions", "paper,latency_50ms", *CAMERA[1:]],
+                     marks=pytest.mark.slow),
     ],
-    ids=["reproduce", "suite-jobs-2"],
-)
+    ids=["reproduce", "suite-jobs-2", "reproduce-camera", "suite-jobs-2-camera"],
+)  # fmt: skip
 def test_ctrl_c_acts_at_once_with_one_line_and_exit_130(argv, tmp_path):
     started, stopped, err, code = _interrupt_when_running(argv, tmp_path)
     assert code == 130, err[-2000:]

@@ -782,7 +782,10 @@ def _sweep_markdown(seeds: list[int], rows: dict) -> str:
         for seed, verdict in zip(seeds, r["validity"], strict=True):
             by.setdefault(verdict or "no calibration", []).append(str(seed))
         verdicts.append(
-            f"- `{m}`: " + "; ".join(f"**{v}** (seed {', '.join(s)})" for v, s in by.items())
+            f"- `{m}`: "
+            + "; ".join(
+                f"**{v}** (seed{'s' if len(s) > 1 else ''} {', '.join(s)})" for v, s in by.items()
+            )
         )
     if verdicts:
         lines += ["", "Validity per seed:", "", *verdicts]

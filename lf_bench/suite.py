@@ -179,6 +179,9 @@ def run_suite(
                 cells.append(run_cell(cfg, _BarQueue(bar)))
         else:
             cells = _run_parallel(configs, jobs, bar)
+    except BaseException:
+        bar.leave = False  # a stopped run's bar is cleared, not left below its last words
+        raise
     finally:
         bar.close()
     _reemit(cells)

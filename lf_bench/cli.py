@@ -405,7 +405,13 @@ def _certify(args, condition, dest) -> int:
 
     if not 0.0 < args.confidence < 1.0:
         raise ValueError(f"--confidence must be in (0, 1), got {args.confidence}")
-    calibration = load_calibration(args.calibration)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        calibration = load_calibration(args.calibration)
+    follower = (calibration.source_ or {}).get("follower")
+    for w in caught:  # the file's warnings, naming the method (and follower) it is for
+        where = args.method + ("" if follower is None else f", follower {follower}")
+        warnings.warn(f"{where}: {w.message}", w.category, stacklevel=1)
     render, pipeline = _camera_options(args, condition)
     config = ProtocolConfig(
         world=_world(args.overrides, condition.world()),

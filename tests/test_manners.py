@@ -371,6 +371,21 @@ def test_the_cli_prints_the_summary_after_the_table_not_each_warning(tmp_path, c
     assert len(kinds) == len(set(kinds))  # each method and kind once
 
 
+def test_certify_names_the_method_and_follower_of_the_files_warnings(tmp_path, capsys):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        cp = RiskAwareMondrianCP(*((0.1, 0.45), (0.01, 0.10, 0.45), 0.12))
+        x, xh = _data(n=20)
+        cp.fit(list(x), list(xh), lambda e: e[:, 0] - 1.0, source={"follower": 2})
+    cp.save(tmp_path / "cal.json")
+    argv = ["certify", "--calibration", str(tmp_path / "cal.json"), "--method", "risk_aware",
+            "--runs", "5", "--quiet", "--out", str(tmp_path / "cert")]  # fmt: skip
+    assert cli.main(argv) == 0
+    lines = capsys.readouterr().err.strip().splitlines()[1:]
+    assert lines and all(line.startswith("  risk_aware: ConformalWarning: ") for line in lines)
+    assert any("follower 2" in line for line in lines)
+
+
 # ------------------------------------------------------------------ --help, --version
 def _subparsers():
     parser = cli._parser()

@@ -91,7 +91,7 @@ def synthetic(reps: int, find_runs: int, cert_runs: int) -> dict:
 
 
 def fast_backend(reps: int, find_runs: int, cert_runs: int, worlds: int) -> dict:
-    """The procedure on the surrogate estimator in the paper's condition, ``reps`` times per rank."""
+    """The procedure with the surrogate estimator in the paper's condition, ``reps`` per rank."""
     import gymnasium as gym
 
     import lf_env  # noqa: F401

@@ -41,9 +41,15 @@ def small_run():
 @pytest.fixture
 def calibration_file(tmp_path):
     path = tmp_path / "cal.json"
+    from lf_bench.conditions import get_condition
+    from lf_bench.config import ProtocolConfig
+
+    paper = get_condition("paper")  # the world of `lf-bench certify`'s default condition
+    world = ProtocolConfig(world=paper.world(), condition="paper").world_fingerprint()
     cp = RiskAwareMondrianCP.from_quantiles(
-        (0.1, 0.45), (0.01, 0.10, 0.45), [0.3, 0.2, 0.1], 0.12, counts=[400, 400, 400]
-    )
+        (0.1, 0.45), (0.01, 0.10, 0.45), [0.3, 0.2, 0.1], 0.12, counts=[400, 400, 400],
+        world=world,
+    )  # fmt: skip
     cp.save(path)
     return path
 

@@ -179,6 +179,9 @@ def run_suite(
                 cells.append(run_cell(cfg, _BarQueue(bar)))
         else:
             cells = _run_parallel(configs, jobs, bar)
+    except BaseException:
+        bar.leave = False  # a stopped run's bar is cleared, not left below its last words
+        raise
     finally:
         bar.close()
     _reemit(cells)
@@ -204,31 +207,94 @@ class _BarQueue:
         self.bar.update(n)
 
 
+def _stop_worker(signum, frame) -> None:
+    """SIGTERM in a cell's process: stop its own workers (a camera's render processes, which
+    would otherwise wait for it on their pipes), then exit at once."""
+    import multiprocessing as mp
+
+    children = mp.active_children()
+    for child in children:
+        child.terminate()
+    for child in children:
+        child.join(timeout=1)
+    os._exit(1)
+
+
+def _cell_worker(tasks, results) -> None:
+    """A process of :func:`_run_parallel`: runs cells until told to stop. Ctrl-C is the
+    parent's to handle (it terminates this process), so it is ignored here."""
+    import pickle
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, _stop_worker)
+
+    class Progress:
+        def put(self, n: int) -> None:
+            results.put(("steps", None, n))
+
+    while (task := tasks.get()) is not None:
+        index, config = task
+        try:
+            results.put(("cell", index, run_cell(config, Progress())))
+        except BaseException as exc:  # noqa: BLE001 - the parent re-raises it
+            try:
+                pickle.dumps(exc)
+            except Exception:  # noqa: BLE001 - an exception that cannot travel: its text
+                exc = RuntimeError(f"{type(exc).__name__}: {exc}")
+            results.put(("error", index, exc))
+            return
+
+
 def _run_parallel(configs: list[ProtocolConfig], jobs: int, bar) -> list[dict]:
+    """Every cell in ``jobs`` processes (results in ``configs`` order). On an error or
+    Ctrl-C in this process, the processes are stopped at once (their cells are lost)."""
     import multiprocessing as mp
     import queue as queue_module
     import sys
-    from concurrent.futures import ProcessPoolExecutor
 
     method = "fork" if "torch" not in sys.modules and os.name == "posix" else "spawn"
     ctx = mp.get_context(method)
-    with ctx.Manager() as manager:
-        q = manager.Queue()
-        with ProcessPoolExecutor(max_workers=jobs, mp_context=ctx) as pool:
-            futures = [pool.submit(run_cell, cfg, q) for cfg in configs]
-            pending = set(futures)
-            while pending:
-                try:
-                    bar.update(q.get(timeout=0.2))
-                except queue_module.Empty:
-                    pass
-                pending = {f for f in pending if not f.done()}
-            while True:
-                try:
-                    bar.update(q.get_nowait())
-                except queue_module.Empty:
-                    break
-            return [f.result() for f in futures]
+    tasks, results = ctx.Queue(), ctx.Queue()
+    for index, config in enumerate(configs):
+        tasks.put((index, config))
+    procs = [
+        ctx.Process(target=_cell_worker, args=(tasks, results))
+        for _ in range(min(jobs, len(configs)))
+    ]
+    for _ in procs:
+        tasks.put(None)
+    cells: list[dict | None] = [None] * len(configs)
+    try:
+        for proc in procs:
+            proc.start()
+        left = len(configs)
+        while left:
+            try:
+                kind, index, value = results.get(timeout=0.2)
+            except queue_module.Empty:
+                if not any(proc.is_alive() for proc in procs):
+                    raise RuntimeError(
+                        "the suite's worker processes died (out of memory?)"
+                    ) from None
+                continue
+            if kind == "steps":
+                bar.update(value)
+            elif kind == "error":
+                raise value
+            else:
+                cells[index] = value
+                left -= 1
+    finally:
+        for proc in procs:
+            if proc.is_alive():
+                proc.terminate()
+        for proc in procs:
+            proc.join(timeout=5)
+        for q in (tasks, results):
+            q.cancel_join_thread()
+            q.close()
+    return cells
 
 
 def _pool_methods(cells: list[dict]) -> dict[str, dict]:
@@ -316,8 +382,9 @@ def equal_validity_ranking(methods: dict[str, dict]) -> list[dict]:
     """The methods certified in a condition (every certificate certified, no group's
     test-trial coverage below target), ranked by what their margin costs.
 
-    Each of :data:`COSTS` ranks the methods (1 = lowest; a missing value ranks last); the
-    order is by the mean of the four ranks, then by name.
+    Each of :data:`COSTS` ranks the methods (1 = lowest, ties share a rank; the methods
+    without a value, e.g. tracking errors of a method with no successful trial, share the
+    rank after every value); the order is by the mean of the four ranks, then by name.
 
     Returns:
         ``[{method, mean_rank, ranks: {cost: rank}, costs: {cost: value}}]``, best first.
@@ -325,9 +392,10 @@ def equal_validity_ranking(methods: dict[str, dict]) -> list[dict]:
     valid = [m for m, e in methods.items() if e.get("validity") == "certified"]
     ranks: dict[str, dict[str, int]] = {m: {} for m in valid}
     for cost in COSTS:
-        order = sorted(valid, key=lambda m: (methods[m][cost] is None, methods[m][cost] or 0, m))
-        for r, m in enumerate(order, start=1):
-            ranks[m][cost] = r
+        values = [methods[m][cost] for m in valid if methods[m][cost] is not None]
+        for m in valid:
+            v = methods[m][cost]
+            ranks[m][cost] = 1 + sum(w < v for w in values) if v is not None else 1 + len(values)
     rows = [
         {
             "method": m,

@@ -4,11 +4,14 @@
 
 runs exactly what
 
-``lf-bench reproduce --estimator camera --condition C --methods no_filter,nominal,
-global_low,global_high,mondrian,risk_aware,oracle --out OUT``
+``lf-bench reproduce --estimator camera --condition C --no-certify --methods no_filter,
+nominal,global_low,global_high,mondrian,risk_aware,oracle --out OUT``
 
 runs (450 calibration runs, 7 methods x 100 trials, the paper's defaults, on the CLI's
-default condition ``paper`` unless ``--condition`` says otherwise; the same
+default condition ``paper`` unless ``--condition`` says otherwise; no certification runs,
+since the camera protocol's 20-minute target is defined without them, while lf-bench
+certifies every calibrated method on 400 fresh runs by default: ``--certify-runs N`` adds
+N of them, as the CLI's option does; the same
 :func:`protocol_config` as the CLI's, ``tests/test_bench_pybullet.py`` checks it, and the
 same :func:`lf_bench.report.run_reproduction` and outputs), with the camera estimator's
 counters read before each rollout closes it, and writes ``OUT/camera_timing.json``: the
@@ -40,11 +43,13 @@ def protocol_config(
     render: dict | None = None,
     pipeline: str | None = None,
     condition: str | None = None,
+    certify_runs: int = 0,
 ):
     """The :class:`lf_bench.config.ProtocolConfig` of ``lf-bench reproduce --estimator
-    camera --methods`` :data:`METHODS` with these options: the condition's world, render
-    overrides and pipeline (``condition`` None: the CLI's default), then ``render`` and
-    ``pipeline`` over them."""
+    camera --methods`` :data:`METHODS` with these options (``certify_runs`` 0:
+    ``--no-certify``, else ``--certify-runs``): the condition's world, render overrides and
+    pipeline (``condition`` None: the CLI's default), then ``render`` and ``pipeline`` over
+    them."""
     from lf_bench.conditions import DEFAULT_CONDITION, get_condition
     from lf_bench.config import ProtocolConfig
 
@@ -60,6 +65,7 @@ def protocol_config(
         render_workers=render_workers,
         render={**cond.render, **(render or {})},
         pipeline=pipeline if pipeline is not None else cond.pipeline_spec(),
+        certify_runs=certify_runs,
     )
 
 
@@ -73,8 +79,10 @@ def run(
     pipeline: str | None = None,
     progress: bool = True,
     condition: str | None = None,
+    certify_runs: int = 0,
 ) -> dict:
     """Run the protocol and return (and write) the timing record."""
+    from lf_bench.methods import MARGIN_METHODS
     from lf_bench.report import format_table, run_reproduction, write_outputs
     from lf_env.estimation import register_estimator
     from perception.estimator import CameraEstimator
@@ -99,8 +107,9 @@ def run(
     # Registered names win over entry points: lf-bench's "camera" is this one here.
     register_estimator("camera", CountingCameraEstimator)
     config = protocol_config(
-        calibration_runs, trials, followers, render_workers, render, pipeline, condition
-    )
+        calibration_runs, trials, followers, render_workers, render, pipeline, condition,
+        certify_runs,
+    )  # fmt: skip
     load0 = os.getloadavg()
     cpu0 = os.times()
     t0 = time.perf_counter()
@@ -114,14 +123,18 @@ def run(
     out = Path(out)
     write_outputs(result, out)
     steps = result.trials.x_true.shape[0] - 1
-    row_steps = (calibration_runs + trials * len(METHODS)) * steps
+    certified = sum(m in MARGIN_METHODS for m in METHODS)
+    row_steps = (calibration_runs + trials * len(METHODS) + certify_runs * certified) * steps
     frames = sum(r["frames"] for r in rollouts)
     record = {
         "command": f"lf-bench reproduce --estimator camera --condition {config.condition} "
-        "--methods " + ",".join(METHODS),
+        + (f"--certify-runs {certify_runs}" if certify_runs else "--no-certify")
+        + " --methods "
+        + ",".join(METHODS),
         "condition": config.condition,
         "calibration_runs": calibration_runs,
         "trials": trials,
+        "certify_runs": certify_runs,
         "followers": followers,
         "render": render or {},
         "pipeline": pipeline,
@@ -153,6 +166,12 @@ def main() -> int:
     parser.add_argument("--out", required=True)
     parser.add_argument("--calibration-runs", type=int, default=450)
     parser.add_argument("--trials", type=int, default=100)
+    parser.add_argument(
+        "--certify-runs",
+        type=int,
+        default=0,
+        help="certification runs per calibrated method (default 0: none)",
+    )
     parser.add_argument("--followers", type=int, default=1)
     parser.add_argument("--render-workers", type=int, default=None)
     parser.add_argument(
@@ -178,6 +197,7 @@ def main() -> int:
         args.pipeline,
         progress=not args.quiet,
         condition=args.condition,
+        certify_runs=args.certify_runs,
     )
     keys = (
         "wall_s", "row_steps_per_s", "frames", "shared_frames", "frames_per_s", "render_s",

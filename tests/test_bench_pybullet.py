@@ -130,9 +130,11 @@ def test_camera_protocol_benchmark_runs_what_the_cli_runs(tmp_path):
     base = ["reproduce", "--estimator", "camera", "--methods", ",".join(bench.METHODS)]
     base += ["--calibration-runs", "3", "--trials", "2", "--out", str(tmp_path)]
     cases = (
-        ([], {}),
+        (["--no-certify"], {}),
+        (["--certify-runs", "5"], {"certify_runs": 5}),
         (
-            ["--condition", "edge_bias", "--pipeline", "hsv", "--render", "scene.style=primitive"],
+            ["--no-certify", "--condition", "edge_bias", "--pipeline", "hsv"]
+            + ["--render", "scene.style=primitive"],
             {"condition": "edge_bias", "pipeline": "hsv", "render": {"scene.style": "primitive"}},
         ),
     )

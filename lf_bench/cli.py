@@ -250,12 +250,56 @@ def _parser() -> argparse.ArgumentParser:
                     help="a stable-baselines3 model as the nominal controller")  # fmt: skip
     ce.add_argument("--quiet", action="store_true", help="no progress bar")
     ce.add_argument("--debug", action="store_true", help="show tracebacks of failures")
+    _fidelity_parser(sub, fmt)
     co = sub.add_parser("conditions", help="list the conditions", formatter_class=fmt)
     co.add_argument(
         "--conditions-file", type=Path, default=None, help="TOML or JSON file of extra conditions"
     )
     co.add_argument("--debug", action="store_true", help="show tracebacks of failures")
     return parser
+
+
+def _fidelity_parser(sub, fmt) -> None:
+    """``lf-bench fidelity``: one condition on the surrogate and the camera estimator."""
+    from lf_bench.conditions import DEFAULT_CONDITION
+    from lf_bench.fidelity import DEFAULT_METHODS
+
+    fi = sub.add_parser(
+        "fidelity",
+        help="one condition on the surrogate and on the camera estimator, compared",
+        formatter_class=fmt,
+    )
+    add = fi.add_argument
+    add("--condition", default=DEFAULT_CONDITION, help="the condition of both worlds")
+    add("--calibration-runs", type=_positive_int, default=60, help="calibration runs")
+    add("--trials", type=_positive_int, default=20, help="test trials per method")
+    add("--methods", default=",".join(DEFAULT_METHODS), help="comma-separated methods")
+    add("--certify-runs", type=_non_negative_int, default=0,
+        help="certification runs per calibrated method (0: verdicts from the trials' "
+        "coverage tests only)")  # fmt: skip
+    add("--seed", type=_non_negative_int, default=0, help="base seed")
+    add("--render-workers", type=_non_negative_int, default=None,
+        help="render workers of the camera run (default: one per core)")  # fmt: skip
+    add("--set", dest="overrides", action="append", default=[], metavar="PART.FIELD=VALUE",
+        help="override a world setting of both runs after the condition's")  # fmt: skip
+    add("--conditions-file", type=Path, default=None, help="TOML or JSON file of extra conditions")
+    add("--out", type=Path, default=Path("results/fidelity"), help="output folder")
+    add("--quiet", action="store_true", help="no progress bar")
+    add("--debug", action="store_true", help="show tracebacks of failures")
+
+
+def _fidelity(args, condition) -> int:
+    from lf_bench.fidelity import fidelity_config, fidelity_markdown, run_fidelity
+
+    config = fidelity_config(
+        condition, args.calibration_runs, args.trials,
+        tuple(m for m in args.methods.split(",") if m), args.certify_runs, args.seed,
+        args.render_workers, _world(args.overrides, condition.world()),
+    )  # fmt: skip
+    result = run_fidelity(config, args.out, progress=not args.quiet)
+    print(fidelity_markdown(result))
+    print(f"written to {args.out}/ (fidelity.json, fidelity.md, surrogate/, camera/)")
+    return 0
 
 
 def engine_options(p, jobs_help: str) -> None:
@@ -467,6 +511,8 @@ def _run(args) -> int:
                 f"{list(MARGIN_METHODS)}"
             )
         return _certify(args, get_condition(args.condition, extra))
+    if args.command == "fidelity":
+        return _fidelity(args, get_condition(args.condition, extra))
     if args.command == "suite":
         names = (
             [n for n in args.conditions.split(",") if n]

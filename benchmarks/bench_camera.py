@@ -1,16 +1,14 @@
 """Per-follower-step cost of the camera world: render, perceive, and the whole step.
 
-Run as ``python benchmarks/bench_camera.py [--quick] [--baseline REV]``; :func:`run` returns
-the numbers (milliseconds are medians; rates are steps per second of one follower; torch is
-limited to one thread: "on one core"). The machine may be shared, so the ratios measured
-within the run (this tree / the baseline, realistic / primitive, net / colour detector) are
-the robust figures.
+Run as ``python benchmarks/bench_camera.py [--quick]``; :func:`run` returns the numbers
+(milliseconds are medians; rates are steps per second of one follower; torch is limited to
+one thread: "on one core"). The machine may be shared, so the ratios measured within the
+run (realistic / primitive, net / colour detector) are the robust figures.
 
 * ``frame.*``: a render worker's frame (350 one-follower worlds, 128 with ``--quick``, at
-  the fast backend's closed-loop poses, rendered and perceived in one process: ms of each,
-  their sum ``frame_ms`` and the process's CPU ``cpu_ms``) in this tree and in the
-  baseline revision's (:data:`BASELINE_REV`, checked out into a temporary git worktree),
-  alternately, the best of three rounds each, and their ratios (``*.ratio``, new / old);
+  the fast backend's closed-loop poses, rendered and perceived in one fresh process: ms of
+  each, their sum ``frame_ms`` and the process's CPU ``cpu_ms``), the best of three rounds
+  (two with ``--quick``);
 * ``render_ms.<style>``: one noisy RGB-D frame (pose the scene, tiny renderer, depth
   linearisation, RGB-D noise) at 96 x 72, median over 100 different views of a chain (the
   dataset's pose distribution: the cost depends on what is in view), for the realistic and
@@ -40,18 +38,15 @@ the robust figures.
 from __future__ import annotations
 
 import argparse
+import json
+import subprocess
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _baseline import ROOT, measure_json, worktree  # noqa: E402
-
-#: The last commit before the camera scene left out what its cameras cannot see and the
-#: frame's other exact savings: the frame cost that ``frame.*`` compares against.
-BASELINE_REV = "5274cb3"
+ROOT = Path(__file__).resolve().parents[1]
 
 # A render worker's loop in one process (torch on one thread): ``worlds`` one-follower
 # worlds at the poses of the fast backend's closed loop under the formation controller
@@ -331,24 +326,20 @@ def _worker_frame_ms(worlds: int, calls: int) -> dict:
     return out
 
 
-def _frame_vs_baseline(worlds: int, calls: int, rounds: int, baseline: str) -> dict:
-    """:data:`_FRAME` in this tree and in ``baseline``'s, alternately: the best (least) of
-    ``rounds`` per tree and part, and this tree's over the baseline's."""
-    best: dict[str, dict[str, float]] = {"old": {}, "new": {}}
-    with worktree(baseline) as base:
-        for _ in range(rounds):
-            for name, tree in (("old", base), ("new", ROOT)):
-                for key, value in measure_json(tree, _FRAME, str(worlds), str(calls)).items():
-                    best[name][key] = min(best[name].get(key, np.inf), value)
-    out: dict = {"baseline_rev": baseline}
-    for key in best["new"]:
-        out[f"{key}.old"] = best["old"][key]
-        out[f"{key}.new"] = best["new"][key]
-        out[f"{key}.ratio"] = best["new"][key] / best["old"][key]
-    return out
+def _frame_ms(worlds: int, calls: int, rounds: int) -> dict:
+    """:data:`_FRAME` in a fresh process per round: the best (least) of ``rounds`` per part."""
+    best: dict[str, float] = {}
+    for _ in range(rounds):
+        out = subprocess.run(
+            [sys.executable, "-c", _FRAME, str(worlds), str(calls)],
+            check=True, capture_output=True, text=True, cwd=ROOT,
+        )  # fmt: skip
+        for key, value in json.loads(out.stdout.strip().splitlines()[-1]).items():
+            best[key] = min(best.get(key, np.inf), value)
+    return best
 
 
-def run(quick: bool = False, baseline: str = BASELINE_REV) -> dict:
+def run(quick: bool = False) -> dict:
     """Measure and return the timings (ms) and rates (steps/s)."""
     import gymnasium as gym
     import torch
@@ -364,10 +355,9 @@ def run(quick: bool = False, baseline: str = BASELINE_REV) -> dict:
     torch.set_num_threads(1)
     n = 200 if quick else 1000
     out: dict = {"torch_threads": 1}
-    out["frame"] = _frame_vs_baseline(
-        worlds=128 if quick else 350, calls=2 if quick else 4, rounds=2 if quick else 3,
-        baseline=baseline,
-    )  # fmt: skip
+    out["frame"] = _frame_ms(
+        worlds=128 if quick else 350, calls=2 if quick else 4, rounds=2 if quick else 3
+    )
     world = WorldConfig()
     views = _views(world, 100)
     out["render_ms"] = {s: _render_ms(world, s, views) for s in ("realistic", "primitive")}
@@ -438,9 +428,8 @@ def run(quick: bool = False, baseline: str = BASELINE_REV) -> dict:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--quick", action="store_true")
-    parser.add_argument("--baseline", default=BASELINE_REV, help="git revision to compare with")
     args = parser.parse_args()
-    for key, value in run(quick=args.quick, baseline=args.baseline).items():
+    for key, value in run(quick=args.quick).items():
         for sub, v in value.items() if isinstance(value, dict) else [("", value)]:
             name = f"{key}.{sub}" if sub else key
             print(f"  {name:34s} {v if isinstance(v, str) else f'{v:10.3f}'}")

@@ -6,10 +6,12 @@ surrogate with the condition's sensor preset, the camera with the condition's pi
 render settings. The comparison reads the calibration runs (the collector's closed loop,
 each run cut at its first true violation, as the calibrations see them):
 
-* per-step errors ``x - x_hat`` per component (L in m; alpha, phi wrapped, in rad) and the
-  per-step score ``||x - x_hat||``, by risk group and by |phi| band of the TRUE state (the
-  state the error models are functions of): count, bias, spread and the two-sample
-  Kolmogorov-Smirnov distance with its p-value;
+* per-step errors ``x - x_hat`` per component (L in m; alpha, phi wrapped, in rad), the
+  inward bearing error ``sign(phi) (phi - phi_hat)`` (> 0: the estimate claims more FOV
+  margin than there is; left and right of the image do not cancel) and the per-step score
+  ``||x - x_hat||``, by risk group and by |phi| band of the TRUE state (the state the error
+  models are functions of): count, bias, spread and the two-sample Kolmogorov-Smirnov
+  distance with its p-value;
 * the trajectory-level scores by risk group of h(x_hat) (what the calibrations rank):
   visits, median, 90th percentile, maximum and the risk-aware conformal quantile;
 * every method's success rate, failures, mean margin and validity verdict.
@@ -47,8 +49,9 @@ ESTIMATORS = ("surrogate", "camera")
 #: The methods run by default: the collector, the two margins the paper contrasts, both
 #: risk-aware scores, and the zero-margin oracle.
 DEFAULT_METHODS = ("nominal", "global_low", "risk_aware", "risk_aware_barrier", "oracle")
-#: Per-step error components: x - x_hat per state component, then the norm score.
-COMPONENTS = ("L", "alpha", "phi", "norm")
+#: Per-step error components: x - x_hat per state component, the inward bearing error
+#: sign(phi) (phi - phi_hat), then the norm score.
+COMPONENTS = ("L", "alpha", "phi", "phi_inward", "norm")
 #: Inner edges of the |phi| bands (rad); the last band runs to psi_max.
 PHI_BANDS = (0.2, 0.4, 0.6)
 
@@ -92,8 +95,8 @@ def step_errors(
         thresholds: The Mondrian thresholds tau.
 
     Returns:
-        ``error [S, 4]`` (L, alpha, phi errors and the norm score), ``group [S]`` (risk group
-        of h(x)), ``band [S]`` (index of the |phi| band of x, :data:`PHI_BANDS`).
+        ``error [S, 5]`` (the :data:`COMPONENTS`), ``group [S]`` (risk group of h(x)),
+        ``band [S]`` (index of the |phi| band of x, :data:`PHI_BANDS`).
     """
     from lf_env.geometry import wrap_angle
     from lf_env.safe_set import barriers
@@ -103,7 +106,9 @@ def step_errors(
     x_hat = np.concatenate([np.asarray(e, float).reshape(-1, 3) for e in ests])  # [S, 3]
     diff = x - x_hat
     diff[:, 1:] = wrap_angle(diff[:, 1:])
-    error = np.concatenate([diff, np.linalg.norm(diff, axis=1, keepdims=True)], axis=1)
+    inward = np.sign(x[:, 2:3]) * diff[:, 2:3]
+    norm = np.linalg.norm(diff, axis=1, keepdims=True)
+    error = np.concatenate([diff, inward, norm], axis=1)  # [S, 5]
     h = barriers(x, safe_set).min(-1) if x.shape[0] else np.zeros(0)
     group = risk_group(h, thresholds) if x.shape[0] else np.zeros(0, dtype=int)
     band = np.searchsorted(np.asarray(PHI_BANDS), np.abs(x[:, 2]), side="right")

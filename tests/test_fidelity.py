@@ -33,7 +33,9 @@ def test_step_errors_wrap_angles_and_use_the_true_state_for_the_cells():
     expected = np.array([[0.1, 6.2 - 2 * math.pi, 0.0], [-0.05, -0.1, -0.2],
                          [0.0, 2 * math.pi - 6.2, 0.7]])  # fmt: skip
     np.testing.assert_allclose(out["error"][:, :3], expected, atol=1e-12)
-    np.testing.assert_allclose(out["error"][:, 3], np.linalg.norm(expected, axis=1), atol=1e-12)
+    # inward: sign(phi) (phi - phi_hat); phi_hat nearer the image centre is > 0
+    np.testing.assert_allclose(out["error"][:, 3], [0.0, -0.2, 0.7], atol=1e-12)
+    np.testing.assert_allclose(out["error"][:, 4], np.linalg.norm(expected, axis=1), atol=1e-12)
     # h(x): min(L - 0.3, 3 - L, psi_max -+ phi): 1.2 -> low, 0.15 -> medium, 0.06 -> high
     assert out["group"].tolist() == [2, 1, 0]
     assert out["band"].tolist() == [0, 1, len(PHI_BANDS)]
@@ -41,8 +43,9 @@ def test_step_errors_wrap_angles_and_use_the_true_state_for_the_cells():
 
 def test_compare_steps_counts_moments_and_ks_distance_by_hand():
     rng = np.random.default_rng(0)
-    a = {"error": rng.normal(0.0, 1.0, (200, 4)), "group": np.repeat([0, 2], 100)}
-    b = {"error": rng.normal(0.5, 2.0, (150, 4)), "group": np.repeat([0, 2], [50, 100])}
+    k = len(COMPONENTS)
+    a = {"error": rng.normal(0.0, 1.0, (200, k)), "group": np.repeat([0, 2], 100)}
+    b = {"error": rng.normal(0.5, 2.0, (150, k)), "group": np.repeat([0, 2], [50, 100])}
     rows = compare_steps(a, b, "group", ["high", "medium", "low"])
     assert len(rows) == 3 * len(COMPONENTS)
     high_l = rows[0]

@@ -271,15 +271,15 @@ def _fidelity_parser(sub, fmt) -> None:
     )
     add = fi.add_argument
     add("--condition", default=DEFAULT_CONDITION, help="the condition of both worlds")
-    add("--calibration-runs", type=_positive_int, default=60, help="calibration runs")
-    add("--trials", type=_positive_int, default=20, help="test trials per method")
+    add("--calibration-runs", type=_positive_int, default=30, help="calibration runs")
+    add("--trials", type=_positive_int, default=10, help="test trials per method")
     add("--methods", default=",".join(DEFAULT_METHODS), help="comma-separated methods")
     add("--certify-runs", type=_non_negative_int, default=0,
         help="certification runs per calibrated method (0: verdicts from the trials' "
         "coverage tests only)")  # fmt: skip
     add("--seed", type=_non_negative_int, default=0, help="base seed")
     add("--render-workers", type=_non_negative_int, default=None,
-        help="render workers of the camera run (default: one per core)")  # fmt: skip
+        help="render workers of the camera run (None: one per core)")  # fmt: skip
     add("--set", dest="overrides", action="append", default=[], metavar="PART.FIELD=VALUE",
         help="override a world setting of both runs after the condition's")  # fmt: skip
     add("--conditions-file", type=Path, default=None, help="TOML or JSON file of extra conditions")

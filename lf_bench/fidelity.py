@@ -58,8 +58,8 @@ PHI_BANDS = (0.2, 0.4, 0.6)
 
 def fidelity_config(
     condition: Any,
-    calibration_runs: int = 60,
-    trials: int = 20,
+    calibration_runs: int = 30,
+    trials: int = 10,
     methods: tuple[str, ...] = DEFAULT_METHODS,
     certify_runs: int = 0,
     seed: int = 0,

@@ -60,6 +60,7 @@ def _commands(calibration: Path) -> dict[str, list[str]]:
         "reproduce": ["reproduce", *FAST],
         "sweep": ["sweep", "--seeds", "0", "1", *FAST],
         "suite": ["suite", "--conditions", "paper", *FAST],
+        "fidelity": ["fidelity", "--calibration-runs", "2", "--trials", "1", "--quiet"],
         "certify": [
             "certify",
             "--calibration",
@@ -88,7 +89,7 @@ def _no_work(monkeypatch):
 
 
 # ------------------------------------------------------------------------------ --out
-@pytest.mark.parametrize("command", ["reproduce", "sweep", "suite", "certify"])
+@pytest.mark.parametrize("command", ["reproduce", "sweep", "suite", "certify", "fidelity"])
 def test_an_out_that_cannot_be_created_is_exit_2_in_one_line_before_any_work(
     command, tmp_path, calibration_file, monkeypatch, capsys
 ):
@@ -106,7 +107,7 @@ def test_an_out_that_cannot_be_created_is_exit_2_in_one_line_before_any_work(
         assert err[0].startswith(f"lf-bench: error: --out {out} cannot be written (")
 
 
-@pytest.mark.parametrize("command", ["reproduce", "sweep", "suite", "certify"])
+@pytest.mark.parametrize("command", ["reproduce", "sweep", "suite", "certify", "fidelity"])
 def test_out_is_created_and_test_written_before_any_work(
     command, tmp_path, calibration_file, monkeypatch
 ):
@@ -410,7 +411,7 @@ def test_every_help_is_plain_text_with_one_default_per_option():
     parser, commands = _subparsers()
     pages = {"lf-bench": parser.format_help()}
     pages.update({name: p.format_help() for name, p in commands.items()})
-    assert set(commands) == {"reproduce", "sweep", "suite", "certify", "conditions"}
+    assert set(commands) == {"reproduce", "sweep", "suite", "certify", "conditions", "fidelity"}
     for name, text in pages.items():
         for markup in ("``", ":func:", ":class:", ":mod:", ":data:", ":meth:", "**", "\\*"):
             assert markup not in text, (name, markup)

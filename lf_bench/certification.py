@@ -35,8 +35,9 @@ from safety_filters.methods import METHODS as REGISTRY
 
 __all__ = [
     "PAC_CONFIDENCE",
-    "certify_calibration",
     "certified_steps",
+    "certify_calibration",
+    "check_certifiable",
     "row_certificates",
     "trajectories",
 ]
@@ -142,6 +143,37 @@ def row_certificates(
     return out
 
 
+def check_certifiable(config: ProtocolConfig, method: str, calibration: MarginSource) -> None:
+    """The checks of :func:`certify_calibration`, before any run.
+
+    Raises:
+        ValueError: a method without a calibration, a calibration the method cannot use
+            (checked as the wrappers check it; a certified method's as its base method's:
+            certifying it is how it gets its certificate), a calibration of another world
+            than ``config``'s (the fields named), a chain (``config.followers`` > 1), or
+            ``config.certify_runs`` = 0.
+    """
+    from safety_filters.conformal.world import check_same_world
+    from safety_filters.methods import check_calibration
+
+    spec = REGISTRY[method]
+    if spec.calibration is None:
+        raise ValueError(f"method {method!r} uses no calibration: there is nothing to certify")
+    check_calibration(REGISTRY[spec.closed_loop_from] if spec.certified else spec, calibration)
+    where = (
+        "this protocol's" if config.condition is None else f"that of condition {config.condition!r}"
+    )
+    check_same_world(
+        calibration, config.world_fingerprint(), where=where,
+        remedy="certify it in the world it was made in (the condition, --set and camera "
+        "options of its run), or calibrate in this one",
+    )  # fmt: skip
+    if config.followers != 1:
+        raise ValueError(f"certify one follower's calibration, got followers={config.followers}")
+    if config.certify_runs < 1:
+        raise ValueError("certify needs at least one run (certify_runs >= 1)")
+
+
 def certify_calibration(
     config: ProtocolConfig,
     method: str,
@@ -153,27 +185,15 @@ def certify_calibration(
 
     The runs are one batch of the protocol's world (one follower, ``config``'s condition,
     estimator and nominal controller) on its certification seeds, the shield of
-    ``(method, calibration)`` on every row; the calibration is checked against the method
-    as the wrappers check it (a certified method's as its base method's: certifying it is
-    how it gets its certificate).
+    ``(method, calibration)`` on every row, after :func:`check_certifiable`.
 
     Returns:
         The :class:`~safety_filters.Certificate` at ``config.certification_confidence``.
 
     Raises:
-        ValueError: a method without a calibration, a calibration the method cannot use,
-            a chain (``config.followers`` > 1), or ``config.certify_runs`` = 0.
+        ValueError: see :func:`check_certifiable`.
     """
-    from safety_filters.methods import check_calibration
-
-    spec = REGISTRY[method]
-    if spec.calibration is None:
-        raise ValueError(f"method {method!r} uses no calibration: there is nothing to certify")
-    check_calibration(REGISTRY[spec.closed_loop_from] if spec.certified else spec, calibration)
-    if config.followers != 1:
-        raise ValueError(f"certify one follower's calibration, got followers={config.followers}")
-    if config.certify_runs < 1:
-        raise ValueError("certify needs at least one run (certify_runs >= 1)")
+    check_certifiable(config, method, calibration)
     seeds = config.certification_seeds()
     roll = rollout(config, seeds, [method] * len(seeds), {method: [calibration]}, progress)
     (cert,) = row_certificates(

@@ -447,12 +447,11 @@ def _certify(args, condition, dest) -> int:
     """``lf-bench certify``: one calibration file, one method, N fresh runs."""
     from tqdm.auto import tqdm
 
-    from lf_bench.certification import certify_calibration
+    from lf_bench.certification import certify_calibration, check_certifiable
     from lf_bench.config import ProtocolConfig
     from lf_bench.outputs import publish
     from lf_env.core import World
     from safety_filters import load_calibration
-    from safety_filters.conformal.world import check_same_world
 
     if not 0.0 < args.confidence < 1.0:
         raise ValueError(f"--confidence must be in (0, 1), got {args.confidence}")
@@ -477,11 +476,7 @@ def _certify(args, condition, dest) -> int:
         render=render,
         policy=args.policy,
     )
-    check_same_world(
-        calibration, config.world_fingerprint(), where=f"that of condition {condition.name!r}",
-        remedy="certify it in the world it was made in (the condition, --set and camera "
-        "options of its run), or calibrate in this one",
-    )  # fmt: skip
+    check_certifiable(config, args.method, calibration)  # before --out: a usage error
     _check_out(args.out)
     steps = World(config.world_config()).horizon_steps
     with tqdm(total=steps, desc="lf-bench certify", unit="step", disable=args.quiet,

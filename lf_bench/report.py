@@ -115,16 +115,17 @@ def run_reproduction(
 
 def protocol_steps(config: ProtocolConfig) -> int:
     """Batched steps a protocol simulates at most (for progress bars): the collector's runs,
-    the closed-loop refinements, every find iteration and inflation step of the certified
-    methods, the trials with the certification runs."""
+    the in-loop batches (the closed-loop refinements and the certified methods' find
+    iterations and inflation steps run together, batch k holding step k of each:
+    :func:`lf_bench.protocol.run_together`), the trials with the certification runs."""
     from lf_bench.methods import CERTIFIED, CLOSED_LOOP
     from lf_env.core import World
     from safety_filters.in_loop import DEFAULT_INFLATIONS
 
     rounds = config.calibration_iterations or int(any(m in CLOSED_LOOP for m in config.methods))
-    per_certified = config.certified_find_iterations + len(DEFAULT_INFLATIONS)
-    certified = per_certified * sum(m in CERTIFIED for m in config.methods)
-    return (2 + rounds + certified) * World(config.world_config()).horizon_steps
+    certified = any(m in CERTIFIED for m in config.methods)
+    per_certified = config.certified_find_iterations + len(DEFAULT_INFLATIONS) if certified else 0
+    return (2 + max(rounds, per_certified)) * World(config.world_config()).horizon_steps
 
 
 def calibrate(config: ProtocolConfig, progress: Callable[[int], None] | None = None):

@@ -336,6 +336,17 @@ def test_lf_bench_files_carry_their_world_and_round_trip(tmp_path, capsys):
     assert "another world than that of condition 'paper'" in err
     assert "sensor.range_bias_m: calibration 0.1176, env 0.378" in err
     assert not (tmp_path / "c").exists()
+    # So does the library function, before any run.
+    from lf_bench.certification import certify_calibration
+
+    paper = get_condition("paper")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ConformalWarning)
+        cp = load_calibration(out / "calibration_risk_aware_follower1.json")
+    with pytest.raises(ValueError, match="(?s)condition 'paper'.*range_bias_m"):
+        certify_calibration(
+            ProtocolConfig(world=paper.world(), condition="paper", certify_runs=3), "risk_aware", cp
+        )
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         assert cli.main([*certify, "--condition", "improved_range"]) == 0
@@ -362,18 +373,21 @@ def test_the_camera_world_records_its_pipeline_and_weights():
     assert camera_world_fingerprint(OTHER) == fp
 
 
-def test_the_camera_estimator_gives_the_same_fingerprint():
+def test_the_camera_world_a_rollout_builds_has_the_fingerprint_its_calibrations_record():
+    """What lf-bench records in a camera run's calibrations (ProtocolConfig, without
+    starting the estimator) is what the World its rollout builds reports."""
     pytest.importorskip("pybullet")
-    from lf_env.bullet import RenderConfig
-    from perception.analysis.provenance import camera_world_fingerprint
-    from perception.estimator import CameraEstimator
-    from perception.pipeline import PIPELINE_PRESETS
+    from lf_bench.config import ProtocolConfig, camera_kwargs
+    from lf_env.core import World
 
-    render = RenderConfig()
-    est = CameraEstimator(WorldConfig(), 1, workers=0, pipeline=PIPELINE_PRESETS["paper"],
-                          render_config=render)  # fmt: skip
+    config = ProtocolConfig(estimator="camera", pipeline="paper", render_workers=0,
+                            render={"scene.style": "primitive"})  # fmt: skip
+    world = World(config.world_config(), 1, estimator="camera",
+                  estimator_kwargs=camera_kwargs(config))  # fmt: skip
     try:
-        got = est.world_fingerprint()
+        got = world.world_fingerprint
     finally:
-        est.close()
-    assert got == camera_world_fingerprint(WorldConfig(), PIPELINE_PRESETS["paper"], render)
+        world.close()
+    assert got == config.world_fingerprint()
+    assert got["perception"]["render"]["scene"]["style"] == "primitive"
+    assert world_differences(got, ProtocolConfig(estimator="camera").world_fingerprint())

@@ -56,8 +56,6 @@ from safety_filters.in_loop import (
     certified_calibration,
     certified_steps,
     certify_inflations,
-    certify_steps,
-    drive,
     find_calibration,
     inflate,
     pac_calibration,
@@ -635,9 +633,6 @@ def test_procedures_as_steps_interleaved_give_what_each_gives_alone():
         assert [c.certificate_ for c in mine.search.candidates] == [
             c.certificate_ for c in theirs.search.candidates
         ]
-    assert drive(certify_steps(starts[0], blocks[0][4:]), run).summary() == (
-        certify_inflations(run, starts[0], blocks[0][4:]).summary()
-    )
 
 
 def test_find_validates_its_arguments():

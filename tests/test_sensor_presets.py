@@ -9,6 +9,7 @@ the presets (``python -m perception.analysis --pipeline NAME --preset NAME``) fa
 from __future__ import annotations
 
 import copy
+import dataclasses
 import json
 
 import pytest
@@ -40,8 +41,9 @@ def test_every_preset_is_the_fit_of_its_pipeline_on_the_default_camera_world():
 def test_the_default_sensor_config_is_the_default_pipelines_fit():
     assert SensorConfig() == SENSOR_PRESETS["default"]
     shipped = json.loads(SENSOR_PRESETS_FILE.read_text())["presets"]
-    for name, preset in SENSOR_PRESETS.items():
-        assert SensorConfig(**shipped[name]["sensor"]) == preset
+    fields = {f.name for f in dataclasses.fields(SensorConfig)}
+    for name in SENSOR_PRESETS:  # every field fitted or stated: no default fills a gap
+        assert set(shipped[name]["sensor"]) == fields, name
 
 
 def test_a_retrained_network_or_a_changed_default_is_seen():

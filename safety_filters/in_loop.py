@@ -510,6 +510,13 @@ def certify_steps(
 ) -> Steps:
     """:func:`certify_inflations` as steps (see :func:`find_steps`); returns the
     :class:`InflationSearch`. The arguments are checked when it is called."""
+    plan = _certify_plan(inflations, seed_blocks, confidence, spending)
+    found, multi = _agents(calibration, "calibration")
+    return _certify_steps(found, multi, *plan, confidence, score, method)
+
+
+def _certify_plan(inflations, seed_blocks, confidence, spending) -> tuple[list, list, list]:
+    """The checked inflation factors, seed blocks and per-step confidences."""
     factors = [float(c) for c in inflations]
     if (
         not factors
@@ -523,9 +530,7 @@ def certify_steps(
             f"one block of seeds per inflation step: {len(factors)} inflations, "
             f"{len(blocks)} blocks"
         )
-    found, multi = _agents(calibration, "calibration")
-    levels = _spent(confidence, spending, len(factors))
-    return _certify_steps(found, multi, factors, blocks, levels, confidence, score, method)
+    return factors, blocks, _spent(confidence, spending, len(factors))
 
 
 def _certify_steps(found, multi, factors, blocks, levels, confidence, score, method) -> Steps:
@@ -662,7 +667,7 @@ def certified_steps(
 ) -> Steps:
     """:func:`certified_calibration` as steps (see :func:`find_steps`): the find stage's
     runs, then the certify stage's; returns the :class:`CertifiedCalibration`. The arguments
-    are checked when it is called (the certify stage's when the find stage ends)."""
+    of both stages are checked when it is called, before any run."""
     if rank not in ("marginal", "pac"):
         raise ValueError(f"rank must be 'marginal' or 'pac', got {rank!r}")
     check_seed_blocks([*find_seeds, *certify_seeds], "find_seeds + certify_seeds")
@@ -676,14 +681,13 @@ def certified_steps(
             return [pac_calibration(f, pac_confidence) for f in fitted]
         return pac_calibration(fitted, pac_confidence)
 
+    plan = _certify_plan(inflations, certify_seeds, confidence, spending)
     find = find_steps(refit, initial, find_seeds, update=update, rtol=rtol)
-    return _certified_steps(
-        find, certify_seeds, rank, inflations=inflations, confidence=confidence,
-        spending=spending, score=score, method=method,
-    )  # fmt: skip
+    return _certified_steps(find, plan, rank, confidence, score, method)
 
 
-def _certified_steps(find: Steps, certify_seeds, rank: str, **certify) -> Steps:
+def _certified_steps(find: Steps, plan, rank: str, confidence, score, method) -> Steps:
     found = yield from find
-    search = yield from certify_steps(found.calibration, certify_seeds, **certify)
+    agents, multi = _agents(found.calibration, "calibration")
+    search = yield from _certify_steps(agents, multi, *plan, confidence, score, method)
     return CertifiedCalibration(found, search, rank)

@@ -738,6 +738,21 @@ def test_inflation_search_reports_not_certified_within_the_budget():
         )
     with pytest.raises(ValueError, match="appear twice"):
         certified_calibration(run, fit_synthetic, quantiles([0.1] * 3), [[1, 2]], [[2, 3]])
+    # The certify stage's arguments are checked before the find stage runs anything.
+    calls = []
+
+    def counted(*args):
+        calls.append(args)
+        return run(*args)
+
+    with pytest.raises(ValueError, match="one block of seeds per inflation step"):
+        certified_calibration(counted, fit_synthetic, quantiles([0.1] * 3), [[1, 2]], [[3, 4]])
+    with pytest.raises(ValueError, match="summing to at most 1"):
+        certified_calibration(
+            counted, fit_synthetic, quantiles([0.1] * 3), [[1, 2]], [[3], [4]],
+            inflations=(1, 2), spending=(0.9, 0.9),
+        )  # fmt: skip
+    assert calls == []
 
 
 # ------------------------------------------------------------------------ the real backend

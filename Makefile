@@ -19,7 +19,7 @@ demo: $(STAMP)
 	@echo "Next: lf-bench suite --out results/suite runs every method on every condition (docs/benchmark.md)."
 
 test: $(STAMP)
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n auto   # one process per core (pytest-xdist)
 
 bench: $(STAMP)
 	$(PY) -m pytest -q -m slow

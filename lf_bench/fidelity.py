@@ -30,6 +30,7 @@ from typing import Any
 import numpy as np
 
 from lf_bench.config import ProtocolConfig
+from lf_bench.metrics import group_labels
 
 __all__ = [
     "COMPONENTS",
@@ -116,10 +117,6 @@ def step_errors(
     return {"error": error, "group": np.asarray(group), "band": band}
 
 
-def _group_labels(n_groups: int) -> list[str]:
-    return ["high", "medium", "low"] if n_groups == 3 else [f"group {r}" for r in range(n_groups)]
-
-
 def _band_labels(psi_max: float) -> list[str]:
     edges = [0.0, *PHI_BANDS, psi_max]
     return [f"[{a:g}, {b:.2f})" if b != psi_max else f"[{a:g}, {b:.2f}]"
@@ -174,7 +171,7 @@ def score_quantiles(trues, ests, config: ProtocolConfig, model: Any) -> list[dic
     scores = trajectory_scores([t for t, _ in kept], [e for _, e in kept], config.thresholds,
                                risk_fn)  # fmt: skip
     out = []
-    for label, s, delta in zip(_group_labels(len(scores)), scores, config.miscoverage,
+    for label, s, delta in zip(group_labels(len(scores)), scores, config.miscoverage,
                                strict=True):  # fmt: skip
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", ConformalWarning)
@@ -235,7 +232,7 @@ def run_fidelity(config: ProtocolConfig, progress: bool = True) -> tuple[dict, d
         "seed": config.seed,
         "wall_s": wall,
         "steps_by_group": compare_steps(
-            steps["surrogate"], steps["camera"], "group", _group_labels(n_groups)
+            steps["surrogate"], steps["camera"], "group", group_labels(n_groups)
         ),
         "steps_by_phi_band": compare_steps(
             steps["surrogate"], steps["camera"], "band", _band_labels(safe_set.psi_max_rad)

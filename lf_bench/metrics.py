@@ -18,6 +18,7 @@ __all__ = [
     "COVERAGE_TEST_LEVEL",
     "TrialTable",
     "coverage_test",
+    "group_labels",
     "guarantee_line",
     "summarise",
     "trial_table",
@@ -373,3 +374,11 @@ def guarantee_line(method: str, entry: dict) -> str | None:
         )
     safety = entry.get("safety_rate", 1.0 - entry.get("violation_rate", 0.0))
     return text + f"; empirical safety rate {safety:.2f}, success rate {entry['success_rate']:.2f}."
+
+
+def group_labels(n_groups: int) -> list[str]:
+    """The risk groups' names, from the highest risk: high, medium, low for the paper's three
+    groups, "all steps" for one group (a global bound), "group r" otherwise."""
+    if n_groups == 1:
+        return ["all steps"]
+    return ["high", "medium", "low"] if n_groups == 3 else [f"group {r}" for r in range(n_groups)]

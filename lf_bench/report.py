@@ -17,6 +17,7 @@ from lf_bench.config import ProtocolConfig
 from lf_bench.metrics import (
     TrialTable,
     coverage_test,
+    group_labels,
     guarantee_line,
     summarise,
     trial_table,
@@ -233,7 +234,7 @@ def _coverage_tests(config, cal: Calibrations, trials: Rollout, methods, seeds) 
             [
                 coverage_test(
                     g.group,
-                    _group_label(g.group, len(c.groups)),
+                    group_labels(len(c.groups))[g.group],
                     g.visits,
                     g.visits - g.exceedances,
                     1.0 - g.miscoverage,
@@ -243,12 +244,6 @@ def _coverage_tests(config, cal: Calibrations, trials: Rollout, methods, seeds) 
             for c in certs
         ]
     return out
-
-
-def _group_label(group: int, n_groups: int) -> str:
-    if n_groups == 1:
-        return "all steps"
-    return ("high", "medium", "low")[group] if n_groups == 3 else f"group {group}"
 
 
 def _certificates(config, cal: Calibrations, full: Rollout, row_methods, is_trial) -> dict:

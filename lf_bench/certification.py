@@ -30,6 +30,7 @@ from safety_filters.conformal.certificate import (
     Trajectory,
     calibration_data,
     certify_trajectories,
+    json_margins,
 )
 from safety_filters.methods import METHODS as REGISTRY
 
@@ -281,17 +282,10 @@ def _certified_steps(method: str, steps, confidence: float):
         "steps_tried": len(search.candidates),
         "find_iterations": out.found.iterations,
         "find_converged": out.found.converged,
-        "find_margins": [_json_margins(np.asarray(m).tolist()) for m in out.found.margins],
+        "find_margins": [json_margins(np.asarray(m).tolist()) for m in out.found.margins],
         "rank": out.rank,
         "pac_confidence": PAC_CONFIDENCE,
         "confidence": confidence,
         "runs": runs_done,
     }
     return list(chosen), record
-
-
-def _json_margins(margins: Any) -> Any:
-    """Nested margins with +inf spelled ``"inf"`` (strict JSON)."""
-    if isinstance(margins, list):
-        return [_json_margins(m) for m in margins]
-    return "inf" if np.isinf(margins) else float(margins)

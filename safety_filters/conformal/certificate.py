@@ -48,6 +48,7 @@ __all__ = [
     "calibration_data",
     "certify_trajectories",
     "check_seed_blocks",
+    "json_margins",
 ]
 
 
@@ -398,7 +399,7 @@ class Certificate:
             "kind": self.kind,
             "score": self.score,
             "thresholds": list(self.thresholds),
-            "margins": _json_margins(self.margins),
+            "margins": json_margins(self.margins),
             "confidence": self.confidence,
             "seeds": list(self.seeds),
             "safe_runs": self.safe_runs,
@@ -452,9 +453,10 @@ class Certificate:
 _DERIVED = ("runs", "certified", "union_bound", "union_bound_confidence", "safety_lower_bound")
 
 
-def _json_margins(margins: Any) -> Any:
+def json_margins(margins: Any) -> Any:
+    """Nested margins (floats, lists, tuples) as strict JSON: lists, +inf spelled ``"inf"``."""
     if isinstance(margins, tuple | list):
-        return [_json_margins(m) for m in margins]
+        return [json_margins(m) for m in margins]
     return "inf" if math.isinf(margins) else float(margins)
 
 

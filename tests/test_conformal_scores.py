@@ -160,6 +160,9 @@ def calibration_case(draw):
     n_dim = draw(st.integers(1, 4))
     n_b = draw(st.integers(1, 5))
     lengths = rng.integers(0, 12, size=n_traj)
+    if n_traj and lengths.max() < n_dim:
+        # fit reads a set of [T, n] arrays all shorter than n > 3 as transposed and refuses it.
+        lengths[0] = n_dim
     scale = draw(st.sampled_from([0.0, 1e-3, 0.1, 1.0]))
     x = [rng.normal(size=(t, n_dim)) for t in lengths]
     # Some components error-free: the barrier score ignores what no barrier sees.

@@ -11,6 +11,7 @@ from lf_env.geometry import wrap_angle
 from lf_env.safe_set import barriers_and_min, risk_group
 from safety_filters import GlobalCP, RiskAwareMondrianCP
 from safety_filters.conformal import MarginSource
+from safety_filters.conformal.ranks import binomial_cdf
 from safety_filters.shield import FALLBACKS
 
 __all__ = [
@@ -289,9 +290,7 @@ def coverage_test(group: int, label: str, n: int, covered: int, target: float) -
     visiting the group, ``covered`` of them, ``p_value = P(Binomial(n, target) <= covered)``
     (the probability of so few covered trials if the coverage met its target; None for
     n = 0) and ``below`` when it is under :data:`COVERAGE_TEST_LEVEL`."""
-    from scipy import stats
-
-    p = float(stats.binom.cdf(covered, n, target)) if n else None
+    p = binomial_cdf(covered, n, target) if n else None
     return {
         "group": int(group), "label": label, "n": int(n), "covered": int(covered),
         "target": float(target), "p_value": p,

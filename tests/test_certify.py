@@ -46,6 +46,7 @@ from safety_filters.conformal.certificate import (
     check_seed_blocks,
 )
 from safety_filters.conformal.ranks import (
+    binomial_cdf,
     clopper_pearson_lower,
     clopper_pearson_upper,
     max_certified_exceedances,
@@ -113,6 +114,20 @@ def test_clopper_pearson_bounds_match_bisection_on_the_exact_tail():
         clopper_pearson_upper([0, 1], [10, 10], 0.95),
         [float(clopper_pearson_upper(0, 10, 0.95)), float(clopper_pearson_upper(1, 10, 0.95))],
     )
+
+
+def test_binomial_cdf_is_the_exact_tail_rounded_once():
+    for p in (Fraction(1, 100), Fraction(55, 100), Fraction(9, 10), Fraction(99, 100)):
+        for n in (0, 1, 2, 7, 30, 61, 200):
+            for k in sorted({0, n // 3, n // 2, max(n - 1, 0), n}):
+                assert binomial_cdf(k, n, float(p)) == float(binom_cdf(k, n, p))
+    # and what scipy's (floating-point) binomial gives, far from underflow
+    for n, k, p in ((400, 380, 0.99), (100, 49, 0.9), (36, 7, 0.99), (1000, 560, 0.55)):
+        assert binomial_cdf(k, n, p) == pytest.approx(stats.binom.cdf(k, n, p), rel=1e-9)
+    with pytest.raises(ValueError, match=r"0 <= k <= n, got k=3, n=2"):
+        binomial_cdf(3, 2, 0.5)
+    with pytest.raises(ValueError, match="p must be in the open interval"):
+        binomial_cdf(1, 2, 1.0)
 
 
 def test_max_exceedances_and_pac_rank_match_brute_force():

@@ -5,7 +5,8 @@ Everything here is computed from the decimal spelling of a rate (``0.44`` is ``4
 split-conformal rank of a calibration (:func:`conformal_rank`), the training-conditional
 (PAC) rank (:func:`pac_conformal_rank`) and the exact one-sided binomial test a certificate
 applies (:func:`max_certified_exceedances`, :func:`min_certification_size`) share one exact
-tail sum. The Clopper–Pearson bounds are the reported numbers (scipy's beta quantiles); a
+tail sum, and so does the binomial CDF a coverage test reports (:func:`binomial_cdf`). The
+Clopper–Pearson bounds are the reported numbers (the beta quantiles, ``scipy.special``); a
 verdict is always the exact count comparison.
 """
 
@@ -19,9 +20,10 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike
-from scipy import stats
+from scipy import special
 
 __all__ = [
+    "binomial_cdf",
     "check_count",
     "clopper_pearson_lower",
     "clopper_pearson_upper",
@@ -166,25 +168,52 @@ def _error_rate(confidence: float) -> Fraction:
     return 1 - exact_rate(confidence, name="confidence")
 
 
-def _largest_count_below(n: int, p: Fraction, level: Fraction) -> int:
-    """The largest j in ``-1..n`` with ``P(Binomial(n, p) <= j) <= level`` (exactly).
+def _binomial_terms(n: int, p: Fraction):
+    """The integers ``T_i = C(n, i) a**i (D - a)**(n - i)``, i = 0..n, of ``p = a / D``.
 
-    With ``p = a / D``, ``P(X = i) = T_i / D**n`` where ``T_i = C(n, i) a**i (D - a)**(n - i)``
-    are integers, and ``T_{i+1} = T_i (n - i) a / ((i + 1) (D - a))`` divides exactly. The
-    cumulative sum is compared with ``level * D**n`` in integers; j = -1 means that even
-    ``P(X = 0) = (1 - p)**n`` exceeds the level.
+    ``P(Binomial(n, p) = i) = T_i / D**n``, and ``T_{i+1} = T_i (n - i) a / ((i + 1) (D - a))``
+    divides exactly.
     """
     a, den = p.numerator, p.denominator
     b = den - a
-    bound = level.numerator * den**n
     term = b**n
+    for i in range(n + 1):
+        yield term
+        term = term * (n - i) * a // ((i + 1) * b)
+
+
+def _largest_count_below(n: int, p: Fraction, level: Fraction) -> int:
+    """The largest j in ``-1..n`` with ``P(Binomial(n, p) <= j) <= level`` (exactly).
+
+    The cumulative sum of :func:`_binomial_terms` is compared with ``level * D**n`` in
+    integers; j = -1 means that even ``P(X = 0) = (1 - p)**n`` exceeds the level.
+    """
+    bound = level.numerator * p.denominator**n
     cum = 0
-    for j in range(n + 1):
+    for j, term in enumerate(_binomial_terms(n, p)):
         cum += term
         if cum * level.denominator > bound:
             return j - 1
-        term = term * (n - j) * a // ((j + 1) * b)
     return n
+
+
+def binomial_cdf(k: int, n: int, p: float) -> float:
+    """``P(Binomial(n, p) <= k)``, summed exactly from p's decimal spelling and rounded once.
+
+    Args:
+        k: The count, ``0 <= k <= n``.
+        n: Number of trials, ``n >= 0``.
+        p: The success rate in (0, 1) (read as :func:`exact_rate` reads it).
+
+    Raises:
+        ValueError: counts that are not integers with ``0 <= k <= n``; p not in (0, 1).
+    """
+    n, k = check_count(n), check_count(k, "k")
+    if k > n:
+        raise ValueError(f"counts must satisfy 0 <= k <= n, got k={k}, n={n}")
+    rate = exact_rate(p, name="p")
+    terms = _binomial_terms(n, rate)
+    return float(Fraction(sum(next(terms) for _ in range(k + 1)), rate.denominator**n))
 
 
 def max_certified_exceedances(n: int, miscoverage: float, confidence: float) -> int:
@@ -271,7 +300,7 @@ def clopper_pearson_upper(k: ArrayLike, n: ArrayLike, confidence: float) -> np.n
     k, n, alpha = _bound_args(k, n, confidence)
     full = k >= n
     with np.errstate(invalid="ignore", divide="ignore"):
-        bound = stats.beta.ppf(1 - alpha, k + 1, np.where(full, 1.0, n - k))
+        bound = special.betaincinv(k + 1, np.where(full, 1.0, n - k), 1 - alpha)
     return np.where(full, 1.0, bound)
 
 
@@ -296,5 +325,5 @@ def clopper_pearson_lower(k: ArrayLike, n: ArrayLike, confidence: float) -> np.n
     k, n, alpha = _bound_args(k, n, confidence)
     none = k <= 0
     with np.errstate(invalid="ignore", divide="ignore"):
-        bound = stats.beta.ppf(alpha, np.where(none, 1.0, k), n - k + 1)
+        bound = special.betaincinv(np.where(none, 1.0, k), n - k + 1, alpha)
     return np.where(none, 0.0, bound)

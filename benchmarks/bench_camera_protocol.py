@@ -29,6 +29,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import sys
 import time
 from pathlib import Path
 
@@ -69,19 +70,9 @@ def protocol_config(
     )
 
 
-def run(
-    out: str | Path,
-    calibration_runs: int = 450,
-    trials: int = 100,
-    followers: int = 1,
-    render_workers: int | None = None,
-    render: dict | None = None,
-    pipeline: str | None = None,
-    progress: bool = True,
-    condition: str | None = None,
-    certify_runs: int = 0,
-) -> dict:
-    """Run the protocol and return (and write) the timing record."""
+def run(out: str | Path, config, progress: bool = True) -> dict:
+    """Run the protocol of ``config`` (:func:`protocol_config`) and return (and write) the
+    timing record."""
     from lf_bench.methods import MARGIN_METHODS
     from lf_bench.report import format_table, run_reproduction, write_outputs
     from lf_env.estimation import register_estimator
@@ -106,10 +97,6 @@ def run(
 
     # Registered names win over entry points: lf-bench's "camera" is this one here.
     register_estimator("camera", CountingCameraEstimator)
-    config = protocol_config(
-        calibration_runs, trials, followers, render_workers, render, pipeline, condition,
-        certify_runs,
-    )  # fmt: skip
     load0 = os.getloadavg()
     cpu0 = os.times()
     t0 = time.perf_counter()
@@ -123,21 +110,25 @@ def run(
     out = Path(out)
     write_outputs(result, out)
     steps = result.trials.x_true.shape[0] - 1
-    certified = sum(m in MARGIN_METHODS for m in METHODS)
-    row_steps = (calibration_runs + trials * len(METHODS) + certify_runs * certified) * steps
+    certified = sum(m in MARGIN_METHODS for m in config.methods)
+    row_steps = steps * (
+        config.calibration_runs
+        + config.trials * len(config.methods)
+        + config.certify_runs * certified
+    )
     frames = sum(r["frames"] for r in rollouts)
     record = {
         "command": f"lf-bench reproduce --estimator camera --condition {config.condition} "
-        + (f"--certify-runs {certify_runs}" if certify_runs else "--no-certify")
+        + (f"--certify-runs {config.certify_runs}" if config.certify_runs else "--no-certify")
         + " --methods "
-        + ",".join(METHODS),
+        + ",".join(config.methods),
         "condition": config.condition,
-        "calibration_runs": calibration_runs,
-        "trials": trials,
-        "certify_runs": certify_runs,
-        "followers": followers,
-        "render": render or {},
-        "pipeline": pipeline,
+        "calibration_runs": config.calibration_runs,
+        "trials": config.trials,
+        "certify_runs": config.certify_runs,
+        "followers": config.followers,
+        "render": config.render,
+        "pipeline": config.pipeline,
         "cpus": len(os.sched_getaffinity(0)),
         "render_workers": len(rollouts[0]["workers"]) if rollouts else None,
         "load_average_before": load0,
@@ -187,18 +178,15 @@ def main() -> int:
     parser.add_argument("--quiet", action="store_true")
     args = parser.parse_args()
     render = dict(item.split("=", 1) for item in args.render)
-    rec = run(
-        args.out,
-        args.calibration_runs,
-        args.trials,
-        args.followers,
-        args.render_workers,
-        render,
-        args.pipeline,
-        progress=not args.quiet,
-        condition=args.condition,
-        certify_runs=args.certify_runs,
-    )
+    config = protocol_config(
+        args.calibration_runs, args.trials, args.followers, args.render_workers, render,
+        args.pipeline, args.condition, args.certify_runs,
+    )  # fmt: skip
+    try:
+        rec = run(args.out, config, progress=not args.quiet)
+    except KeyboardInterrupt:
+        print("interrupted: no timing record written", file=sys.stderr)
+        return 130
     keys = (
         "wall_s", "row_steps_per_s", "frames", "shared_frames", "frames_per_s", "render_s",
         "perceive_s", "cores_busy",

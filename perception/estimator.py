@@ -403,7 +403,7 @@ class CameraEstimator(FrameEstimator):
             for conn in self._conns:
                 self._recv(conn)
         except BaseException:
-            self.close()
+            self._stop()
             raise
 
     def world_fingerprint(self) -> dict[str, Any]:
@@ -432,9 +432,20 @@ class CameraEstimator(FrameEstimator):
         if self._pool is not None:
             results = self._pool.call(what, [(mine, *extra(mine)) for mine in parts])
             return list(zip(parts, results, strict=True))
-        for mine, conn in zip(parts, self._conns, strict=True):
-            conn.send((what, (mine, *extra(mine))))
-        return [(mine, self._recv(conn)) for mine, conn in zip(parts, self._conns, strict=True)]
+        replies = self._exchange([(what, (mine, *extra(mine))) for mine in parts])
+        return list(zip(parts, replies, strict=True))
+
+    def _exchange(self, requests: list) -> list:
+        """Send one request to each worker's pipe and read their replies. An exchange cut
+        short (Ctrl-C, a dead worker) leaves replies in the pipes, so it stops the workers
+        before it raises: an estimator never reads a reply meant for another request."""
+        try:
+            for request, conn in zip(requests, self._conns, strict=True):
+                conn.send(request)
+            return [self._recv(conn) for conn in self._conns]
+        except BaseException:
+            self._stop()
+            raise
 
     def _start(self, rows: np.ndarray, seeds: list[int | None], truth: GroundTruth) -> None:
         if self.workers:
@@ -488,15 +499,16 @@ class CameraEstimator(FrameEstimator):
         elif self._pool is not None:
             per = self._pool.call("stats", [()] * self.workers)
         else:
-            for conn in self._conns:
-                conn.send(("stats", ()))
-            per = [self._recv(conn) for conn in self._conns]
+            per = self._exchange([("stats", ())] * len(self._conns))
         total: dict[str, Any] = {k: sum(p[k] for p in per) for k in per[0]} if per else {}
         total["workers"] = per
         return total
 
     def close(self) -> None:
         """Stop the render workers (or close the in-process scene)."""
+        self._stop()
+
+    def _stop(self) -> None:
         if self._local is not None:
             self._local.close()
             self._local = None

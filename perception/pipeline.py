@@ -237,31 +237,6 @@ class PerceptionPipeline:
                     f"the camera's half FOV is {self.camera_config.fov_rad / 2} rad"
                 )
 
-    def estimate(
-        self,
-        rgb: np.ndarray,
-        depth: np.ndarray,
-        heading_imu: np.ndarray,
-        heading_pred: np.ndarray,
-        types: np.ndarray | None = None,
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """Estimate the relative state from a batch of observations.
-
-        Args:
-            rgb: ``[B, H, W, 3]`` uint8 images.
-            depth: ``[B, H, W]`` float depth, m (0 or NaN = missing).
-            heading_imu: ``[B]`` own IMU heading, rad.
-            heading_pred: ``[B]`` predecessor's broadcast heading, rad.
-            types: ``[B]`` predecessor type each camera looks for (None: all 0, the
-                leader; :func:`perception.detector.predecessor_types` gives a chain's).
-
-        Returns:
-            ``(x_hat [B, 3], valid [B])``; ``x_hat`` is NaN where ``valid`` is False
-            (predecessor not detected, or no valid depth in its box).
-        """
-        res = self.run(rgb, depth, heading_imu, heading_pred, types)
-        return res.x_hat, res.valid
-
     def detect(self, rgb: np.ndarray, types: np.ndarray):
         """The detector's :class:`~perception.detector.Detections` of each image's type."""
         cfg = self.config
@@ -277,7 +252,21 @@ class PerceptionPipeline:
         heading_pred: np.ndarray,
         types: np.ndarray | None = None,
     ) -> PerceptionResult:
-        """:meth:`estimate` with the intermediate results."""
+        """Estimate the relative state from a batch of observations.
+
+        Args:
+            rgb: ``[B, H, W, 3]`` uint8 images.
+            depth: ``[B, H, W]`` float depth, m (0 or NaN = missing).
+            heading_imu: ``[B]`` own IMU heading, rad.
+            heading_pred: ``[B]`` predecessor's broadcast heading, rad.
+            types: ``[B]`` predecessor type each camera looks for (None: all 0, the
+                leader; :func:`perception.detector.predecessor_types` gives a chain's).
+
+        Returns:
+            A :class:`PerceptionResult`: ``x_hat [B, 3]`` and ``valid [B]`` (``x_hat`` is NaN
+            where ``valid`` is False: predecessor not detected, or no valid depth in its
+            box), with the intermediate results.
+        """
         rgb = np.asarray(rgb)
         depth = np.asarray(depth)
         if rgb.ndim != 4 or depth.shape != rgb.shape[:3]:

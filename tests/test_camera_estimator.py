@@ -40,17 +40,17 @@ def test_camera_estimator_equals_the_pipeline_called_directly():
     held, turns = None, 0
     for k in range(70):
         snap = cam._inner._snap  # the raw env's IMU and broadcast headings, float64
-        xh, ok = pipe.estimate(
+        res = pipe.run(
             cobs["rgb"][None], cobs["depth"][None], snap.heading_imu[0], snap.heading_pred[0]
         )
-        if ok[0]:
-            held = xh[0]
+        if res.valid[0]:
+            held = res.x_hat[0]
         assert held is not None
         np.testing.assert_array_equal(info["x_hat"], held)
-        assert info["estimate_valid"] == bool(ok[0])
+        assert info["estimate_valid"] == bool(res.valid[0])
         # Later on, turn away so that the leader leaves the image: the hold is exercised.
         action = ctrl(obs) if k < 40 else np.array([0.0, 2.5], np.float32)
-        turns += k >= 40 and not ok[0]
+        turns += k >= 40 and not res.valid[0]
         obs, _, _, _, info = env.step(action)
         cobs, *_ = cam.step(action)
     assert turns >= 3, "the leader never left the image"
@@ -101,3 +101,28 @@ def test_shield_runs_on_the_camera_estimate():
         obs, _, _, _, info = env.step(np.clip(ctrl(obs), -0.5, 2.0).astype(np.float32))
     assert info["shield_feasible"]
     env.close()
+
+
+def test_an_interrupted_exchange_stops_the_render_workers(monkeypatch):
+    """Ctrl-C while a render worker's reply is pending leaves that reply in its pipe; the
+    estimator stops its workers then, so nothing (a subclass's close reading ``stats``, a
+    later step) reads a reply meant for another request."""
+    from lf_env.config import WorldConfig
+    from perception.estimator import CameraEstimator
+
+    est = CameraEstimator(WorldConfig(), 2, workers=1)
+    try:
+        assert est.stats()["workers"]  # the pipe works
+        calls = []
+
+        def interrupted(conn):
+            calls.append(conn)
+            raise KeyboardInterrupt
+
+        monkeypatch.setattr(CameraEstimator, "_recv", staticmethod(interrupted))
+        with pytest.raises(KeyboardInterrupt):
+            est.stats()
+        assert calls and est._conns == [] and est._procs == []
+    finally:
+        est.close()
+    est.close()  # closing again is a no-op

@@ -359,7 +359,8 @@ def test_without_torch_the_error_names_the_extra():
 def test_pipeline_estimates_the_relative_state(rendered):
     rgb, depth, _, x, poses = rendered
     pipe = PerceptionPipeline()
-    x_hat, valid = pipe.estimate(rgb, depth, poses[:, 1, 2], poses[:, 0, 2])
+    res = pipe.run(rgb, depth, poses[:, 1, 2], poses[:, 0, 2])
+    x_hat, valid = res.x_hat, res.valid
     assert x_hat.shape == (len(x), 3) and valid.shape == (len(x),)
     assert np.all(valid)
     width = 2 * PSI / 21
@@ -398,7 +399,8 @@ def test_leader_out_of_view_or_occluded_is_invalid():
         rig.close()
     rgb = np.stack([f.rgb for f in frames])
     depth = np.stack([f.depth for f in frames])
-    x_hat, valid = pipe.estimate(rgb, depth, np.zeros(4), np.zeros(4))
+    res = pipe.run(rgb, depth, np.zeros(4), np.zeros(4))
+    x_hat, valid = res.x_hat, res.valid
     assert valid.tolist() == [False, False, True, False]
     assert np.all(np.isnan(x_hat[~valid]))
 
@@ -410,7 +412,7 @@ def test_pipeline_validation():
         PipelineConfig(range_box="half")
     pipe = PerceptionPipeline(config=PipelineConfig(bearing="box"))
     with pytest.raises(ValueError, match=r"rgb must be \[B, H, W, 3\]"):
-        pipe.estimate(np.zeros((72, 96, 3), np.uint8), np.zeros((72, 96)), [0.0], [0.0])
+        pipe.run(np.zeros((72, 96, 3), np.uint8), np.zeros((72, 96)), [0.0], [0.0])
 
 
 def test_fit_recovers_known_surrogate_parameters():

@@ -276,14 +276,28 @@ def _moved(old: np.ndarray, new: np.ndarray, rtol: float) -> bool:
 
 
 def find_calibration(
-    run: RunFn,
+    run: RunFn, fit: FitFn, initial: Any, seed_blocks: Sequence[Sequence[int]], **options: Any
+) -> FindResult:
+    """:func:`find_steps` run to its end by ``run(calibration, seeds) -> runs``.
+
+    Args:
+        run: Runs the loop under a calibration on a block of seeds.
+        fit, initial, seed_blocks, options: As for :func:`find_steps` (``update``, ``rtol``).
+
+    Returns:
+        A :class:`FindResult`.
+    """
+    return drive(find_steps(fit, initial, seed_blocks, **options), run)
+
+
+def find_steps(
     fit: FitFn,
     initial: Any,
     seed_blocks: Sequence[Sequence[int]],
     *,
     update: str = "monotone",
     rtol: float = 0.02,
-) -> FindResult:
+) -> Steps:
     """Iterate "run the loop under the current calibration on fresh seeds, refit".
 
     Iteration k runs the loop under the current calibration on ``seed_blocks[k]`` and fits
@@ -298,8 +312,12 @@ def find_calibration(
     of its value (and none turns finite or infinite), or after ``len(seed_blocks)``
     iterations.
 
+    A generator: it yields each run it needs as ``(calibration, seeds)``, is sent the runs,
+    and returns the :class:`FindResult`; :func:`drive` runs it with one ``run`` function
+    (:func:`find_calibration`), a runner may batch the steps of several procedures. The
+    arguments are checked when it is called.
+
     Args:
-        run: ``run(calibration, seeds) -> runs``.
         fit: ``fit(runs) -> calibration`` of the same kind as ``initial``.
         initial: The starting calibration (e.g. fitted on another loop's runs), or a list
             of them, one per follower.
@@ -308,23 +326,8 @@ def find_calibration(
         rtol: The relative tolerance of "stopped moving", >= 0.
 
     Returns:
-        A :class:`FindResult`.
+        The steps (a generator) of the procedure.
     """
-    return drive(find_steps(fit, initial, seed_blocks, update=update, rtol=rtol), run)
-
-
-def find_steps(
-    fit: FitFn,
-    initial: Any,
-    seed_blocks: Sequence[Sequence[int]],
-    *,
-    update: str = "monotone",
-    rtol: float = 0.02,
-) -> Steps:
-    """:func:`find_calibration` as steps: a generator that yields each run it needs as
-    ``(calibration, seeds)``, is sent the runs, and returns the :class:`FindResult`
-    (driven by :func:`drive`, or by a runner that batches the steps of several procedures).
-    The arguments are checked when it is called."""
     if update not in ("monotone", "naive"):
         raise ValueError(f"update must be 'monotone' or 'naive', got {update!r}")
     if isinstance(rtol, bool) or not isinstance(rtol, numbers.Real) or not rtol >= 0:
@@ -444,7 +447,22 @@ def _spent(confidence: float, weights: Sequence[float] | None, steps: int) -> li
 
 
 def certify_inflations(
-    run: RunFn,
+    run: RunFn, calibration: Any, seed_blocks: Sequence[Sequence[int]], **options: Any
+) -> InflationSearch:
+    """:func:`certify_steps` run to its end by ``run(calibration, seeds) -> runs``.
+
+    Args:
+        run: Runs the loop under a calibration on a block of seeds.
+        calibration, seed_blocks, options: As for :func:`certify_steps` (``inflations``,
+            ``confidence``, ``spending``, ``score``, ``method``).
+
+    Returns:
+        An :class:`InflationSearch`.
+    """
+    return drive(certify_steps(calibration, seed_blocks, **options), run)
+
+
+def certify_steps(
     calibration: Any,
     seed_blocks: Sequence[Sequence[int]],
     *,
@@ -453,7 +471,7 @@ def certify_inflations(
     spending: Sequence[float] | None = None,
     score: Score | None = None,
     method: str | None = None,
-) -> InflationSearch:
+) -> Steps:
     """Certify ``calibration`` on fresh runs, inflating it along a fixed sequence until certified.
 
     Step j (1-based) runs the loop under ``inflate(calibration, inflations[j - 1])`` on
@@ -473,8 +491,9 @@ def certify_inflations(
     the first success without spending would test J times at alpha each, and an invalid
     shield would pass with probability up to ``1 - (1 - alpha)^J``.
 
+    Steps as for :func:`find_steps`; :func:`certify_inflations` drives them.
+
     Args:
-        run: ``run(calibration, seeds) -> runs``.
         calibration: The calibration to certify (fixed before these runs), or a list of
             them, one per follower.
         seed_blocks: One block of fresh seeds per inflation step (exactly J blocks).
@@ -486,30 +505,9 @@ def certify_inflations(
         method: The shield's method name, for the record.
 
     Returns:
-        An :class:`InflationSearch`; ``summary()`` says which step, or "not certified
-        within the budget".
+        The steps; they return an :class:`InflationSearch` (``summary()`` says which step,
+        or "not certified within the budget").
     """
-    return drive(
-        certify_steps(
-            calibration, seed_blocks, inflations=inflations, confidence=confidence,
-            spending=spending, score=score, method=method,
-        ),
-        run,
-    )  # fmt: skip
-
-
-def certify_steps(
-    calibration: Any,
-    seed_blocks: Sequence[Sequence[int]],
-    *,
-    inflations: Sequence[float] = DEFAULT_INFLATIONS,
-    confidence: float = 0.95,
-    spending: Sequence[float] | None = None,
-    score: Score | None = None,
-    method: str | None = None,
-) -> Steps:
-    """:func:`certify_inflations` as steps (see :func:`find_steps`); returns the
-    :class:`InflationSearch`. The arguments are checked when it is called."""
     plan = _certify_plan(inflations, seed_blocks, confidence, spending)
     found, multi = _agents(calibration, "calibration")
     return _certify_steps(found, multi, *plan, confidence, score, method)
@@ -607,46 +605,18 @@ def certified_calibration(
     initial: Any,
     find_seeds: Sequence[Sequence[int]],
     certify_seeds: Sequence[Sequence[int]],
-    *,
-    rank: str = "pac",
-    pac_confidence: float = 0.95,
-    update: str = "monotone",
-    rtol: float = 0.02,
-    inflations: Sequence[float] = DEFAULT_INFLATIONS,
-    confidence: float = 0.95,
-    spending: Sequence[float] | None = None,
-    score: Score | None = None,
-    method: str | None = None,
+    **options: Any,
 ) -> CertifiedCalibration:
-    """Find a fixed-point calibration in its own loop, then certify it along inflations.
-
-    :func:`find_calibration` on ``find_seeds`` (its fits through :func:`pac_calibration` at
-    ``pac_confidence`` when ``rank="pac"``), then :func:`certify_inflations` on
-    ``certify_seeds``. The certificate's validity needs only that ``certify_seeds`` are
-    fresh (checked: no seed in both); the find stage may use any data.
+    """:func:`certified_steps` run to its end by ``run(calibration, seeds) -> runs``.
 
     Args:
-        run, fit, initial, update, rtol: As for :func:`find_calibration`.
-        find_seeds: One block of seeds per find iteration (K, the most iterations).
-        certify_seeds: One block per inflation step.
-        rank: ``"pac"`` (the default) or ``"marginal"`` (the fits' own rank). At a fixed
-            point the marginal rank leaves the exceedance rate at delta_r, so its
-            certificate almost always fails until inflated; the PAC rank reached it in
-            fewer inflation steps at no larger certified margins (docs/conventions.md §11).
-        pac_confidence: The PAC rank's confidence 1 - alpha'.
-        inflations, confidence, spending, score, method: As for :func:`certify_inflations`.
+        run: Runs the loop under a calibration on a block of seeds.
+        fit, initial, find_seeds, certify_seeds, options: As for :func:`certified_steps`.
 
     Returns:
         A :class:`CertifiedCalibration`.
     """
-    return drive(
-        certified_steps(
-            fit, initial, find_seeds, certify_seeds, rank=rank, pac_confidence=pac_confidence,
-            update=update, rtol=rtol, inflations=inflations, confidence=confidence,
-            spending=spending, score=score, method=method,
-        ),
-        run,
-    )  # fmt: skip
+    return drive(certified_steps(fit, initial, find_seeds, certify_seeds, **options), run)
 
 
 def certified_steps(
@@ -665,9 +635,31 @@ def certified_steps(
     score: Score | None = None,
     method: str | None = None,
 ) -> Steps:
-    """:func:`certified_calibration` as steps (see :func:`find_steps`): the find stage's
-    runs, then the certify stage's; returns the :class:`CertifiedCalibration`. The arguments
-    of both stages are checked when it is called, before any run."""
+    """Find a fixed-point calibration in its own loop, then certify it along inflations.
+
+    :func:`find_calibration` on ``find_seeds`` (its fits through :func:`pac_calibration` at
+    ``pac_confidence`` when ``rank="pac"``), then :func:`certify_inflations` on
+    ``certify_seeds``. The certificate's validity needs only that ``certify_seeds`` are
+    fresh (checked: no seed in both); the find stage may use any data.
+
+    Steps as for :func:`find_steps` (the find stage's runs, then the certify stage's);
+    :func:`certified_calibration` drives them. The arguments of both stages are checked when
+    it is called, before any run.
+
+    Args:
+        fit, initial, update, rtol: As for :func:`find_steps`.
+        find_seeds: One block of seeds per find iteration (K, the most iterations).
+        certify_seeds: One block per inflation step.
+        rank: ``"pac"`` (the default) or ``"marginal"`` (the fits' own rank). At a fixed
+            point the marginal rank leaves the exceedance rate at delta_r, so its
+            certificate almost always fails until inflated; the PAC rank reached it in
+            fewer inflation steps at no larger certified margins (docs/conventions.md §11).
+        pac_confidence: The PAC rank's confidence 1 - alpha'.
+        inflations, confidence, spending, score, method: As for :func:`certify_steps`.
+
+    Returns:
+        The steps; they return a :class:`CertifiedCalibration`.
+    """
     if rank not in ("marginal", "pac"):
         raise ValueError(f"rank must be 'marginal' or 'pac', got {rank!r}")
     check_seed_blocks([*find_seeds, *certify_seeds], "find_seeds + certify_seeds")

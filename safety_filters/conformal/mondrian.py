@@ -1209,16 +1209,13 @@ class PerBarrierMondrianCP(_MondrianCP):
         """Build a calibration from known normalised quantiles and scales; warns like :meth:`fit`.
 
         Args:
-            thresholds: ``[R - 1]`` thresholds.
-            miscoverage: ``[R]`` per-group delta_r or one float.
             quantiles: ``[R]`` q_hat_r >= 0 of the normalised score, +inf allowed.
             scales: ``[R, n_b]`` positive finite scales; the margins are
                 ``scales * quantiles[:, None]`` (scales of ones give the margins directly).
-            buffer: eps of eq:smooth_margin.
             counts: Optional ``[R]`` calibration-half counts n_r.
             scale_counts: Optional ``[R]`` scale-half counts.
-            source: Optional JSON-serialisable provenance.
-            world: Optional world fingerprint, as for :meth:`fit`.
+            thresholds, miscoverage, buffer, source, world: As for
+                :meth:`RiskAwareMondrianCP.from_quantiles`.
         """
         cp = cls(thresholds, miscoverage, buffer)
         q = _check_quantiles(quantiles, cp.n_groups)

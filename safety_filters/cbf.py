@@ -1,18 +1,42 @@
 """The conformal CBF constraints: the control-affine model they need, the barriers' Lie
-derivatives and the QP rows of the tightened barriers (eq:ccbf-qp; assembly, no solving).
+derivatives and the QP rows of the tightened barriers (eq:ccbf-qp), assembled alone
+(:func:`cbf_constraints`) or with their exact solution in one compiled pass
+(:func:`solve_cbf_qp`, the shield's common case).
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Protocol, runtime_checkable
 
 import numpy as np
 
 from safety_filters.conformal import MarginSource
-from safety_filters.jit import jit
+from safety_filters.jit import jit, row_jit
+from safety_filters.qp.exact import DET_TOL, solve_row
+from safety_filters.qp.prepare import (
+    ACTIVE_TOL,
+    TOL,
+    QPResult,
+    finish_row,
+    offset_cap,
+    row_norm,
+    squares_norm,
+    unit_row,
+)
 
-__all__ = ["CBFConstraints", "ControlAffineModel", "cbf_constraints", "lie_derivatives"]
+__all__ = [
+    "CBFConstraints",
+    "ControlAffineModel",
+    "cbf_constraints",
+    "intervention_row",
+    "lie_derivatives",
+    "solve_cbf_qp",
+    "tighten_row",
+]
+
+_BLOCK = 128  # instances per block of solve_cbf_qp's kernel (its scratch stays in L1)
 
 
 @runtime_checkable
@@ -125,34 +149,97 @@ def cbf_constraints(
     Returns:
         The constraint data; where q~ is infinite, ``h_tilde`` is -inf and ``b`` is +inf.
     """
-    h = np.ascontiguousarray(model.barriers(x_hat), dtype=float)
-    lf_h, lg_h = lie_derivatives(model, x_hat, u_lead)
-    bsz, n_b = h.shape
-    argmin = np.empty(bsz, dtype=np.intp)
-    risk = np.empty(bsz)
-    _risk_rows(h, argmin, risk)
-    q, dq = margin.margin(risk)
-    q = np.asarray(q, dtype=float)
-    dq = np.asarray(dq, dtype=float)
-    lip = np.ascontiguousarray(np.broadcast_to(np.asarray(model.lipschitz, dtype=float), (n_b,)))
-    gamma = np.ascontiguousarray(np.broadcast_to(np.asarray(cbf_gain, dtype=float), (n_b,)))
-    lg_h = np.ascontiguousarray(lg_h, dtype=float)
-    h_tilde = np.empty_like(h)
-    lf = np.empty_like(h)
-    lg = np.empty(lg_h.shape)
-    b = np.empty_like(h)
-    # A scalar margin is the one column of every barrier.
-    q_cols, dq_cols = (q, dq) if q.ndim == 2 else (q[:, None], dq[:, None])
-    _tighten_rows(
-        h, np.ascontiguousarray(lf_h, dtype=float), lg_h, argmin,
-        np.ascontiguousarray(q_cols), np.ascontiguousarray(dq_cols), lip, gamma,
-        h_tilde, lf, lg, b,
+    terms = _Terms(model, x_hat, u_lead, margin, cbf_gain)
+    _tighten_rows(*terms.inputs, *terms.outputs)
+    return terms.constraints()
+
+
+def solve_cbf_qp(
+    model: ControlAffineModel,
+    x_hat: np.ndarray,
+    u_lead: np.ndarray,
+    margin: MarginSource,
+    cbf_gain: float | np.ndarray,
+    u_nom: np.ndarray,
+    u_min: np.ndarray,
+    u_max: np.ndarray,
+) -> tuple[CBFConstraints, QPResult, np.ndarray]:
+    """The conformal CBF constraints and their exact QP solution in one compiled pass.
+
+    The same numbers, bit for bit, as :func:`cbf_constraints` followed by
+    :func:`~safety_filters.qp.solve_qp` on the exact backend with its default tolerances;
+    each formula is the one those use (:func:`tighten_row`, the row functions of
+    :mod:`safety_filters.qp`). Instances whose margin is infinite are solved too, on their
+    infinite rows; the caller discards them.
+
+    Args:
+        model, x_hat, u_lead, margin, cbf_gain: As for :func:`cbf_constraints`.
+        u_nom: ``[B, 2]`` nominal inputs (finite).
+        u_min: ``[2]`` lower corner of the box shared by the batch (finite).
+        u_max: ``[2]`` upper corner (finite, ``>= u_min``); the box is not checked.
+
+    Returns:
+        ``(constraints, result, intervention)``: the constraint data, the
+        :class:`~safety_filters.qp.QPResult` and ``|u - u_nom|`` ``[B]``.
+    """
+    terms = _Terms(model, x_hat, u_lead, margin, cbf_gain)
+    lo = np.asarray(u_min, dtype=float)
+    hi = np.asarray(u_max, dtype=float)
+    bsz, n_b = terms.h.shape
+    scale = 1.0 + max(map(abs, lo.tolist() + hi.tolist()))
+    u = np.empty((bsz, 2))
+    feasible = np.empty(bsz, dtype=bool)
+    best = np.empty(bsz, dtype=np.intp)
+    active = np.empty((bsz, n_b), dtype=bool)
+    intervention = np.empty(bsz)
+    _solve_cbf_rows(
+        *terms.inputs, *terms.outputs, u_nom, lo[0], lo[1], hi[0], hi[1], scale, TOL,
+        ACTIVE_TOL, DET_TOL, u, feasible, best, active, intervention,
     )  # fmt: skip
-    if q.ndim == 2:
-        q_barrier, q = q, q.max(axis=-1)
-    else:
-        q_barrier = np.broadcast_to(q[:, None], h.shape)
-    return CBFConstraints(lg, b, h, h_tilde, lf, q, dq, risk, argmin, q_barrier)
+    info = {"backend": "exact", "iterations": None, "status": None, "candidate": best}
+    return terms.constraints(), QPResult(u, feasible, active, info), intervention
+
+
+class _Terms:
+    """The barriers, Lie derivatives, risk and margin of a batch, and the arrays of the
+    tightened rows (filled by a kernel): what :func:`cbf_constraints` and
+    :func:`solve_cbf_qp` share."""
+
+    def __init__(self, model, x_hat, u_lead, margin, cbf_gain) -> None:
+        h = np.ascontiguousarray(model.barriers(x_hat), dtype=float)
+        lf_h, lg_h = lie_derivatives(model, x_hat, u_lead)
+        bsz, n_b = h.shape
+        argmin = np.empty(bsz, dtype=np.intp)
+        risk = np.empty(bsz)
+        _risk_rows(h, argmin, risk)
+        q, dq = margin.margin(risk)
+        q = np.asarray(q, dtype=float)
+        dq = np.asarray(dq, dtype=float)
+        lip = np.ascontiguousarray(
+            np.broadcast_to(np.asarray(model.lipschitz, dtype=float), (n_b,))
+        )
+        gamma = np.ascontiguousarray(np.broadcast_to(np.asarray(cbf_gain, dtype=float), (n_b,)))
+        lg_h = np.ascontiguousarray(lg_h, dtype=float)
+        # A scalar margin is the one column of every barrier.
+        q_cols, dq_cols = (q, dq) if q.ndim == 2 else (q[:, None], dq[:, None])
+        self.inputs = (
+            h, np.ascontiguousarray(lf_h, dtype=float), lg_h, argmin,
+            np.ascontiguousarray(q_cols), np.ascontiguousarray(dq_cols), lip, gamma,
+        )  # fmt: skip
+        # h_tilde, lf, lg, b
+        self.outputs = (np.empty_like(h), np.empty_like(h), np.empty(lg_h.shape), np.empty_like(h))
+        self.h, self.q, self.dq, self.risk, self.argmin = h, q, dq, risk, argmin
+
+    def constraints(self) -> CBFConstraints:
+        h_tilde, lf, lg, b = self.outputs
+        q = self.q
+        if q.ndim == 2:
+            q_barrier, q = q, q.max(axis=-1)
+        else:
+            q_barrier = np.broadcast_to(q[:, None], self.h.shape)
+        return CBFConstraints(
+            lg, b, self.h, h_tilde, lf, q, self.dq, self.risk, self.argmin, q_barrier
+        )
 
 
 @jit
@@ -170,28 +257,110 @@ def _risk_rows(h: np.ndarray, argmin: np.ndarray, risk: np.ndarray) -> None:
         risk[r] = h[r, best]
 
 
-@jit
-def _tighten_rows(h, lf_h, lg_h, argmin, q, dq, lip, gamma, h_tilde, lf, lg, b) -> None:
-    """The rows of the tightened barriers h~_l = h_l - L_l q~_l with the q~' term through
-    l*; a row whose margins are not all finite gets h~ = -inf and b = +inf."""
+@row_jit
+def tighten_row(h, lf_h, lg_h, argmin, q, dq, lip, gamma, r, h_tilde, lf, lg, b) -> None:
+    """Row ``r`` of the tightened barriers h~_l = h_l - L_l q~_l with the q~' term through
+    l* (``argmin[r]``), written to ``h_tilde[r], lf[r], lg[r], b[r]``; a row whose margins
+    are not all finite gets h~ = -inf and b = +inf. ``q, dq``: ``[B, 1]`` (one margin) or
+    ``[B, n_b]``."""
     n_b, m = lg_h.shape[1], lg_h.shape[2]
     per_barrier = q.shape[1] > 1
-    for r in range(h.shape[0]):
-        finite = True
-        for l in range(q.shape[1]):
-            finite = finite and np.isfinite(q[r, l])
-        star = argmin[r]
+    finite = True
+    for l in range(q.shape[1]):
+        finite = finite and np.isfinite(q[r, l])
+    star = argmin[r]
+    lf_star = lf_h[r, star]
+    for l in range(n_b):
+        col = l if per_barrier else 0
+        q_f = q[r, col] if finite else 0.0
+        coef = lip[l] * (dq[r, col] if finite else 0.0)
+        tight = h[r, l] - lip[l] * q_f
+        lf_l = lf_h[r, l] - coef * lf_star
+        lf[r, l] = lf_l
+        if finite:
+            h_tilde[r, l] = tight
+            b[r, l] = -(lf_l + gamma[l] * tight)
+        else:
+            h_tilde[r, l] = -np.inf
+            b[r, l] = np.inf
+    # L_g h~ column by column: l*'s entry is read once per column, before any is written.
+    for k in range(m):
+        lg_star = lg_h[r, star, k]
         for l in range(n_b):
             col = l if per_barrier else 0
-            q_f = q[r, col] if finite else 0.0
             coef = lip[l] * (dq[r, col] if finite else 0.0)
-            tight = h[r, l] - lip[l] * q_f
-            lf[r, l] = lf_h[r, l] - coef * lf_h[r, star]
-            for k in range(m):
-                lg[r, l, k] = lg_h[r, l, k] - coef * lg_h[r, star, k]
-            if finite:
-                h_tilde[r, l] = tight
-                b[r, l] = -(lf[r, l] + gamma[l] * tight)
-            else:
-                h_tilde[r, l] = -np.inf
-                b[r, l] = np.inf
+            lg[r, l, k] = lg_h[r, l, k] - coef * lg_star
+
+
+@jit
+def _tighten_rows(h, lf_h, lg_h, argmin, q, dq, lip, gamma, h_tilde, lf, lg, b) -> None:
+    for r in range(h.shape[0]):
+        tighten_row(h, lf_h, lg_h, argmin, q, dq, lip, gamma, r, h_tilde, lf, lg, b)
+
+
+@jit
+def _solve_cbf_rows(
+    h, lf_h, lg_h, argmin, q, dq, lip, gamma, h_tilde, lf, lg, b, u_nom, lox, loy, hix, hiy,
+    s, tol, active_tol, det_tol, u, feasible, best, active, intervention,
+):  # fmt: skip
+    """Tighten, normalise, solve and finish each instance (what _tighten_rows and the exact
+    solver's kernel do one after the other), block by block: the normalisation, with its
+    divisions and square roots, runs over a block's rows at once in vector code."""
+    batch, n_b = h.shape
+    cap = offset_cap(s)
+    # Scratch of one block, barrier-major: entry i * _BLOCK + t is barrier i of instance t.
+    size = n_b * _BLOCK
+    ax, ay, bound = np.empty(size), np.empty(size), np.empty(size)
+    nxs, nys, cs = np.empty(size), np.empty(size), np.empty(size)
+    zeros, holds = np.empty(size, dtype=np.bool_), np.empty(size, dtype=np.bool_)
+    exact = np.empty(size, dtype=np.bool_)
+    nx, ny, c, shift = np.empty(n_b), np.empty(n_b), np.empty(n_b), np.empty(n_b)
+    zero = np.empty(n_b, dtype=np.bool_)
+    for k0 in range(0, batch, _BLOCK):
+        n = min(_BLOCK, batch - k0)
+        for t in range(n):
+            tighten_row(h, lf_h, lg_h, argmin, q, dq, lip, gamma, k0 + t, h_tilde, lf, lg, b)
+            for i in range(n_b):
+                j = i * _BLOCK + t
+                ax[j], ay[j], bound[j] = lg[k0 + t, i, 0], lg[k0 + t, i, 1], b[k0 + t, i]
+        for i in range(n_b):
+            base = i * _BLOCK
+            for t in range(n):
+                j = base + t
+                norm, exact[j] = squares_norm(ax[j], ay[j])
+                nxs[j], nys[j], cs[j], zeros[j], holds[j] = unit_row(
+                    ax[j], ay[j], bound[j], norm, cap, tol
+                )
+        for i in range(n_b):
+            for j in range(i * _BLOCK, i * _BLOCK + n):
+                if not exact[j]:  # squares that could overflow: the norm that avoids them
+                    nxs[j], nys[j], cs[j], zeros[j], holds[j] = unit_row(
+                        ax[j], ay[j], bound[j], row_norm(ax[j], ay[j]), cap, tol
+                    )
+        for t in range(n):
+            r = k0 + t
+            zero_ok = True
+            for i in range(n_b):
+                j = i * _BLOCK + t
+                nx[i], ny[i], c[i], zero[i] = nxs[j], nys[j], cs[j], zeros[j]
+                zero_ok = zero_ok and holds[j]
+            ux, uy = u_nom[r, 0], u_nom[r, 1]
+            x, y, cand = solve_row(ux, uy, lox, loy, hix, hiy, nx, ny, c, s, tol, det_tol, shift)
+            feasible[r] = cand >= 0 and zero_ok
+            best[r] = cand if feasible[r] else -1
+            x, y = finish_row(
+                x, y, feasible[r], ux, uy, lox, loy, hix, hiy, nx, ny, c, s, zero, b, r,
+                active_tol, active,
+            )  # fmt: skip
+            u[r, 0], u[r, 1] = x, y
+            intervention[r] = intervention_row(u, u_nom, r)
+
+
+@row_jit
+def intervention_row(u, u_nom, r) -> float:
+    """``|u[r] - u_nom[r]|``, the intervention of instance ``r``."""
+    total = 0.0
+    for k in range(u.shape[1]):
+        d = u[r, k] - u_nom[r, k]
+        total += d * d
+    return math.sqrt(total)

@@ -1,4 +1,4 @@
-"""The decorator of safety_filters' compiled kernels (numba, cached on disk).
+"""The decorators of safety_filters' compiled kernels (numba, cached on disk).
 
 Floats follow numpy's error model (a division by zero gives inf or NaN, never an exception)
 and numpy's arithmetic (no fast-math contraction), so a kernel computes what the same numpy
@@ -9,7 +9,12 @@ from __future__ import annotations
 
 import numba
 
-__all__ = ["jit"]
+__all__ = ["jit", "row_jit"]
 
 #: The decorator of every kernel of safety_filters.
 jit = numba.njit(cache=True, error_model="numpy", nogil=True)
+
+#: The decorator of a row function (whole arrays and an instance index, called by kernels
+#: once per instance): numba inlines it into each caller, since a call that passes many
+#: arrays costs more than a row's arithmetic and LLVM does not inline it.
+row_jit = numba.njit(cache=True, error_model="numpy", nogil=True, inline="always")

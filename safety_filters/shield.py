@@ -15,8 +15,14 @@ from typing import Any
 
 import numpy as np
 
-from safety_filters.cbf import ControlAffineModel, cbf_constraints
+from safety_filters.cbf import (
+    ControlAffineModel,
+    cbf_constraints,
+    intervention_row,
+    solve_cbf_qp,
+)
 from safety_filters.conformal import MarginSource, ZeroMargin, check_compatible
+from safety_filters.jit import jit
 from safety_filters.qp import QPResult, available_backends, make_backend, solve_qp
 
 __all__ = [
@@ -330,8 +336,15 @@ class ConformalCBFShield:
         else:
             xs, un, ul = x_hat, u_nom, u_lead
         source = self.margin if margin is None else _check_margin(margin)
+        qp, intervention = None, None
         with np.errstate(all="ignore"):
-            con = cbf_constraints(self.model, xs, ul, source, self.cbf_gain)
+            if self.backend == "exact" and not self._validate_qp:
+                # Assembly and the exact QP in one pass over the instances.
+                con, qp, intervention = solve_cbf_qp(
+                    self.model, xs, ul, source, self.cbf_gain, un, self.u_min, self.u_max
+                )
+            else:
+                con = cbf_constraints(self.model, xs, ul, source, self.cbf_gain)
         no_cert = ~np.isfinite(con.q_tilde) & ~bad
         # A finite margin with non-finite QP data (e.g. L_hat = 0 in a 1/L term) is bad input.
         if not _all_finite(con.A, con.b):
@@ -342,13 +355,14 @@ class ConformalCBFShield:
 
         if solvable.all():
             # The common case: every instance goes to the QP and its arrays are the result.
-            res = self._solve(un, con.A, con.b)
+            res = self._solve(un, con.A, con.b) if qp is None else qp
             u, feasible, active = res.u, res.feasible, res.active
             relaxation = np.zeros(bsz)
             fallback = np.full(bsz, _NONE)
             action = np.full(bsz, _A_NONE)
             if not feasible.all():
                 u, feasible, active = u.copy(), feasible.copy(), active.copy()
+                intervention = None
                 fallback[~res.feasible] = _INFEASIBLE
                 fb.apply(np.flatnonzero(~res.feasible), "infeasible", u, active, relaxation,
                          action)  # fmt: skip
@@ -359,9 +373,13 @@ class ConformalCBFShield:
             relaxation = np.zeros(bsz)
             fallback = np.full(bsz, _NONE)
             action = np.full(bsz, _A_NONE)
+            intervention = None
             if solvable.any():
                 idx = np.flatnonzero(solvable)
-                res = self._solve(un[idx], con.A[idx], con.b[idx])
+                if qp is None:
+                    res = self._solve(un[idx], con.A[idx], con.b[idx])
+                else:  # every row is solved already; a row's solution is its own
+                    res = QPResult(qp.u[idx], qp.feasible[idx], qp.active[idx], qp.info)
                 u[idx] = res.u
                 feasible[idx] = res.feasible
                 active[idx] = res.active
@@ -383,12 +401,9 @@ class ConformalCBFShield:
             groups[~bad] = group_fn(con.risk[~bad])
         else:
             groups = np.asarray(group_fn(con.risk)).astype(int, copy=False)
-        du = u - un
-        intervention = (
-            np.sqrt(du[:, 0] * du[:, 0] + du[:, 1] * du[:, 1])
-            if m == 2
-            else (np.linalg.norm(du, axis=-1))
-        )
+        if intervention is None:
+            intervention = np.empty(bsz)
+            _interventions(u, un, intervention)
         q_row, q_barrier, risk, h_tilde = con.q_tilde, con.q_barrier, con.risk, con.h_tilde
         if any_bad:
             q_row = np.where(bad, np.nan, q_row)
@@ -614,6 +629,13 @@ def _all_finite(*arrays: np.ndarray) -> bool:
     """
     with np.errstate(over="ignore", invalid="ignore"):
         return bool(np.isfinite(sum(float(a.sum()) for a in arrays)))
+
+
+@jit
+def _interventions(u: np.ndarray, u_nom: np.ndarray, out: np.ndarray) -> None:
+    """``out = |u - u_nom|`` per row."""
+    for r in range(u.shape[0]):
+        out[r] = intervention_row(u, u_nom, r)
 
 
 def _safe_state(x: np.ndarray) -> np.ndarray:

@@ -6,16 +6,18 @@ from typing import Any
 
 import numpy as np
 
-from safety_filters.jit import jit
+from safety_filters.jit import jit, row_jit
 from safety_filters.qp.prepare import QPData, QPResult, checked_batch, finish_row, normalise_row
 
-__all__ = ["solve_exact", "solve_prepared"]
+__all__ = ["DET_TOL", "solve_exact", "solve_prepared", "solve_row"]
 
 _AXIS_EPS = 1e-12  # |direction component| below this: the line is parallel to that box axis
+#: The default ``det_tol`` of the exact solver (see :func:`solve_prepared`).
+DET_TOL = 1e-12
 
 
 def solve_prepared(
-    data: QPData, *, det_tol: float = 1e-12
+    data: QPData, *, det_tol: float = DET_TOL
 ) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
     """Exact enumeration on prepared data.
 
@@ -88,8 +90,8 @@ def _line_point(ux, uy, nx, ny, c, lox, loy, hix, hiy):
     return px + t * dx, py + t * dy
 
 
-@jit
-def _solve_row(ux, uy, lox, loy, hix, hiy, nx, ny, c, s, tol, det_tol, shift):
+@row_jit
+def solve_row(ux, uy, lox, loy, hix, hiy, nx, ny, c, s, tol, det_tol, shift):
     """One instance's ``(x, y, candidate)`` from its normalised rows ``nx, ny, c [m]``;
     candidate −1 if no candidate is feasible (``shift [m]`` is scratch space)."""
     m = c.shape[0]
@@ -133,7 +135,7 @@ def _solve_rows(u_nom, lo, hi, normals, offsets, scale, zero_ok, tol, det_tol, u
         j = 0 if shared_box else k
         for i in range(m):
             nx[i], ny[i], c[i] = normals[0, k, i], normals[1, k, i], offsets[k, i]
-        u[k, 0], u[k, 1], cand = _solve_row(
+        u[k, 0], u[k, 1], cand = solve_row(
             u_nom[k, 0], u_nom[k, 1], lo[j, 0], lo[j, 1], hi[j, 0], hi[j, 1], nx, ny, c,
             scale[k], tol, det_tol, shift,
         )  # fmt: skip
@@ -154,7 +156,7 @@ def _exact_rows(u_nom, A, b, lo, hi, scale, tol, active_tol, det_tol, u, feasibl
         lox, loy, hix, hiy = lo[j, 0], lo[j, 1], hi[j, 0], hi[j, 1]
         ux, uy, s = u_nom[k, 0], u_nom[k, 1], scale[k]
         zero_ok = normalise_row(A, b, k, s, tol, nx, ny, c, zero)
-        x, y, cand = _solve_row(ux, uy, lox, loy, hix, hiy, nx, ny, c, s, tol, det_tol, shift)
+        x, y, cand = solve_row(ux, uy, lox, loy, hix, hiy, nx, ny, c, s, tol, det_tol, shift)
         feasible[k] = cand >= 0 and zero_ok
         best[k] = cand if feasible[k] else -1
         u[k, 0], u[k, 1] = finish_row(
@@ -173,7 +175,7 @@ def solve_exact(
     tol: float,
     active_tol: float,
     validate: bool,
-    det_tol: float = 1e-12,
+    det_tol: float = DET_TOL,
 ) -> QPResult:
     """:func:`~safety_filters.qp.solve_qp` on the exact backend: the same checks, numbers
     and result as :func:`~safety_filters.qp.prepare_qp`, :func:`solve_prepared` and

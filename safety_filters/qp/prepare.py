@@ -15,9 +15,11 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from safety_filters.jit import jit
+from safety_filters.jit import jit, row_jit
 
 __all__ = [
+    "ACTIVE_TOL",
+    "TOL",
     "QPData",
     "QPResult",
     "checked_batch",
@@ -25,10 +27,18 @@ __all__ = [
     "finish",
     "finish_row",
     "normalise_row",
+    "offset_cap",
     "prepare_qp",
+    "row_norm",
+    "squares_norm",
+    "unit_row",
 ]
 
 _OFFSET_CLIP = 10.0  # normalised offsets are clipped to ±_OFFSET_CLIP · s (see the package doc)
+#: The default relative feasibility tolerance of every backend (``tol`` of :func:`prepare_qp`).
+TOL = 1e-9
+#: The default relative tolerance of the active set (``active_tol`` of ``solve_qp``).
+ACTIVE_TOL = 1e-6
 
 
 class QPResult(NamedTuple):
@@ -240,7 +250,7 @@ def prepare_qp(
     u_min: np.ndarray,
     u_max: np.ndarray,
     *,
-    tol: float = 1e-9,
+    tol: float = TOL,
     validate: bool = True,
 ) -> QPData:
     """Validate a QP batch and normalise its rows (QP data assembly, apart from solving).
@@ -294,13 +304,32 @@ def prepare_qp(
 
 
 @jit
-def _norm(ax: float, ay: float) -> float:
-    """``‖(ax, ay)‖``: the square root of the sum of squares, or ``math.hypot`` (a library
-    call many times slower) where the squares could overflow or underflow."""
+def squares_norm(ax: float, ay: float) -> tuple[float, bool]:
+    """``‖(ax, ay)‖`` as the square root of the sum of squares, and whether that is exact
+    (False where the squares could overflow or underflow; :func:`row_norm` then calls
+    ``math.hypot``). Branch-free, so a loop of it over many rows compiles to vector code."""
     big = max(abs(ax), abs(ay))
-    if 1e-150 < big < 1e150:
-        return math.sqrt(ax * ax + ay * ay)
-    return math.hypot(ax, ay)
+    return math.sqrt(ax * ax + ay * ay), 1e-150 < big < 1e150
+
+
+@jit
+def row_norm(ax: float, ay: float) -> float:
+    """``‖(ax, ay)‖``: :func:`squares_norm`, or ``math.hypot`` (a library call many times
+    slower) where the squares could overflow or underflow."""
+    norm, exact = squares_norm(ax, ay)
+    return norm if exact else math.hypot(ax, ay)
+
+
+@jit
+def unit_row(ax: float, ay: float, bound: float, norm: float, cap: float, tol: float):
+    """One row ``a · u ≥ bound`` with ``‖a‖ = norm``, normalised: ``(nx, ny, c, zero, holds)``,
+    the unit normal, the offset clipped to ``±cap``, whether the row is zero (normal (0, 0),
+    offset −1) and whether it holds as a zero row (``bound ≤ tol``; True for a non-zero row).
+    Branch-free, like :func:`squares_norm`."""
+    zero = norm == 0.0
+    d = 1.0 if zero else norm
+    c = -1.0 if zero else min(max(bound / d, -cap), cap)
+    return ax / d, ay / d, c, zero, not (zero and bound > tol)
 
 
 # The row functions take whole arrays and an instance index: a slice in a kernel costs a
@@ -308,23 +337,23 @@ def _norm(ax: float, ay: float) -> float:
 
 
 @jit
+def offset_cap(s: float) -> float:
+    """The bound ``±cap`` of the normalised offsets of an instance of scale ``s``."""
+    return _OFFSET_CLIP * s
+
+
+@row_jit
 def normalise_row(A, b, k, s, tol, nx, ny, c, zero) -> bool:
     """Instance ``k``'s rows ``A[k] [m, 2]``, ``b[k] [m]``: unit normals ``nx, ny``, offsets
     ``c`` clipped to ``±_OFFSET_CLIP · s`` and the zero rows ``zero`` (normal (0, 0), offset
     −1), written to these ``[m]`` arrays; returns whether every zero row holds
     (``b ≤ tol``)."""
-    cap = _OFFSET_CLIP * s
+    cap = offset_cap(s)
     zero_ok = True
     for i in range(b.shape[1]):
         ax, ay = A[k, i, 0], A[k, i, 1]
-        norm = _norm(ax, ay)
-        zero[i] = norm == 0.0
-        if zero[i]:
-            nx[i], ny[i], c[i] = ax / 1.0, ay / 1.0, -1.0
-            zero_ok = zero_ok and not b[k, i] > tol
-        else:
-            nx[i], ny[i] = ax / norm, ay / norm
-            c[i] = min(max(b[k, i] / norm, -cap), cap)
+        nx[i], ny[i], c[i], zero[i], holds = unit_row(ax, ay, b[k, i], row_norm(ax, ay), cap, tol)
+        zero_ok = zero_ok and holds
     return zero_ok
 
 
@@ -339,7 +368,7 @@ def _normalise_rows(A, b, scale, tol, normals, offsets, zero_rows, zero_ok) -> N
             offsets[k, i], zero_rows[k, i] = c[i], zero[i]
 
 
-@jit
+@row_jit
 def finish_row(x, y, feasible, ux, uy, lox, loy, hix, hiy, nx, ny, c, s, zero, b, k, tol, active):
     """Instance ``k``'s applied ``u``: the raw solution ``(x, y)`` clipped to the box, or
     ``u_nom = (ux, uy)`` clipped if infeasible; its active rows are written to

@@ -11,7 +11,7 @@ from safety_filters.qp.backend import QPBackend
 from safety_filters.qp.cvxpy import CvxpyBackend
 from safety_filters.qp.exact import solve_exact
 from safety_filters.qp.osqp import OSQPBackend
-from safety_filters.qp.prepare import QPResult, finish, prepare_qp
+from safety_filters.qp.prepare import ACTIVE_TOL, TOL, QPResult, finish, prepare_qp
 
 __all__ = ["BACKENDS", "available_backends", "make_backend", "solve_qp"]
 
@@ -68,8 +68,8 @@ def solve_qp(
     u_max: np.ndarray,
     backend: str | QPBackend = "exact",
     *,
-    tol: float = 1e-9,
-    active_tol: float = 1e-6,
+    tol: float = TOL,
+    active_tol: float = ACTIVE_TOL,
     validate: bool = True,
     **opts: Any,
 ) -> QPResult:

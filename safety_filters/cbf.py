@@ -19,9 +19,13 @@ from safety_filters.qp.prepare import (
     ACTIVE_TOL,
     TOL,
     QPResult,
+    clip,
     finish_row,
+    holds_at,
+    is_active,
     offset_cap,
     row_norm,
+    row_shift,
     squares_norm,
     unit_row,
 )
@@ -314,6 +318,7 @@ def _solve_cbf_rows(
     nxs, nys, cs = np.empty(size), np.empty(size), np.empty(size)
     zeros, holds = np.empty(size, dtype=np.bool_), np.empty(size, dtype=np.bool_)
     exact = np.empty(size, dtype=np.bool_)
+    x0, y0, first = np.empty(_BLOCK), np.empty(_BLOCK), np.empty(_BLOCK, dtype=np.bool_)
     nx, ny, c, shift = np.empty(n_b), np.empty(n_b), np.empty(n_b), np.empty(n_b)
     zero = np.empty(n_b, dtype=np.bool_)
     for k0 in range(0, batch, _BLOCK):
@@ -337,21 +342,42 @@ def _solve_cbf_rows(
                     nxs[j], nys[j], cs[j], zeros[j], holds[j] = unit_row(
                         ax[j], ay[j], bound[j], row_norm(ax[j], ay[j]), cap, tol
                     )
+        # Candidate 0 (the box-clipped u_nom) and every zero row's test, over the block.
         for t in range(n):
             r = k0 + t
-            zero_ok = True
-            for i in range(n_b):
-                j = i * _BLOCK + t
-                nx[i], ny[i], c[i], zero[i] = nxs[j], nys[j], cs[j], zeros[j]
-                zero_ok = zero_ok and holds[j]
+            x0[t], y0[t] = clip(u_nom[r, 0], lox, hix), clip(u_nom[r, 1], loy, hiy)
+            first[t] = True
+        for i in range(n_b):
+            base = i * _BLOCK
+            for t in range(n):
+                j = base + t
+                at_0 = holds_at(x0[t], y0[t], nxs[j], nys[j], row_shift(cs[j], s, tol))
+                first[t] = first[t] & at_0 & holds[j]
+        for t in range(n):
+            r = k0 + t
             ux, uy = u_nom[r, 0], u_nom[r, 1]
-            x, y, cand = solve_row(ux, uy, lox, loy, hix, hiy, nx, ny, c, s, tol, det_tol, shift)
-            feasible[r] = cand >= 0 and zero_ok
-            best[r] = cand if feasible[r] else -1
-            x, y = finish_row(
-                x, y, feasible[r], ux, uy, lox, loy, hix, hiy, nx, ny, c, s, zero, b, r,
-                active_tol, active,
-            )  # fmt: skip
+            if first[t]:  # solved by candidate 0 (what solve_row finds first)
+                x, y = x0[t], y0[t]
+                feasible[r], best[r] = True, 0
+                for i in range(n_b):
+                    j = i * _BLOCK + t
+                    active[r, i] = is_active(x, y, nxs[j], nys[j], cs[j], zeros[j], bound[j], s,
+                                             active_tol)  # fmt: skip
+            else:
+                zero_ok = True
+                for i in range(n_b):
+                    j = i * _BLOCK + t
+                    nx[i], ny[i], c[i], zero[i] = nxs[j], nys[j], cs[j], zeros[j]
+                    zero_ok = zero_ok and holds[j]
+                x, y, cand = solve_row(
+                    ux, uy, lox, loy, hix, hiy, nx, ny, c, s, tol, det_tol, shift
+                )
+                feasible[r] = cand >= 0 and zero_ok
+                best[r] = cand if feasible[r] else -1
+                x, y = finish_row(
+                    x, y, feasible[r], ux, uy, lox, loy, hix, hiy, nx, ny, c, s, zero, b, r,
+                    active_tol, active,
+                )  # fmt: skip
             u[r, 0], u[r, 1] = x, y
             intervention[r] = intervention_row(u, u_nom, r)
 

@@ -7,7 +7,16 @@ from typing import Any
 import numpy as np
 
 from safety_filters.jit import jit, row_jit
-from safety_filters.qp.prepare import QPData, QPResult, checked_batch, finish_row, normalise_row
+from safety_filters.qp.prepare import (
+    QPData,
+    QPResult,
+    checked_batch,
+    clip,
+    finish_row,
+    holds_at,
+    normalise_row,
+    row_shift,
+)
 
 __all__ = ["DET_TOL", "solve_exact", "solve_prepared", "solve_row"]
 
@@ -63,7 +72,7 @@ def solve_prepared(
 def _holds(x, y, nx, ny, shift) -> bool:
     """Every half-plane holds at (x, y): ``â_i · u + shift_i ≥ 0``."""
     for i in range(nx.shape[0]):
-        if not x * nx[i] + y * ny[i] + shift[i] >= 0.0:
+        if not holds_at(x, y, nx[i], ny[i], shift[i]):
             return False
     return True
 
@@ -96,10 +105,10 @@ def solve_row(ux, uy, lox, loy, hix, hiy, nx, ny, c, s, tol, det_tol, shift):
     candidate −1 if no candidate is feasible (``shift [m]`` is scratch space)."""
     m = c.shape[0]
     for i in range(m):
-        shift[i] = tol * (s + abs(c[i])) - c[i]
+        shift[i] = row_shift(c[i], s, tol)
     # Candidate 0: no half-plane active, the minimiser over the box alone.
-    x0 = min(max(ux, lox), hix)
-    y0 = min(max(uy, loy), hiy)
+    x0 = clip(ux, lox, hix)
+    y0 = clip(uy, loy, hiy)
     if _holds(x0, y0, nx, ny, shift):
         return x0, y0, 0
     best_k, best_obj, best_x, best_y = -1, np.inf, x0, y0

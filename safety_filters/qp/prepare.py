@@ -24,12 +24,16 @@ __all__ = [
     "QPResult",
     "checked_batch",
     "cbf_residual",
+    "clip",
     "finish",
     "finish_row",
+    "holds_at",
+    "is_active",
     "normalise_row",
     "offset_cap",
     "prepare_qp",
     "row_norm",
+    "row_shift",
     "squares_norm",
     "unit_row",
 ]
@@ -332,6 +336,34 @@ def unit_row(ax: float, ay: float, bound: float, norm: float, cap: float, tol: f
     return ax / d, ay / d, c, zero, not (zero and bound > tol)
 
 
+@jit
+def clip(v: float, lo: float, hi: float) -> float:
+    """``v`` clipped to ``[lo, hi]``."""
+    return min(max(v, lo), hi)
+
+
+@jit
+def row_shift(c: float, s: float, tol: float) -> float:
+    """The shift of a normalised row's feasibility test, ``tol · (s + |c|) − c``: the row
+    holds at u iff ``â · u + shift ≥ 0`` (:func:`holds_at`)."""
+    return tol * (s + abs(c)) - c
+
+
+@jit
+def holds_at(x: float, y: float, nx: float, ny: float, shift: float) -> bool:
+    """A normalised row holds at (x, y), within the tolerance its ``shift`` carries."""
+    return x * nx + y * ny + shift >= 0.0
+
+
+@jit
+def is_active(x, y, nx, ny, c, zero, bound, s, tol) -> bool:
+    """A row is active at (x, y): ``|â · u − c| ≤ tol · (s + |c|)``, a zero row
+    ``|bound| ≤ tol``."""
+    if zero:
+        return abs(bound) <= tol
+    return abs(nx * x + ny * y - c) <= tol * (s + abs(c))
+
+
 # The row functions take whole arrays and an instance index: a slice in a kernel costs a
 # reference count, many times the arithmetic of a row.
 
@@ -375,15 +407,10 @@ def finish_row(x, y, feasible, ux, uy, lox, loy, hix, hiy, nx, ny, c, s, zero, b
     ``active[k]`` (``nx, ny, c, zero`` its normalised rows, ``b[k]`` its bounds)."""
     if not feasible:
         x, y = ux, uy
-    x = min(max(x, lox), hix)
-    y = min(max(y, loy), hiy)
+    x = clip(x, lox, hix)
+    y = clip(y, loy, hiy)
     for i in range(c.shape[0]):
-        if not feasible:
-            active[k, i] = False
-        elif zero[i]:
-            active[k, i] = abs(b[k, i]) <= tol
-        else:
-            active[k, i] = abs(nx[i] * x + ny[i] * y - c[i]) <= tol * (s + abs(c[i]))
+        active[k, i] = feasible and is_active(x, y, nx[i], ny[i], c[i], zero[i], b[k, i], s, tol)
     return x, y
 
 

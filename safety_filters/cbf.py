@@ -33,7 +33,9 @@ from safety_filters.qp.prepare import (
 __all__ = [
     "CBFConstraints",
     "ControlAffineModel",
+    "barrier_terms",
     "cbf_constraints",
+    "chain_term",
     "intervention_row",
     "lie_derivatives",
     "solve_cbf_qp",
@@ -261,12 +263,33 @@ def _risk_rows(h: np.ndarray, argmin: np.ndarray, risk: np.ndarray) -> None:
         risk[r] = h[r, best]
 
 
+@jit
+def chain_term(v: float, coef: float, v_star: float) -> float:
+    """An entry of a Lie derivative of h~_l: ``v - L_l q~' v_star``, with ``coef = L_l q~'``
+    and ``v_star`` the same entry of barrier l*'s."""
+    return v - coef * v_star
+
+
+@jit
+def barrier_terms(h_l, lf_h_l, lf_star, lip_l, gamma_l, q_l, dq_l, finite):
+    """Barrier l's tightened terms from its value, L_f h_l, l*'s L_f h, L_l, gamma_l and its
+    margin q~ and q~': ``(coef, h~_l, L_f h~_l, b_l)`` with ``coef = L_l q~'`` (the factor of
+    l*'s Lie derivatives, :func:`chain_term`); h~ = -inf and b = +inf where the row's
+    margins are not ``finite``."""
+    q_f = q_l if finite else 0.0
+    coef = lip_l * (dq_l if finite else 0.0)
+    tight = h_l - lip_l * q_f
+    lf_l = chain_term(lf_h_l, coef, lf_star)
+    if finite:
+        return coef, tight, lf_l, -(lf_l + gamma_l * tight)
+    return coef, -np.inf, lf_l, np.inf
+
+
 @row_jit
 def tighten_row(h, lf_h, lg_h, argmin, q, dq, lip, gamma, r, h_tilde, lf, lg, b) -> None:
     """Row ``r`` of the tightened barriers h~_l = h_l - L_l q~_l with the q~' term through
-    l* (``argmin[r]``), written to ``h_tilde[r], lf[r], lg[r], b[r]``; a row whose margins
-    are not all finite gets h~ = -inf and b = +inf. ``q, dq``: ``[B, 1]`` (one margin) or
-    ``[B, n_b]``."""
+    l* (``argmin[r]``), written to ``h_tilde[r], lf[r], lg[r], b[r]`` (:func:`barrier_terms`,
+    :func:`chain_term`). ``q, dq``: ``[B, 1]`` (one margin) or ``[B, n_b]``."""
     n_b, m = lg_h.shape[1], lg_h.shape[2]
     per_barrier = q.shape[1] > 1
     finite = True
@@ -274,26 +297,23 @@ def tighten_row(h, lf_h, lg_h, argmin, q, dq, lip, gamma, r, h_tilde, lf, lg, b)
         finite = finite and np.isfinite(q[r, l])
     star = argmin[r]
     lf_star = lf_h[r, star]
-    for l in range(n_b):
-        col = l if per_barrier else 0
-        q_f = q[r, col] if finite else 0.0
-        coef = lip[l] * (dq[r, col] if finite else 0.0)
-        tight = h[r, l] - lip[l] * q_f
-        lf_l = lf_h[r, l] - coef * lf_star
-        lf[r, l] = lf_l
-        if finite:
-            h_tilde[r, l] = tight
-            b[r, l] = -(lf_l + gamma[l] * tight)
-        else:
-            h_tilde[r, l] = -np.inf
-            b[r, l] = np.inf
-    # L_g h~ column by column: l*'s entry is read once per column, before any is written.
-    for k in range(m):
-        lg_star = lg_h[r, star, k]
+    if m == 2:  # the QP's case, unrolled: l*'s L_g h is read once, into registers
+        lg_star_0, lg_star_1 = lg_h[r, star, 0], lg_h[r, star, 1]
         for l in range(n_b):
             col = l if per_barrier else 0
-            coef = lip[l] * (dq[r, col] if finite else 0.0)
-            lg[r, l, k] = lg_h[r, l, k] - coef * lg_star
+            coef, h_tilde[r, l], lf[r, l], b[r, l] = barrier_terms(
+                h[r, l], lf_h[r, l], lf_star, lip[l], gamma[l], q[r, col], dq[r, col], finite
+            )
+            lg[r, l, 0] = chain_term(lg_h[r, l, 0], coef, lg_star_0)
+            lg[r, l, 1] = chain_term(lg_h[r, l, 1], coef, lg_star_1)
+    else:
+        for l in range(n_b):
+            col = l if per_barrier else 0
+            coef, h_tilde[r, l], lf[r, l], b[r, l] = barrier_terms(
+                h[r, l], lf_h[r, l], lf_star, lip[l], gamma[l], q[r, col], dq[r, col], finite
+            )
+            for k in range(m):
+                lg[r, l, k] = chain_term(lg_h[r, l, k], coef, lg_h[r, star, k])
 
 
 @jit

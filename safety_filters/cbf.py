@@ -169,7 +169,7 @@ def solve_cbf_qp(
     u_nom: np.ndarray,
     u_min: np.ndarray,
     u_max: np.ndarray,
-) -> tuple[CBFConstraints, QPResult, np.ndarray]:
+) -> tuple[CBFConstraints, QPResult, np.ndarray, bool]:
     """The conformal CBF constraints and their exact QP solution in one compiled pass.
 
     The same numbers, bit for bit, as :func:`cbf_constraints` followed by
@@ -185,8 +185,9 @@ def solve_cbf_qp(
         u_max: ``[2]`` upper corner (finite, ``>= u_min``); the box is not checked.
 
     Returns:
-        ``(constraints, result, intervention)``: the constraint data, the
-        :class:`~safety_filters.qp.QPResult` and ``|u - u_nom|`` ``[B]``.
+        ``(constraints, result, intervention, finite)``: the constraint data, the
+        :class:`~safety_filters.qp.QPResult`, ``|u - u_nom|`` ``[B]`` and whether every
+        entry of the constraints' ``A`` and ``b`` is finite.
     """
     terms = _Terms(model, x_hat, u_lead, margin, cbf_gain)
     lo = np.asarray(u_min, dtype=float)
@@ -198,12 +199,12 @@ def solve_cbf_qp(
     best = np.empty(bsz, dtype=np.intp)
     active = np.empty((bsz, n_b), dtype=bool)
     intervention = np.empty(bsz)
-    _solve_cbf_rows(
+    finite = _solve_cbf_rows(
         *terms.inputs, *terms.outputs, u_nom, lo[0], lo[1], hi[0], hi[1], scale, TOL,
         ACTIVE_TOL, DET_TOL, u, feasible, best, active, intervention,
     )  # fmt: skip
     info = {"backend": "exact", "iterations": None, "status": None, "candidate": best}
-    return terms.constraints(), QPResult(u, feasible, active, info), intervention
+    return terms.constraints(), QPResult(u, feasible, active, info), intervention, bool(finite)
 
 
 class _Terms:
@@ -341,6 +342,7 @@ def _solve_cbf_rows(
     x0, y0, first = np.empty(_BLOCK), np.empty(_BLOCK), np.empty(_BLOCK, dtype=np.bool_)
     nx, ny, c, shift = np.empty(n_b), np.empty(n_b), np.empty(n_b), np.empty(n_b)
     zero = np.empty(n_b, dtype=np.bool_)
+    finite = True
     for k0 in range(0, batch, _BLOCK):
         n = min(_BLOCK, batch - k0)
         for t in range(n):
@@ -358,6 +360,10 @@ def _solve_cbf_rows(
                 )
         for i in range(n_b):
             for j in range(i * _BLOCK, i * _BLOCK + n):
+                if exact[j] and abs(bound[j]) < np.inf:
+                    continue
+                finite = finite and np.isfinite(ax[j]) and np.isfinite(ay[j])
+                finite = finite and np.isfinite(bound[j])
                 if not exact[j]:  # squares that could overflow: the norm that avoids them
                     nxs[j], nys[j], cs[j], zeros[j], holds[j] = unit_row(
                         ax[j], ay[j], bound[j], row_norm(ax[j], ay[j]), cap, tol
@@ -400,6 +406,7 @@ def _solve_cbf_rows(
                 )  # fmt: skip
             u[r, 0], u[r, 1] = x, y
             intervention[r] = intervention_row(u, u_nom, r)
+    return finite
 
 
 @row_jit

@@ -340,14 +340,15 @@ class ConformalCBFShield:
         with np.errstate(all="ignore"):
             if self.backend == "exact" and not self._validate_qp:
                 # Assembly and the exact QP in one pass over the instances.
-                con, qp, intervention = solve_cbf_qp(
+                con, qp, intervention, finite = solve_cbf_qp(
                     self.model, xs, ul, source, self.cbf_gain, un, self.u_min, self.u_max
                 )
             else:
                 con = cbf_constraints(self.model, xs, ul, source, self.cbf_gain)
+                finite = _all_finite(con.A, con.b)
         no_cert = ~np.isfinite(con.q_tilde) & ~bad
         # A finite margin with non-finite QP data (e.g. L_hat = 0 in a 1/L term) is bad input.
-        if not _all_finite(con.A, con.b):
+        if not finite:
             bad |= ~no_cert & ~(np.all(np.isfinite(con.A), (1, 2)) & np.all(np.isfinite(con.b), 1))
             any_bad = bool(bad.any())
         solvable = ~(bad | no_cert | lost)
@@ -358,8 +359,8 @@ class ConformalCBFShield:
             res = self._solve(un, con.A, con.b) if qp is None else qp
             u, feasible, active = res.u, res.feasible, res.active
             relaxation = np.zeros(bsz)
-            fallback = np.full(bsz, _NONE)
-            action = np.full(bsz, _A_NONE)
+            fallback = np.zeros(bsz, dtype=int)  # all _NONE and _A_NONE (0)
+            action = np.zeros(bsz, dtype=int)
             if not feasible.all():
                 u, feasible, active = u.copy(), feasible.copy(), active.copy()
                 intervention = None
@@ -371,8 +372,8 @@ class ConformalCBFShield:
             feasible = np.zeros(bsz, bool)
             active = np.zeros(con.b.shape, bool)
             relaxation = np.zeros(bsz)
-            fallback = np.full(bsz, _NONE)
-            action = np.full(bsz, _A_NONE)
+            fallback = np.zeros(bsz, dtype=int)  # all _NONE and _A_NONE (0)
+            action = np.zeros(bsz, dtype=int)
             intervention = None
             if solvable.any():
                 idx = np.flatnonzero(solvable)

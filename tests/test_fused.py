@@ -28,9 +28,10 @@ def _assert_same(model, x, u_lead, margin, u_nom, gain=3.0):
     con = cbf_constraints(model, x, u_lead, margin, gain)
     # validate=False: the reference takes infinite and NaN rows too, as the shield's call does.
     ref = solve_qp(u_nom, con.A, con.b, model.u_min, model.u_max, validate=False)
-    got_con, got, intervention = solve_cbf_qp(
+    got_con, got, intervention, finite = solve_cbf_qp(
         model, x, u_lead, margin, gain, u_nom, model.u_min, model.u_max
     )
+    assert finite == (np.isfinite(con.A).all() and np.isfinite(con.b).all())
     for field in ("A", "b", "h", "h_tilde", "lf_h_tilde", "q_tilde", "dq_dh", "risk", "argmin",
                   "q_barrier"):  # fmt: skip
         np.testing.assert_array_equal(getattr(got_con, field), getattr(con, field), err_msg=field)

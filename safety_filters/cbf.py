@@ -254,12 +254,18 @@ def _risk_rows(h: np.ndarray, argmin: np.ndarray, risk: np.ndarray) -> None:
     """h(x_hat) = min_l h_l and the minimising l* of each row (the first of equal ones; a
     NaN wins, as in ``np.argmin``)."""
     for r in range(h.shape[0]):
-        best = 0
+        # Branch-free scan (the minimiser varies from row to row); NaN rows looked at after.
+        best, low, nan = 0, h[r, 0], np.isnan(h[r, 0])
         for l in range(1, h.shape[1]):
-            if np.isnan(h[r, best]):
-                break
-            if h[r, l] < h[r, best] or np.isnan(h[r, l]):
-                best = l
+            value = h[r, l]
+            lower = value < low
+            best = l if lower else best
+            low = value if lower else low
+            nan = nan | np.isnan(value)
+        if nan:
+            best = 0
+            while not np.isnan(h[r, best]):
+                best += 1
         argmin[r] = best
         risk[r] = h[r, best]
 

@@ -97,3 +97,23 @@ def test_same_numbers_on_rows_that_need_care(rng):
     u_nom = rng.uniform(-2.0, 2.0, (batch, 2))
     with np.errstate(all="ignore"):
         _assert_same(model, x, np.zeros((batch, 2)), ZeroMargin(), u_nom, gain=1.0)
+
+
+class _AnyRiskMargin:
+    """Zero margin at any risk, NaN included (ZeroMargin refuses NaN)."""
+
+    thresholds = ()
+
+    def margin(self, h):
+        return np.zeros(np.shape(h)), np.zeros(np.shape(h))
+
+
+def test_risk_and_its_barrier_are_np_min_and_np_argmin(rng):
+    """The first minimiser of equal values, and the first NaN where a row has one."""
+    h = rng.integers(-2, 3, (4000, 5)).astype(float)
+    h[rng.random(h.shape) < 0.05] = np.nan
+    h[::9] = -0.0
+    model = _RowsModel(h, np.zeros_like(h), np.zeros(h.shape + (2,)))
+    con = cbf_constraints(model, np.ones((4000, 3)), np.zeros((4000, 2)), _AnyRiskMargin(), 1.0)
+    np.testing.assert_array_equal(con.argmin, np.argmin(h, axis=-1))
+    np.testing.assert_array_equal(con.risk, np.min(h, axis=-1))

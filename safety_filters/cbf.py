@@ -182,17 +182,26 @@ def solve_cbf_qp(
         model, x_hat, u_lead, margin, cbf_gain: As for :func:`cbf_constraints`.
         u_nom: ``[B, 2]`` nominal inputs (finite).
         u_min: ``[2]`` lower corner of the box shared by the batch (finite).
-        u_max: ``[2]`` upper corner (finite, ``>= u_min``); the box is not checked.
+        u_max: ``[2]`` upper corner (finite, ``>= u_min``); the box's values are not checked.
 
     Returns:
         ``(constraints, result, intervention, finite)``: the constraint data, the
         :class:`~safety_filters.qp.QPResult`, ``|u - u_nom|`` ``[B]`` and whether every
         entry of the constraints' ``A`` and ``b`` is finite.
+
+    Raises:
+        ValueError: a model with other than two inputs, or arrays of other shapes.
     """
     terms = _Terms(model, x_hat, u_lead, margin, cbf_gain)
     lo = np.asarray(u_min, dtype=float)
     hi = np.asarray(u_max, dtype=float)
     bsz, n_b = terms.h.shape
+    inputs = terms.outputs[2].shape[2]
+    if inputs != 2 or lo.shape != (2,) or hi.shape != (2,) or np.shape(u_nom) != (bsz, 2):
+        raise ValueError(
+            f"the exact QP takes two inputs: L_g h [B, n_b, 2], u_nom [B, 2] and a box [2]; got "
+            f"{inputs} inputs, u_nom {np.shape(u_nom)}, u_min {lo.shape}, u_max {hi.shape}"
+        )
     scale = 1.0 + max(map(abs, lo.tolist() + hi.tolist()))
     u = np.empty((bsz, 2))
     feasible = np.empty(bsz, dtype=bool)

@@ -117,3 +117,14 @@ def test_risk_and_its_barrier_are_np_min_and_np_argmin(rng):
     con = cbf_constraints(model, np.ones((4000, 3)), np.zeros((4000, 2)), _AnyRiskMargin(), 1.0)
     np.testing.assert_array_equal(con.argmin, np.argmin(h, axis=-1))
     np.testing.assert_array_equal(con.risk, np.min(h, axis=-1))
+
+
+def test_refuses_what_the_exact_qp_cannot_take(rng):
+    x = np.array([[1.0, 0.1, 0.2]])
+    with pytest.raises(ValueError, match=r"two inputs.*u_nom \(1, 3\)"):
+        solve_cbf_qp(MODEL, x, np.zeros((1, 2)), CP, 3.0, np.zeros((1, 3)), MODEL.u_min,
+                     MODEL.u_max)  # fmt: skip
+    three = _RowsModel(np.ones((1, 4)), np.zeros((1, 4)), np.zeros((1, 4, 3)))
+    with pytest.raises(ValueError, match="got 3 inputs"):
+        solve_cbf_qp(three, x, np.zeros((1, 2)), ZeroMargin(), 1.0, np.zeros((1, 2)),
+                     three.u_min, three.u_max)  # fmt: skip

@@ -332,7 +332,7 @@ def unit_row(ax: float, ay: float, bound: float, norm: float, cap: float, tol: f
     Branch-free, like :func:`squares_norm`."""
     zero = norm == 0.0
     d = 1.0 if zero else norm
-    c = -1.0 if zero else min(max(bound / d, -cap), cap)
+    c = -1.0 if zero else clip(bound / d, -cap, cap)
     return ax / d, ay / d, c, zero, not (zero and bound > tol)
 
 
@@ -364,14 +364,14 @@ def is_active(x, y, nx, ny, c, zero, bound, s, tol) -> bool:
     return abs(nx * x + ny * y - c) <= tol * (s + abs(c))
 
 
-# The row functions take whole arrays and an instance index: a slice in a kernel costs a
-# reference count, many times the arithmetic of a row.
-
-
 @jit
 def offset_cap(s: float) -> float:
     """The bound ``±cap`` of the normalised offsets of an instance of scale ``s``."""
     return _OFFSET_CLIP * s
+
+
+# The row functions take whole arrays and an instance index: a slice in a kernel costs a
+# reference count, many times the arithmetic of a row.
 
 
 @row_jit

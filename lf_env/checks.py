@@ -30,6 +30,7 @@ __all__ = [
     "positive_real",
     "pose",
     "probability",
+    "row_selection",
     "state",
     "tuple_of",
 ]
@@ -80,6 +81,44 @@ def int_at_least(name: str, value: object, low: int) -> int:
     if value < low:
         raise ValueError(f"{name} must be an int >= {low}, got {value!r}")
     return int(value)
+
+
+def row_selection(name: str, value: Any, size: int) -> np.ndarray:
+    """``[k]`` int64 indices of rows to keep among ``size``: non-empty, strictly increasing,
+    each in ``0..size-1`` (ints, not bools)."""
+    arr = np.asarray(value)
+    if (
+        arr.ndim != 1
+        or arr.size == 0
+        or not (np.issubdtype(arr.dtype, np.integer) or arr.dtype == object)
+    ):
+        raise ValueError(
+            f"{name} must be a non-empty 1-D sequence of row indices, got {_brief(value)}"
+        )
+    if arr.dtype == object:
+        if any(
+            isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, np.integer)) for v in arr
+        ):
+            raise ValueError(f"{name} must hold ints (row indices), got {_brief(value)}")
+    arr = arr.astype(np.int64)
+    if arr[0] < 0 or arr[-1] >= size or np.any(arr[:-1] >= arr[1:]):
+        bad = arr[(arr < 0) | (arr >= size)]
+        what = (
+            f"index {int(bad[0])} out of range 0..{size - 1}"
+            if bad.size
+            else "indices not strictly increasing"
+        )
+        raise ValueError(
+            f"{name} must be strictly increasing row indices in 0..{size - 1}: {what} in "
+            f"{_brief(value)}"
+        )
+    return arr
+
+
+def _brief(value: Any) -> str:
+    """``repr(value)``, shortened."""
+    text = repr(value)
+    return text if len(text) <= 80 else text[:77] + "..."
 
 
 def choice(name: str, value: object, options: tuple) -> None:

@@ -362,8 +362,10 @@ class CameraEstimator(FrameEstimator):
             raise ValueError(f"torch_threads must be None or an int >= 1, got {torch_threads!r}")
         self.workers = workers
         self.engine = engine
-        # Which worker renders each world (re-dealt at each start, see _start).
+        # Which worker renders each world (re-dealt at each start, see _start), and the
+        # world's slot in its renderer (worlds dropped by keep leave their slots unused).
         self._owner = np.arange(b) % max(workers, 1)
+        self._slot = np.arange(b)
         self.last_phi_box = np.full((b, config.num_followers), np.nan)
         self._local: _Renderer | None = None
         self._procs: list[Any] = []
@@ -425,15 +427,16 @@ class CameraEstimator(FrameEstimator):
         return payload
 
     def _call(self, what: str, rows: np.ndarray, extra) -> list:
-        """Run ``what`` on every worker for its share of ``rows`` (global world indices)."""
+        """Run ``what`` on every worker for its share of ``rows`` (global world indices; the
+        renderers get their slots)."""
         if self._local is not None:
-            return [(rows, self._local.__getattribute__(what)(rows, *extra(rows)))]
+            return [(rows, self._local.__getattribute__(what)(self._slot[rows], *extra(rows)))]
         parts = [rows[self._owner[rows] == k] for k in range(self.workers)]
         if self._pool is not None:
-            results = self._pool.call(what, [(mine, *extra(mine)) for mine in parts])
-            return list(zip(parts, results, strict=True))
+            args = [(self._slot[mine], *extra(mine)) for mine in parts]
+            return list(zip(parts, self._pool.call(what, args), strict=True))
         for mine, conn in zip(parts, self._conns, strict=True):
-            conn.send((what, (mine, *extra(mine))))
+            conn.send((what, (self._slot[mine], *extra(mine))))
         return [(mine, self._recv(conn)) for mine, conn in zip(parts, self._conns, strict=True)]
 
     def _start(self, rows: np.ndarray, seeds: list[int | None], truth: GroundTruth) -> None:
@@ -456,6 +459,12 @@ class CameraEstimator(FrameEstimator):
                 load[k] += len(members)
         by_row = dict(zip(rows.tolist(), seeds, strict=True))
         self._call("start", rows, lambda part: ([by_row[int(r)] for r in part],))
+
+    def _keep(self, rows: np.ndarray) -> None:
+        # A dropped world's slot in its renderer is left as it is, never used again.
+        self._owner = self._owner[rows]
+        self._slot = self._slot[rows]
+        self.last_phi_box = self.last_phi_box[rows]
 
     def _measure(self, truth: GroundTruth, rows, noise):
         # ``truth`` holds the measured worlds in the order of ``rows`` (their global indices).

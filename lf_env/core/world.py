@@ -22,6 +22,14 @@ from lf_env.scenarios import Script
 
 __all__ = ["World"]
 
+# The world's per-world state, first axis the world (what World.keep subsets), and the
+# broadcast rings, second axis the world.
+_ROW_STATE = (
+    "_world_key", "_episode", "_ep_key", "_poses", "_applied", "_speed", "_step", "_plan",
+    "_setpoint", "_regime", "_x", "_u_pred", "_bc_h", "_bc_age", "_bc_lost",
+)  # fmt: skip
+_RING_STATE = ("_bc_ring_u", "_bc_ring_h")
+
 
 class World:
     """B batched leader-follower worlds.
@@ -75,6 +83,9 @@ class World:
         self._step = np.zeros(b, dtype=np.int64)
         self._seeded = False
         self._plan = np.zeros((b, 2))
+        self._setpoint = np.zeros((b, 2))
+        self._regime = np.zeros(b, dtype=np.int64)
+        self._x = np.zeros((b, n, 3))
         # The predecessor's broadcast (lf_env.config.FaultConfig: delay and loss).
         self._bc_delay = cfg.faults.broadcast_delay_steps(cfg.dt_s)
         self._bc_loss = cfg.faults.broadcast_loss_rate > 0
@@ -109,6 +120,13 @@ class World:
             return own()
         kind = type(self.estimator)
         return world_fingerprint(self.config, f"{kind.__module__}:{kind.__qualname__}")
+
+    @property
+    def speed_scale(self) -> np.ndarray:
+        """``[B]`` each world's leader speed factor in its current episode (the scenario's
+        speed jitter): the script's times scale by it (:meth:`lf_env.scenarios.Script.lookup`
+        at ``(step * dt_s, speed_scale)`` gives each world's setpoint and regime)."""
+        return self._speed.copy()
 
     def close(self) -> None:
         """Release the estimator's resources (render processes of the camera estimator)."""
@@ -191,6 +209,40 @@ class World:
         self._applied[mask] = 0.0
         self._step[mask] = 0
         return new_seeds
+
+    def keep(self, rows: np.ndarray | list[int]) -> bool:
+        """Keep only the worlds ``rows``: the batch shrinks to them, in that order.
+
+        Every per-world array of the world and of its estimator is subset. A kept world goes
+        on exactly as it would have in the whole batch: its random streams are keyed by its
+        own seed and episode (:mod:`lf_env.rng`), so its snapshots are the same, bit for bit.
+        An estimator that cannot drop worlds (without a ``keep`` method, see
+        :class:`~lf_env.estimation.Estimator`) leaves the world as it is: it then keeps
+        stepping every world, and this returns False.
+
+        Args:
+            rows: ``[k]`` strictly increasing indices of the worlds to keep, ``k >= 1``.
+
+        Returns:
+            True if the batch now holds the worlds ``rows`` only (``num_worlds == k``);
+            False if the estimator cannot drop worlds (nothing changed).
+
+        Raises:
+            ValueError: ``rows`` is not a non-empty, strictly increasing sequence of ints in
+                ``0..B-1``.
+        """
+        rows = check.row_selection("rows", rows, self.num_worlds)
+        keep_estimator = getattr(self.estimator, "keep", None)
+        if not callable(keep_estimator):
+            return False
+        keep_estimator(rows)
+        for name in _ROW_STATE:
+            setattr(self, name, getattr(self, name)[rows])
+        for name in _RING_STATE:  # [slots, B, ...]
+            setattr(self, name, getattr(self, name)[:, rows])
+        self._seeds = [self._seeds[r] for r in rows.tolist()]
+        self.num_worlds = int(rows.size)
+        return True
 
     # ------------------------------------------------------------------- step
     def step(

@@ -23,6 +23,12 @@ __all__ = ["IMU_FIELDS", "FrameEstimator"]
 #: broadcast heading noise and the AR(1) correlation of its error processes.
 IMU_FIELDS = ("heading_noise_rad", "correlation")
 
+# The per-world state of a FrameEstimator, first axis the world (what keep subsets besides
+# the noise states), and the frame ring, second axis the world.
+_ROW_STATE = ("_x_hat", "_valid", "_since", "_frame_step", "_th_imu", "_th_pred", "_lost",
+              "_drift_sign")  # fmt: skip
+_RING_STATE = ("_ring_x", "_ring_det", "_ring_imu", "_ring_pred")
+
 
 class FrameEstimator:
     """Base of the estimators that measure frames: timing, IMU, one-frame assembly, hold.
@@ -75,6 +81,10 @@ class FrameEstimator:
     # ------------------------------------------------------------------ hooks
     def _start(self, rows: np.ndarray, seeds: list[int | None], truth: GroundTruth) -> None:
         """New episodes in worlds ``rows`` (``seeds`` aligned with them). Default: nothing."""
+
+    def _keep(self, rows: np.ndarray) -> None:
+        """Keep the subclass's own per-world state of worlds ``rows`` only (see :meth:`keep`).
+        Default: nothing (no such state)."""
 
     def _measure(
         self, truth: GroundTruth, rows: np.ndarray | None, noise: NoiseState
@@ -292,6 +302,28 @@ class FrameEstimator:
             step = src  # the frame's own step
         self._hold(rows, x, det, step, th_imu, th_pred)
         return self._estimate()
+
+    def keep(self, rows: np.ndarray | list[int]) -> None:
+        """Keep the worlds ``rows`` only (see :meth:`lf_env.core.World.keep`): every
+        per-world state (noise processes, frame ring, hold, faults) and the subclass's own
+        (:meth:`_keep`) is subset; estimates returned earlier stay untouched.
+
+        Args:
+            rows: ``[k]`` strictly increasing indices of the worlds to keep, ``k >= 1``.
+
+        Raises:
+            ValueError: ``rows`` is not a non-empty, strictly increasing sequence of ints in
+                ``0..B-1``.
+        """
+        rows = check.row_selection("rows", rows, self.num_worlds)
+        self._keep(rows)
+        self._noise = _noise_rows(self._noise, rows)
+        for name in _ROW_STATE:
+            setattr(self, name, getattr(self, name)[rows])
+        if not self._direct:
+            for name in _RING_STATE:  # [slots, B, ...]
+                setattr(self, name, getattr(self, name)[:, rows])
+        self.num_worlds = int(rows.size)
 
     # ------------------------------------------------------------------ state
     def _hold(self, rows, x, det, frame_step, th_imu, th_pred) -> None:

@@ -90,10 +90,16 @@ class Estimator(Protocol):
     Both methods return the :class:`Estimate` of ALL B worlds; worlds outside ``mask``
     keep what they had. Neither may change the arrays of an Estimate it returned earlier.
 
-    Optional: ``world_fingerprint() -> dict``, the fingerprint of the world its estimates
-    come from (:func:`lf_env.config.world_fingerprint`; :class:`FrameEstimator` has it).
-    Without it the world records the config and the estimator's class
-    (:attr:`lf_env.core.World.world_fingerprint`).
+    Optional:
+
+    - ``world_fingerprint() -> dict``, the fingerprint of the world its estimates come from
+      (:func:`lf_env.config.world_fingerprint`; :class:`FrameEstimator` has it). Without it
+      the world records the config and the estimator's class
+      (:attr:`lf_env.core.World.world_fingerprint`).
+    - ``keep(rows) -> None``: keep the worlds ``rows`` only (``[k]`` strictly increasing
+      indices), every per-world state subset and ``num_worlds`` set to k, each kept world
+      going on as it would have (:meth:`lf_env.core.World.keep`; :class:`FrameEstimator` has
+      it). Without it the world cannot drop worlds: it keeps stepping all of them.
     """
 
     num_worlds: int

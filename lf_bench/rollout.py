@@ -113,6 +113,7 @@ def rollout(
     progress: Callable[[int], None] | None = None,
     *,
     until_cut: bool = False,
+    compact: bool = True,
 ) -> Rollout:
     """Run one batch: row b uses method ``row_methods[b]`` and seed ``seeds[b]``.
 
@@ -127,10 +128,16 @@ def rollout(
             hold everything that cut pairs (:meth:`Rollout.cut_pairs`) and the shield's
             runs (:func:`lf_bench.certification.trajectories`) read. False: the whole
             horizon.
+        compact: Drop the rows that are done from the world once they are a quarter of
+            its batch (:meth:`lf_env.core.World.keep`), so that they cost no more world
+            steps. False: every row is stepped to the end. The numbers are the same.
 
-    The estimates come from the world's estimator, ``config.estimator``. Rows that
-    are frozen and whose every follower's trajectory is already cut (h(x) < 0 once) are
-    not needed: the camera estimator does not render them.
+    The estimates come from the world's estimator, ``config.estimator``. A row is done
+    once it is frozen and every follower's trajectory is cut (h(x) < 0 once): nothing
+    later of it is read. The camera estimator does not render a done row; a dropped one
+    (``compact``) is not stepped at all: from the step it is dropped on, its ``x_true``
+    and ``x_hat`` are NaN and ``valid`` is False (its setpoint and regime follow the
+    script). Every other recorded value is that of the rollout without compaction.
 
     Returns:
         The recorded arrays.
@@ -142,13 +149,15 @@ def rollout(
     world = World(wcfg, len(seeds), estimator=config.estimator, estimator_kwargs=kwargs)
     try:
         return _rollout(
-            config, wcfg, model, world, seeds, row_methods, margins, progress, until_cut
-        )
+            config, wcfg, model, world, seeds, row_methods, margins, progress, until_cut,
+            compact,
+        )  # fmt: skip
     finally:
         world.close()
 
 
-def _rollout(config, wcfg, model, world, seeds, row_methods, margins, progress, until_cut):
+def _rollout(config, wcfg, model, world, seeds, row_methods, margins, progress, until_cut,
+             compact):  # fmt: skip
     bsz, n = len(seeds), wcfg.num_followers
     controller = nominal_controller(config.policy, wcfg)
     snap = world.reset(seeds=list(seeds))
@@ -183,36 +192,54 @@ def _rollout(config, wcfg, model, world, seeds, row_methods, margins, progress, 
     risk = np.full(shape, np.nan)
     fallback = np.full(shape, -1, dtype=np.int8)
     intervention = np.zeros(shape)
-    alive = np.ones((steps + 1, bsz), dtype=bool)
+    alive = np.zeros((steps + 1, bsz), dtype=bool)
     violated = np.zeros(bsz, dtype=bool)
     infeasible = np.zeros(bsz, dtype=bool)
     fail_step = np.full(bsz, steps + 1)
 
+    # The world's rows are the batch's rows ``kept`` (all of them until rows are dropped);
+    # the loop's state is the world's, the recorded arrays are the batch's.
+    kept: np.ndarray | None = None
+
+    def at(t: int):
+        return t if kept is None else (t, kept)
+
     def record(t: int, s) -> None:
-        x_true[t], x_hat[t], valid[t] = s.x_true, s.x_hat, s.detected
-        setpoint[t], regime[t] = s.setpoint, s.regime
+        i = at(t)
+        x_true[i], x_hat[i], valid[i] = s.x_true, s.x_hat, s.detected
+        setpoint[i], regime[i] = s.setpoint, s.regime
+
+    # The margins of the filtered rows, found again only when those rows change.
+    margins_of: list = [None, None]
+
+    def subset_margins(rows_f: np.ndarray, inst: np.ndarray) -> RowMargins:
+        if margins_of[0] is None or not np.array_equal(margins_of[0], rows_f):
+            margins_of[:] = rows_f, row_margins.subset(inst)
+        return margins_of[1]
 
     record(0, snap)
+    alive[0] = True
     live = np.ones(bsz, dtype=bool)
     cut = snap.h < 0  # [B, N] trajectory already cut
     truth_rows = np.flatnonzero(use_truth)
     follower = np.arange(n)
     chunk = 0
     for t in range(steps):
+        k = world.num_worlds
         # A step that starts unsafe is a violation (checked on the state the filter faces).
-        viol_now = live & np.any(snap.h < -config.safety_tol, axis=-1)  # [B]
+        viol_now = live & np.any(snap.h < -config.safety_tol, axis=-1)  # [k]
         act = live & ~viol_now
         rows_a = np.flatnonzero(act)
-        u_nom = np.zeros((bsz, n, 2))
-        if rows_a.size == bsz:
+        u_nom = np.zeros((k, n, 2))
+        if rows_a.size == k:
             u_nom[:] = controller(snap.obs)
         elif rows_a.size:  # the controller acts for the rows that move
             u_nom[rows_a] = controller(snap.obs[rows_a])
         u = np.zeros_like(u_nom)  # frozen rows stand still
-        infeas_now = np.zeros(bsz, dtype=bool)
+        infeas_now = np.zeros(k, dtype=bool)
         rows_f = np.flatnonzero(act & filtered)
         if rows_f.size:
-            every = rows_f.size == bsz  # the common case: views of the snapshot, no gathers
+            every = rows_f.size == k  # the common case: views of the snapshot, no gathers
             sel = slice(None) if every else rows_f
             inst = slice(None) if every else (rows_f[:, None] * n + follower).reshape(-1)
             xin = snap.x_hat.reshape(-1, 3)[inst]
@@ -230,37 +257,62 @@ def _rollout(config, wcfg, model, world, seeds, row_methods, margins, progress, 
                 snap.u_pred.reshape(-1, 2)[inst],
                 estimate_valid=valid_in,
                 steps_since_valid=since_in,
-                margin=row_margins if every else row_margins.subset(inst),
+                margin=row_margins if every else subset_margins(rows_f, inst),
                 broadcast_age=snap.broadcast_age_steps.reshape(-1)[inst],
             )
             u[sel] = uf.reshape(-1, n, 2)
-            margin[t, sel] = rep.margin.reshape(-1, n)
-            risk[t, sel] = rep.risk.reshape(-1, n)
-            fallback[t, sel] = rep.fallback.reshape(-1, n)
-            intervention[t, sel] = rep.intervention.reshape(-1, n)
+            out = at(t) if every else (t, rows_f if kept is None else kept[rows_f])
+            margin[out] = rep.margin.reshape(-1, n)
+            risk[out] = rep.risk.reshape(-1, n)
+            fallback[out] = rep.fallback.reshape(-1, n)
+            intervention[out] = rep.intervention.reshape(-1, n)
             infeas_now[sel] = ~np.all(rep.feasible.reshape(-1, n), axis=-1)
         rows_u = np.flatnonzero(act & ~filtered)
         u[rows_u] = u_nom[rows_u]
         failed = viol_now | infeas_now
-        violated |= viol_now
-        infeasible |= infeas_now & live
-        fail_step = np.where(failed & live, t, fail_step)
+        mine = slice(None) if kept is None else kept
+        violated[mine] |= viol_now
+        infeasible[mine] |= infeas_now & live
+        fail_step[mine] = np.where(failed & live, t, fail_step[mine])
         live = live & ~failed
         snap = world.step(u, need=live | ~np.all(cut, axis=-1))
         cut |= snap.h < 0
         record(t + 1, snap)
-        alive[t + 1] = live
+        alive[at(t + 1)] = live
         chunk += 1
-        if until_cut and not live.any() and cut.all():
+        done = ~live & cut.all(axis=-1)  # [k] nothing later of these rows is read
+        if until_cut and done.all():
             chunk += steps - (t + 1)  # the steps left are done: nothing in them is read
             steps = t + 1
             break
+        if compact and 4 * int(done.sum()) >= k:  # a quarter of the world's rows (or all)
+            speed = world.speed_scale[done]
+            if not done.all() and not world.keep(np.flatnonzero(~done)):
+                compact = False  # the estimator cannot drop rows: every row steps
+            else:
+                rows = np.arange(k) if kept is None else kept
+                _fill_dropped(
+                    (x_true, x_hat, valid, setpoint, regime), rows[done], t + 1, steps,
+                    snap.step[done], speed, world.script, wcfg.dt_s,
+                )  # fmt: skip
+                if done.all():  # nothing left to step
+                    chunk += steps - (t + 1)
+                    break
+                stay = np.flatnonzero(~done)
+                snap, kept = snap.take(stay), rows[stay]
+                live, cut = live[stay], cut[stay]
+                use_truth, filtered = use_truth[stay], filtered[stay]
+                truth_rows = np.flatnonzero(use_truth)
+                row_margins = row_margins.subset((stay[:, None] * n + follower).reshape(-1))
+                margins_of[:] = None, None
         if progress is not None and chunk == 50:
             progress(chunk)
             chunk = 0
-    viol_last = live & np.any(snap.h < -config.safety_tol, axis=-1)
-    violated |= viol_last
-    fail_step = np.where(viol_last, steps, fail_step)
+    if live.any():
+        viol_last = live & np.any(snap.h < -config.safety_tol, axis=-1)
+        mine = slice(None) if kept is None else kept
+        violated[mine] |= viol_last
+        fail_step[mine] = np.where(viol_last, steps, fail_step[mine])
     if progress is not None and chunk:
         progress(chunk)
     end = steps + 1
@@ -269,3 +321,29 @@ def _rollout(config, wcfg, model, world, seeds, row_methods, margins, progress, 
         risk[:end], fallback[:end], intervention[:end], alive[:end], fail_step, violated,
         infeasible, wcfg.dt_s, wcfg.safe_set,
     )  # fmt: skip
+
+
+def _fill_dropped(recorded, rows, t, steps, step_t, speed, script, dt_s) -> None:
+    """The recorded steps after ``t`` of rows ``rows`` that leave the world after step t:
+    NaN states, no valid estimate, and the script's setpoint and regime (as the world would
+    have given them: at ``step * dt_s`` for the row's leader speed ``speed``).
+
+    Args:
+        recorded: ``(x_true, x_hat, valid, setpoint, regime)``, the recorded arrays.
+        rows: ``[k]`` the rows' indices in them.
+        t: The last recorded step of the rows.
+        steps: The last step of the arrays.
+        step_t: ``[k]`` the rows' episode step at t (:attr:`Snapshot.step`).
+        speed: ``[k]`` their leader speed factors (:attr:`lf_env.core.World.speed_scale`).
+        script: The world's script.
+        dt_s: Control period.
+    """
+    if t >= steps:
+        return
+    x_true, x_hat, valid, setpoint, regime = recorded
+    later = slice(t + 1, steps + 1)
+    x_true[later, rows] = np.nan
+    x_hat[later, rows] = np.nan
+    valid[later, rows] = False
+    step = step_t[None, :] + np.arange(1, steps - t + 1)[:, None]  # [steps - t, k]
+    _, setpoint[later, rows], regime[later, rows] = script.lookup(step * dt_s, speed[None, :])

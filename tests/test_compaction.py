@@ -191,3 +191,142 @@ def test_camera_estimator_drops_worlds(workers):
     # Batch composition may move a float's last bit (the network's batch).
     np.testing.assert_allclose(kept[:, [0, 2]], whole[:, [0, 2]], rtol=0, atol=1e-9)
     np.testing.assert_array_equal(kept[:3, 1], whole[:3, 1])
+
+
+# ------------------------------------------------------------- lf-bench's rollout
+@pytest.fixture(scope="module")
+def paper():
+    """A small protocol on the paper's condition (most calibrated methods infeasible at
+    t = 0, no_filter and nominal failing later: rows drop early and late), calibrated."""
+    import warnings
+
+    from lf_bench.conditions import CONDITIONS
+    from lf_bench.config import ProtocolConfig
+    from lf_bench.methods import ALL_METHODS, CERTIFIED
+    from lf_bench.report import batch_rows, calibrate
+
+    config = ProtocolConfig(
+        world=CONDITIONS["paper"].world(), condition="paper", trials=6, calibration_runs=30,
+        seed=1, certify_runs=20, methods=tuple(m for m in ALL_METHODS if m not in CERTIFIED),
+    )  # fmt: skip
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        cal = calibrate(config)
+    row_methods, seeds, _ = batch_rows(config, config.methods)
+    return config, cal, row_methods, seeds
+
+
+ARRAYS = ("x_true", "x_hat", "valid", "setpoint", "regime", "margin", "risk", "fallback",
+          "intervention", "alive", "fail_step", "violated", "infeasible")  # fmt: skip
+
+
+def _done_step(roll) -> np.ndarray:
+    """``[B]`` the step from which on each row is frozen with every follower cut."""
+    from lf_env.safe_set import barriers_and_min
+
+    h = barriers_and_min(roll.x_true, roll.safe_set, check_values=False)[1]  # [T+1, B, N]
+    bad = h < 0
+    cut = np.where(bad.any(axis=0), bad.argmax(axis=0), h.shape[0] + 1).max(axis=-1)
+    frozen = np.where(roll.alive.all(axis=0), h.shape[0] + 1, (~roll.alive).argmax(axis=0))
+    return np.maximum(cut, frozen)
+
+
+def _assert_compacted_equal(compacted, whole):
+    """Equal arrays, but for the states of dropped rows after they were done: NaN there."""
+    assert compacted.x_true.shape == whole.x_true.shape
+    dropped = np.isnan(compacted.x_true[..., 0])  # [T+1, B, N]
+    assert dropped.any(), "no row was dropped: the test proves nothing"
+    after = np.arange(whole.x_true.shape[0])[:, None] > _done_step(whole)[None, :]  # [T+1, B]
+    assert not (dropped & ~after[..., None]).any(), "a row was dropped before it was done"
+    for name in ARRAYS:
+        a, b = getattr(compacted, name), getattr(whole, name)
+        if name in ("x_true", "x_hat"):
+            np.testing.assert_array_equal(np.isnan(a[..., 0]), dropped)
+            np.testing.assert_array_equal(a[~dropped], b[~dropped], err_msg=name)
+        elif name == "valid":
+            np.testing.assert_array_equal(a, b & ~dropped, err_msg=name)
+        else:
+            np.testing.assert_array_equal(a, b, err_msg=name)
+
+
+def _outputs(config, cal, roll, row_methods, seeds) -> dict:
+    """Everything the report computes from a trials rollout, as comparable text."""
+    import json
+
+    from lf_bench.certification import trajectories
+    from lf_bench.report import assemble
+
+    run = assemble(config, cal, [roll])
+    rows = [b for b, m in enumerate(row_methods) if m == "risk_aware"]
+    runs = trajectories(roll, rows, 0, cal.by_method["risk_aware"][0], [seeds[b] for b in rows])
+    pairs = roll.cut_pairs(range(len(seeds)), 0)
+    return {
+        "summary": json.dumps(run.summary, sort_keys=True, default=str),
+        "table": json.dumps(run.table.rows(), default=str),
+        "runs": [(t.x_true, t.x_hat, t.safe, t.margin, t.group) for t in runs],
+        "pairs": pairs,
+        "ends": roll.cut_ends(range(len(seeds)), 0),
+        "regime_median": np.median(roll.regime, axis=1),  # the time-series figure's shading
+    }
+
+
+def _assert_outputs_equal(a: dict, b: dict) -> None:
+    assert a["summary"] == b["summary"]
+    assert a["table"] == b["table"]
+    for key in ("runs", "pairs"):
+        for x, y in zip(a[key], b[key], strict=True):
+            for u, v in zip(x, y, strict=True):
+                np.testing.assert_array_equal(u, v)
+    np.testing.assert_array_equal(a["ends"], b["ends"])
+    np.testing.assert_array_equal(a["regime_median"], b["regime_median"])
+
+
+def test_compacted_trials_give_the_numbers_of_the_whole_batch(paper):
+    from lf_bench.rollout import rollout
+
+    config, cal, row_methods, seeds = paper
+    whole = rollout(config, seeds, row_methods, cal.by_method, compact=False)
+    compacted = rollout(config, seeds, row_methods, cal.by_method)
+    _assert_compacted_equal(compacted, whole)
+    reference = _outputs(config, cal, whole, row_methods, seeds)
+    _assert_outputs_equal(_outputs(config, cal, compacted, row_methods, seeds), reference)
+    # Nothing reads a dropped row's states: poisoned with states far out of the safe set
+    # or deep inside it, with valid estimates, they give the same numbers.
+    for poison in ([0.01, 3.0, -3.0], [1.2, 0.0, 0.0]):
+        bad = replace(compacted, x_true=compacted.x_true.copy(), x_hat=compacted.x_hat.copy(),
+                      valid=compacted.valid.copy())  # fmt: skip
+        dropped = np.isnan(bad.x_true[..., 0])
+        bad.x_true[dropped] = bad.x_hat[dropped] = poison
+        bad.valid[dropped] = True
+        _assert_outputs_equal(_outputs(config, cal, bad, row_methods, seeds), reference)
+
+
+def test_compacted_runs_until_cut_and_calibration_runs_are_those_of_the_whole_batch(paper):
+    from lf_bench.rollout import rollout
+
+    config, cal, row_methods, seeds = paper
+    kw = dict(until_cut=True)
+    whole = rollout(config, seeds[:60], row_methods[:60], cal.by_method, **kw, compact=False)
+    compacted = rollout(config, seeds[:60], row_methods[:60], cal.by_method, **kw)
+    _assert_compacted_equal(compacted, whole)
+    collector = [config.collector] * 30
+    seeds = config.calibration_seeds()
+    whole = rollout(config, seeds, collector, compact=False)
+    compacted = rollout(config, seeds, collector)
+    _assert_compacted_equal(compacted, whole)  # every row done before the end: none stepped
+    for i in range(config.followers):
+        for a, b in zip(compacted.cut_pairs(range(30), i), whole.cut_pairs(range(30), i),
+                        strict=True):  # fmt: skip
+            for u, v in zip(a, b, strict=True):
+                np.testing.assert_array_equal(u, v)
+
+
+def test_a_world_that_cannot_drop_rows_steps_them_all(paper, monkeypatch):
+    from lf_bench.rollout import rollout
+
+    config, cal, row_methods, seeds = paper
+    whole = rollout(config, seeds[:60], row_methods[:60], cal.by_method, compact=False)
+    monkeypatch.setattr(World, "keep", lambda self, rows: False)
+    kept = rollout(config, seeds[:60], row_methods[:60], cal.by_method)
+    for name in ARRAYS:
+        np.testing.assert_array_equal(getattr(kept, name), getattr(whole, name), err_msg=name)

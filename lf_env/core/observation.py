@@ -110,6 +110,11 @@ class Snapshot:
             out[k] = np.where(mask.reshape(mask.shape + (1,) * (v.ndim - 1)), w, v)
         return Snapshot(**out)
 
+    def take(self, rows: np.ndarray) -> Snapshot:
+        """The snapshot of the worlds ``rows`` ``[k]`` only, in that order (what the world
+        would have given after :meth:`lf_env.core.World.keep` of ``rows``)."""
+        return Snapshot(**{k: v[rows] for k, v in self.__dict__.items()})
+
     def world(self, b: int) -> Snapshot:
         """The snapshot of world ``b`` alone (leading axis of size 1)."""
         return Snapshot(**{k: v[b : b + 1].copy() for k, v in self.__dict__.items()})

@@ -209,6 +209,10 @@ def _rollout(config, wcfg, model, world, seeds, row_methods, margins, progress, 
         x_true[i], x_hat[i], valid[i] = s.x_true, s.x_hat, s.detected
         setpoint[i], regime[i] = s.setpoint, s.regime
 
+    # Rows dropped from the world: (rows, their last recorded step, its episode step, their
+    # leader speeds); their later steps are filled once the arrays' length is known.
+    dropped: list[tuple[np.ndarray, int, np.ndarray, np.ndarray]] = []
+
     # The margins of the filtered rows, found again only when those rows change.
     margins_of: list = [None, None]
 
@@ -291,10 +295,7 @@ def _rollout(config, wcfg, model, world, seeds, row_methods, margins, progress, 
                 compact = False  # the estimator cannot drop rows: every row steps
             else:
                 rows = np.arange(k) if kept is None else kept
-                _fill_dropped(
-                    (x_true, x_hat, valid, setpoint, regime), rows[done], t + 1, steps,
-                    snap.step[done], speed, world.script, wcfg.dt_s,
-                )  # fmt: skip
+                dropped.append((rows[done], t + 1, snap.step[done], speed))
                 if done.all():  # nothing left to step
                     chunk += steps - (t + 1)
                     break
@@ -315,6 +316,9 @@ def _rollout(config, wcfg, model, world, seeds, row_methods, margins, progress, 
         fail_step[mine] = np.where(viol_last, steps, fail_step[mine])
     if progress is not None and chunk:
         progress(chunk)
+    for rows, t, step_t, speed in dropped:
+        _fill_dropped((x_true, x_hat, valid, setpoint, regime), rows, t, steps, step_t, speed,
+                      world.script, wcfg.dt_s)  # fmt: skip
     end = steps + 1
     return Rollout(
         x_true[:end], x_hat[:end], valid[:end], setpoint[:end], regime[:end], margin[:end],

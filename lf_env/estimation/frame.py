@@ -189,7 +189,7 @@ class FrameEstimator:
             own, truth.predecessor_heading, noise.heading_own, noise.heading_pred,
             self.config.sensor,
         )  # fmt: skip
-        if need is None:
+        if need is None or need.all():
             l_hat, phi_hat, det = self._measure(truth, rows, noise)
         else:
             # Only the needed worlds are measured; the others' frames have no detection.

@@ -10,7 +10,13 @@ included), best of ``repeats`` by wall time, measured in the same run:
   certify iterations); the target is at most 5 s;
 * ``no_certify``: the same with ``--no-certify`` (the certified methods still find and
   certify their own calibrations), so ``certify_ratio`` is what the certification runs cost;
-* ``figures``: the default with its figures.
+* ``figures``: the default with its figures;
+* ``uncompacted``: the default with the rollouts' compaction off (``rollout(...,
+  compact=False)``: rows that are done keep being stepped to the end), so
+  ``compact_ratio`` is what dropping them saves (the outputs are the same).
+
+The variants run in turn, ``repeats`` rounds, so that a drift of the machine's load falls on
+all of them alike.
 
 ``cpu_s`` is the process's user + system time (the machine is shared; the wall time includes
 waiting for a core). The protocol's own stage timings (``summary.json``'s ``timings_s``) are
@@ -32,7 +38,14 @@ VARIANTS = {
     "certified": ["--no-figures"],
     "no_certify": ["--no-figures", "--no-certify"],
     "figures": [],
+    "uncompacted": ["--no-figures"],
 }
+
+#: ``lf-bench`` with the rollouts' compaction off (the keyword's default set to False).
+_UNCOMPACTED = (
+    "import sys; import lf_bench.rollout as r; r.rollout.__kwdefaults__['compact'] = False; "
+    "from lf_bench.cli import main; sys.exit(main(sys.argv[1:]))"
+)
 
 
 def _child_cpu_s() -> float:
@@ -40,11 +53,12 @@ def _child_cpu_s() -> float:
     return usage.ru_utime + usage.ru_stime
 
 
-def _once(args: list[str]) -> dict:
+def _once(args: list[str], compact: bool = True) -> dict:
+    command = ["-m", "lf_bench.cli"] if compact else ["-c", _UNCOMPACTED]
     with tempfile.TemporaryDirectory() as tmp:
         cpu0, t0 = _child_cpu_s(), time.perf_counter()
         subprocess.run(
-            [sys.executable, "-m", "lf_bench.cli", "reproduce", "--quiet", "--out", tmp, *args],
+            [sys.executable, *command, "reproduce", "--quiet", "--out", tmp, *args],
             check=True, capture_output=True,
         )  # fmt: skip
         wall, cpu = time.perf_counter() - t0, _child_cpu_s() - cpu0
@@ -55,12 +69,15 @@ def _once(args: list[str]) -> dict:
 def run(quick: bool = False, repeats: int = 2) -> dict:
     """Measure and return the times (s) of every variant and the certification's ratio."""
     size = ["--calibration-runs", "60", "--trials", "10"] if quick else []
-    out: dict = {}
-    for name, args in VARIANTS.items():
-        best = min((_once(args + size) for _ in range(repeats)), key=lambda r: r["wall_s"])
-        out[name] = best
-    out["certify_ratio_wall"] = out["certified"]["wall_s"] / out["no_certify"]["wall_s"]
-    out["certify_ratio_cpu"] = out["certified"]["cpu_s"] / out["no_certify"]["cpu_s"]
+    times: dict[str, list[dict]] = {name: [] for name in VARIANTS}
+    for _ in range(repeats):
+        for name, args in VARIANTS.items():
+            times[name].append(_once(args + size, compact=name != "uncompacted"))
+    out: dict = {name: min(runs, key=lambda r: r["wall_s"]) for name, runs in times.items()}
+    for ratio, (a, b) in {"certify": ("certified", "no_certify"),
+                          "compact": ("certified", "uncompacted")}.items():  # fmt: skip
+        out[f"{ratio}_ratio_wall"] = out[a]["wall_s"] / out[b]["wall_s"]
+        out[f"{ratio}_ratio_cpu"] = out[a]["cpu_s"] / out[b]["cpu_s"]
     return out
 
 
@@ -74,8 +91,9 @@ def main() -> None:
         r = res[name]
         stages = ", ".join(f"{k} {v:.2f}" for k, v in r["stages_s"].items())
         print(f"{name:12s} wall {r['wall_s']:6.2f} s  cpu {r['cpu_s']:6.2f} s  ({stages})")
-    print(f"certification ratio: wall {res['certify_ratio_wall']:.2f}, "
-          f"cpu {res['certify_ratio_cpu']:.2f}")  # fmt: skip
+    for ratio, what in (("certify", "certification"), ("compact", "compaction")):
+        print(f"{what} ratio: wall {res[f'{ratio}_ratio_wall']:.2f}, "
+              f"cpu {res[f'{ratio}_ratio_cpu']:.2f}")  # fmt: skip
     verdict = "met" if res["certified"]["wall_s"] <= 5 else "NOT met"
     print(f"\nlf-bench reproduce (default, certification on) at most 5 s: {verdict}")
 

@@ -34,9 +34,10 @@ class Rollout:
     """Recorded arrays of a batched run: T+1 time steps, B rows, N followers.
 
     Attributes:
-        x_true: ``[T+1, B, N, 3]`` true relative states.
-        x_hat: ``[T+1, B, N, 3]`` estimates.
-        valid: ``[T+1, B, N]`` the estimate was fresh (not held).
+        x_true: ``[T+1, B, N, 3]`` true relative states (NaN after a done row was dropped
+            from the world, see :func:`rollout`).
+        x_hat: ``[T+1, B, N, 3]`` estimates (NaN there too).
+        valid: ``[T+1, B, N]`` the estimate was fresh (not held; False there).
         setpoint: ``[T+1, B, 2]``.
         regime: ``[T+1, B]`` intended regime.
         margin: ``[T+1, B, N]`` q~ applied at each step (0 without a margin; NaN unused).

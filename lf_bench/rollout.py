@@ -202,13 +202,10 @@ def _rollout(config, wcfg, model, world, seeds, row_methods, margins, progress, 
     # the loop's state is the world's, the recorded arrays are the batch's.
     kept: np.ndarray | None = None
 
-    def at(t: int):
-        return t if kept is None else (t, kept)
-
     def record(t: int, s) -> None:
-        i = at(t)
-        x_true[i], x_hat[i], valid[i] = s.x_true, s.x_hat, s.detected
-        setpoint[i], regime[i] = s.setpoint, s.regime
+        for arr, value in ((x_true, s.x_true), (x_hat, s.x_hat), (valid, s.detected),
+                           (setpoint, s.setpoint), (regime, s.regime)):  # fmt: skip
+            _put(arr, t, kept, value)
 
     # Rows dropped from the world: (rows, their last recorded step, its episode step, their
     # leader speeds); their later steps are filled once the arrays' length is known.
@@ -266,24 +263,24 @@ def _rollout(config, wcfg, model, world, seeds, row_methods, margins, progress, 
                 broadcast_age=snap.broadcast_age_steps.reshape(-1)[inst],
             )
             u[sel] = uf.reshape(-1, n, 2)
-            out = at(t) if every else (t, rows_f if kept is None else kept[rows_f])
-            margin[out] = rep.margin.reshape(-1, n)
-            risk[out] = rep.risk.reshape(-1, n)
-            fallback[out] = rep.fallback.reshape(-1, n)
-            intervention[out] = rep.intervention.reshape(-1, n)
+            out = kept if every else (rows_f if kept is None else kept[rows_f])
+            _put(margin, t, out, rep.margin.reshape(-1, n))
+            _put(risk, t, out, rep.risk.reshape(-1, n))
+            _put(fallback, t, out, rep.fallback.reshape(-1, n))
+            _put(intervention, t, out, rep.intervention.reshape(-1, n))
             infeas_now[sel] = ~np.all(rep.feasible.reshape(-1, n), axis=-1)
         rows_u = np.flatnonzero(act & ~filtered)
         u[rows_u] = u_nom[rows_u]
-        failed = viol_now | infeas_now
-        mine = slice(None) if kept is None else kept
-        violated[mine] |= viol_now
-        infeasible[mine] |= infeas_now & live
-        fail_step[mine] = np.where(failed & live, t, fail_step[mine])
-        live = live & ~failed
+        failed = viol_now | infeas_now  # [k], of live rows only
+        if failed.any():
+            violated[_rows_of(kept, viol_now)] = True
+            infeasible[_rows_of(kept, infeas_now & live)] = True
+            fail_step[_rows_of(kept, failed)] = t
+            live = live & ~failed
         snap = world.step(u, need=live | ~np.all(cut, axis=-1))
         cut |= snap.h < 0
         record(t + 1, snap)
-        alive[at(t + 1)] = live
+        _put(alive, t + 1, kept, live)
         chunk += 1
         done = ~live & cut.all(axis=-1)  # [k] nothing later of these rows is read
         if until_cut and done.all():
@@ -312,9 +309,8 @@ def _rollout(config, wcfg, model, world, seeds, row_methods, margins, progress, 
             chunk = 0
     if live.any():
         viol_last = live & np.any(snap.h < -config.safety_tol, axis=-1)
-        mine = slice(None) if kept is None else kept
-        violated[mine] |= viol_last
-        fail_step[mine] = np.where(viol_last, steps, fail_step[mine])
+        violated[_rows_of(kept, viol_last)] = True
+        fail_step[_rows_of(kept, viol_last)] = steps
     if progress is not None and chunk:
         progress(chunk)
     for rows, t, step_t, speed in dropped:
@@ -326,6 +322,22 @@ def _rollout(config, wcfg, model, world, seeds, row_methods, margins, progress, 
         risk[:end], fallback[:end], intervention[:end], alive[:end], fail_step, violated,
         infeasible, wcfg.dt_s, wcfg.safe_set,
     )  # fmt: skip
+
+
+def _put(arr: np.ndarray, t: int, rows: np.ndarray | None, value: np.ndarray) -> None:
+    """``arr[t, rows] = value`` (``rows`` None: every row), through the view ``arr[t]``
+    (numpy's indexing of one axis by an array is several times faster than of two by an int
+    and an array)."""
+    if rows is None:
+        arr[t] = value
+    else:
+        arr[t][rows] = value
+
+
+def _rows_of(kept: np.ndarray | None, mask: np.ndarray) -> np.ndarray:
+    """The batch's rows of the world's rows ``mask`` ``[k]``."""
+    at = np.flatnonzero(mask)
+    return at if kept is None else kept[at]
 
 
 def _fill_dropped(recorded, rows, t, steps, step_t, speed, script, dt_s) -> None:

@@ -28,6 +28,9 @@ _STEP_ARRAYS = ("x_true", "x_hat", "valid", "setpoint", "regime", "margin", "ris
                 "intervention", "alive")  # fmt: skip
 _ROW_ARRAYS = ("fail_step", "violated", "infeasible")
 
+#: Steps of the recorded arrays filled at once before they are recorded (see _rollout).
+_BLOCK = 64
+
 
 @dataclass
 class Rollout:
@@ -183,17 +186,36 @@ def _rollout(config, wcfg, model, world, seeds, row_methods, margins, progress, 
     row_margins = RowMargins(sources, index.reshape(-1))
     shield = ConformalCBFShield(model, cbf_gain=config.cbf_gain, backend=config.qp_backend)
 
+    # The step arrays [steps + 1, B, ...] and the value of a step and row not recorded. A
+    # block of steps is filled with it just before it is recorded: one sequential write
+    # (where the rows' scattered writes would fault the fresh pages in one by one), and
+    # only the blocks a run until cut reaches.
     shape = (steps + 1, bsz, n)
-    x_true = np.empty(shape + (3,))
-    x_hat = np.empty(shape + (3,))
-    valid = np.empty(shape, dtype=bool)
-    setpoint = np.empty((steps + 1, bsz, 2))
-    regime = np.empty((steps + 1, bsz), dtype=np.int8)
-    margin = np.full(shape, np.nan)
-    risk = np.full(shape, np.nan)
-    fallback = np.full(shape, -1, dtype=np.int8)
-    intervention = np.zeros(shape)
-    alive = np.zeros((steps + 1, bsz), dtype=bool)
+    blank = {
+        "x_true": (shape + (3,), np.float64, np.nan),
+        "x_hat": (shape + (3,), np.float64, np.nan),
+        "valid": (shape, bool, False),
+        "setpoint": ((steps + 1, bsz, 2), np.float64, np.nan),
+        "regime": ((steps + 1, bsz), np.int8, 0),
+        "margin": (shape, np.float64, np.nan),
+        "risk": (shape, np.float64, np.nan),
+        "fallback": (shape, np.int8, -1),
+        "intervention": (shape, np.float64, 0.0),
+        "alive": ((steps + 1, bsz), bool, False),
+    }
+    arrays = {name: np.empty(size, dtype) for name, (size, dtype, _) in blank.items()}
+    x_true, x_hat, valid, setpoint, regime = (arrays[k] for k in _STEP_ARRAYS[:5])
+    margin, risk, fallback, intervention, alive = (arrays[k] for k in _STEP_ARRAYS[5:])
+
+    filled = [0]  # the steps filled so far
+
+    def prefill(t: int, block: int = _BLOCK) -> None:
+        """Fill the steps from t on (a block of them, at least) unless they are filled."""
+        if t >= filled[0]:
+            for name, (_, _, value) in blank.items():
+                arrays[name][t : t + block] = value
+            filled[0] = t + block
+
     violated = np.zeros(bsz, dtype=bool)
     infeasible = np.zeros(bsz, dtype=bool)
     fail_step = np.full(bsz, steps + 1)
@@ -203,6 +225,7 @@ def _rollout(config, wcfg, model, world, seeds, row_methods, margins, progress, 
     kept: np.ndarray | None = None
 
     def record(t: int, s) -> None:
+        prefill(t)
         for arr, value in ((x_true, s.x_true), (x_hat, s.x_hat), (valid, s.detected),
                            (setpoint, s.setpoint), (regime, s.regime)):  # fmt: skip
             _put(arr, t, kept, value)
@@ -313,9 +336,10 @@ def _rollout(config, wcfg, model, world, seeds, row_methods, margins, progress, 
         fail_step[_rows_of(kept, viol_last)] = steps
     if progress is not None and chunk:
         progress(chunk)
-    for rows, t, step_t, speed in dropped:
-        _fill_dropped((x_true, x_hat, valid, setpoint, regime), rows, t, steps, step_t, speed,
-                      world.script, wcfg.dt_s)  # fmt: skip
+    if filled[0] <= steps:  # the steps after every row was done
+        prefill(filled[0], steps + 1 - filled[0])
+    for rows, t, step_t, speed in dropped:  # their states stay NaN, valid False
+        _fill_script(setpoint, regime, rows, t, steps, step_t, speed, world.script, wcfg.dt_s)
     end = steps + 1
     return Rollout(
         x_true[:end], x_hat[:end], valid[:end], setpoint[:end], regime[:end], margin[:end],
@@ -340,13 +364,14 @@ def _rows_of(kept: np.ndarray | None, mask: np.ndarray) -> np.ndarray:
     return at if kept is None else kept[at]
 
 
-def _fill_dropped(recorded, rows, t, steps, step_t, speed, script, dt_s) -> None:
-    """The recorded steps after ``t`` of rows ``rows`` that leave the world after step t:
-    NaN states, no valid estimate, and the script's setpoint and regime (as the world would
-    have given them: at ``step * dt_s`` for the row's leader speed ``speed``).
+def _fill_script(setpoint, regime, rows, t, steps, step_t, speed, script, dt_s) -> None:
+    """The setpoint and regime of the recorded steps after ``t`` of rows ``rows`` that left
+    the world after step t: the script's, as the world would have given them (at
+    ``step * dt_s`` for the row's leader speed ``speed``).
 
     Args:
-        recorded: ``(x_true, x_hat, valid, setpoint, regime)``, the recorded arrays.
+        setpoint: ``[T+1, B, 2]`` the recorded setpoints.
+        regime: ``[T+1, B]`` the recorded regimes.
         rows: ``[k]`` the rows' indices in them.
         t: The last recorded step of the rows.
         steps: The last step of the arrays.
@@ -357,10 +382,6 @@ def _fill_dropped(recorded, rows, t, steps, step_t, speed, script, dt_s) -> None
     """
     if t >= steps:
         return
-    x_true, x_hat, valid, setpoint, regime = recorded
     later = slice(t + 1, steps + 1)
-    x_true[later, rows] = np.nan
-    x_hat[later, rows] = np.nan
-    valid[later, rows] = False
     step = step_t[None, :] + np.arange(1, steps - t + 1)[:, None]  # [steps - t, k]
     _, setpoint[later, rows], regime[later, rows] = script.lookup(step * dt_s, speed[None, :])

@@ -63,7 +63,8 @@ def test_success_is_consistent_with_recorded_trajectories(small_run):
     r, table = small_run.trials, small_run.table
     from lf_env.safe_set import barriers
 
-    h = barriers(r.x_true, r.safe_set).min(-1).min(-1)  # [T+1, B]
+    # A row dropped from the world once done has NaN states after it (never read here).
+    h = barriers(r.x_true, r.safe_set, check_values=False).min(-1).min(-1)  # [T+1, B]
     for b in range(len(table.success)):
         end = int(min(r.fail_step[b], h.shape[0] - 1))
         if table.success[b]:

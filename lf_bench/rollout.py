@@ -134,12 +134,13 @@ def rollout(
             horizon.
         compact: Drop the rows that are done from the world once they are a quarter of
             its batch (:meth:`lf_env.core.World.keep`), so that they cost no more world
-            steps. False: every row is stepped to the end. The numbers are the same.
+            steps. False: every row is stepped to the end. Everything read from the
+            arrays is the same either way (tests/test_compaction.py).
 
     The estimates come from the world's estimator, ``config.estimator``. A row is done
     once it is frozen and every follower's trajectory is cut (h(x) < 0 once): nothing
     later of it is read. The camera estimator does not render a done row; a dropped one
-    (``compact``) is not stepped at all: from the step it is dropped on, its ``x_true``
+    (``compact``) is not stepped at all: after the step it is dropped at, its ``x_true``
     and ``x_hat`` are NaN and ``valid`` is False (its setpoint and regime follow the
     script). Every other recorded value is that of the rollout without compaction.
 

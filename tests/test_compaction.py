@@ -330,3 +330,32 @@ def test_a_world_that_cannot_drop_rows_steps_them_all(paper, monkeypatch):
     kept = rollout(config, seeds[:60], row_methods[:60], cal.by_method)
     for name in ARRAYS:
         np.testing.assert_array_equal(getattr(kept, name), getattr(whole, name), err_msg=name)
+
+
+def test_a_compacted_chain_gives_the_numbers_of_the_whole_batch():
+    """Two followers, each its own calibration: a row is done once both are cut (half the
+    rows start with the second follower out of range, a quarter with both)."""
+    from lf_bench.config import ProtocolConfig
+    from lf_bench.rollout import rollout
+    from lf_env.config import ScenarioConfig
+    from safety_filters import RiskAwareMondrianCP
+
+    world = WorldConfig(scenario=ScenarioConfig(init_l_range_m=(2.5, 3.5)))
+    config = ProtocolConfig(world=world, followers=2, trials=1, calibration_runs=1, seed=3)
+    margins = {
+        "risk_aware": [
+            RiskAwareMondrianCP.from_quantiles((0.1, 0.45), (0.01, 0.1, 0.45), q, 0.12)
+            for q in ([0.2, 0.1, 0.05], [0.3, 0.15, 0.02])
+        ]
+    }
+    methods = ["no_filter", "nominal", "risk_aware", "oracle"]
+    row_methods = [m for m in methods for _ in range(16)]
+    seeds = list(range(16)) * len(methods)
+    whole = rollout(config, seeds, row_methods, margins, compact=False)
+    compacted = rollout(config, seeds, row_methods, margins)
+    _assert_compacted_equal(compacted, whole)
+    for i in range(2):
+        for a, b in zip(compacted.cut_pairs(range(len(seeds)), i),
+                        whole.cut_pairs(range(len(seeds)), i), strict=True):  # fmt: skip
+            for u, v in zip(a, b, strict=True):
+                np.testing.assert_array_equal(u, v)

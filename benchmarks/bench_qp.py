@@ -216,7 +216,7 @@ def format_report(result: dict[str, Any]) -> str:
         "active row, {infeasible:.1%} infeasible".format(**result["mix"]),
         "",
         f"{'backend':<24}{'batch 1 [us]':>14}{f'batch {batch:,} [us]':>20}",
-        f"{'exact (numpy)':<24}{t['exact_b1']:>14.1f}{t['exact_batched']:>20.2f}",
+        f"{'exact (numba)':<24}{t['exact_b1']:>14.1f}{t['exact_batched']:>20.2f}",
         f"{'exact, worst-case mix':<24}{'':>14}{t['exact_batched_worst_case']:>20.2f}",
         f"{'osqp (loop)':<24}{t['osqp_b1']:>14.1f}{t['osqp_batched']:>20.1f}"
         f"   ({sub['osqp']} of the batch timed)",

@@ -359,3 +359,35 @@ def test_a_compacted_chain_gives_the_numbers_of_the_whole_batch():
                         whole.cut_pairs(range(len(seeds)), i), strict=True):  # fmt: skip
             for u, v in zip(a, b, strict=True):
                 np.testing.assert_array_equal(u, v)
+
+
+def _batch_axes(obj, b: int, seen=None) -> list[str]:
+    """Names of the array attributes of ``obj`` (and of the objects it holds) with an axis
+    of length ``b``."""
+    seen = set() if seen is None else seen
+    if id(obj) in seen or not hasattr(obj, "__dict__"):
+        return []
+    seen.add(id(obj))
+    found = []
+    for name, value in vars(obj).items():
+        if isinstance(value, np.ndarray) and b in value.shape:
+            found.append(f"{type(obj).__name__}.{name} {value.shape}")
+        elif hasattr(value, "__dict__") and type(value).__module__.startswith("lf_env"):
+            found += _batch_axes(value, b, seen)
+    return found
+
+
+def test_keep_leaves_no_array_of_the_old_batch_size():
+    """Every per-world array of the world and its estimator is subset, so a state added
+    later without a place in World.keep (or the estimator's keep) fails here."""
+    b = 7  # a size no other axis of these arrays has
+    world = World(HARD, b)
+    ctrl = _controller(HARD)
+    snap = world.reset(seeds=list(range(b)))
+    for _ in range(5):
+        snap = world.step(ctrl(snap.obs))
+    before = _batch_axes(world, b)
+    assert any("World._poses" in n for n in before) and any("Estimator" in n for n in before)
+    assert world.keep([1, 4, 6])
+    assert _batch_axes(world, b) == []
+    world.step(ctrl(snap.obs[[1, 4, 6]]))

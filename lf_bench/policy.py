@@ -18,7 +18,17 @@ import numpy as np
 from lf_env.controllers import FormationController
 from lf_env.core import OBS_DIM
 
-__all__ = ["ALGORITHMS", "PolicyController", "check_policy", "load_policy", "nominal_controller"]
+__all__ = [
+    "ALGORITHMS",
+    "MIN_BATCH",
+    "PolicyController",
+    "check_policy",
+    "load_policy",
+    "nominal_controller",
+]
+
+#: The fewest rows a policy is evaluated on (:meth:`PolicyController.__call__`).
+MIN_BATCH = 16
 
 #: The SB3 algorithms a model file is tried with, in order (PPO also loads A2C's files and
 #: TD3 DDPG's: the policy classes are the same).
@@ -48,11 +58,22 @@ class PolicyController:
         self.model = model
 
     def __call__(self, obs: np.ndarray) -> np.ndarray:
-        """Deterministic actions ``[..., 2]`` (float64) for observations ``[..., OBS_DIM]``."""
+        """Deterministic actions ``[..., 2]`` (float64) for observations ``[..., OBS_DIM]``.
+
+        A row's action does not depend on how many rows are evaluated with it: torch's CPU
+        matrix product takes other kernels, with other last bits, for a batch of a few rows
+        (here fewer than 12, except 4 and 8), and the closed loop amplifies a last bit. So a
+        batch of fewer than :data:`MIN_BATCH` rows is padded (with copies of its first row)
+        to that size; ``tests/test_bench_policy.py`` checks the invariance on this torch.
+        """
         obs = np.asarray(obs)
         flat = obs.reshape(-1, OBS_DIM).astype(np.float32)
+        rows = flat.shape[0]
+        if 0 < rows < MIN_BATCH:
+            flat = np.concatenate([flat, np.repeat(flat[:1], MIN_BATCH - rows, axis=0)])
         actions, _ = self.model.predict(flat, deterministic=True)
-        return np.asarray(actions, dtype=float).reshape(obs.shape[:-1] + (2,))
+        actions = np.asarray(actions, dtype=float)[:rows]
+        return actions.reshape(obs.shape[:-1] + (2,))
 
 
 def check_policy(path: str) -> None:

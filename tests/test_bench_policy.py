@@ -43,6 +43,22 @@ def test_policy_acts_on_batched_observations_like_predict(policy_zip):
     np.testing.assert_array_equal(u.reshape(-1, 2), want)
 
 
+def test_a_rows_action_does_not_depend_on_its_batch(policy_zip):
+    """Same observation, same action, whatever else is evaluated with it: batches of 1 to 40
+    rows and random subsets against one batch of 4,000 (torch's matrix product gives other
+    last bits for a few rows, which the controller pads away)."""
+    ctrl = load_policy(policy_zip)
+    rng = np.random.default_rng(1)
+    obs = rng.normal(size=(4000, 10))
+    full = ctrl(obs)
+    for m in range(1, 41):
+        np.testing.assert_array_equal(ctrl(obs[:m]), full[:m], err_msg=f"batch of {m}")
+    for m in (3, 7, 11, 100, 1333):
+        rows = np.sort(rng.choice(4000, m, replace=False))
+        np.testing.assert_array_equal(ctrl(obs[rows]), full[rows], err_msg=f"{m} rows")
+    assert ctrl(obs[:0]).shape == (0, 2)
+
+
 def test_other_sb3_algorithms_load_too(tmp_path):
     path = tmp_path / "sac.zip"
     SAC("MlpPolicy", gym.make("lf_env:LeaderFollower-v0"), buffer_size=10, device="cpu").save(path)

@@ -415,7 +415,6 @@ def _config(args, seed: int, condition=None, sets: bool = True):
     world = condition.world() if condition is not None else None
     if sets:
         world = _world(args.overrides, world)
-    render, pipeline = _camera_options(args, condition)
     methods = tuple(m for m in args.methods.split(",") if m)
     if args.no_certify and args.certify_runs is not None:
         raise ValueError("--no-certify and --certify-runs contradict each other: give one")
@@ -433,12 +432,7 @@ def _config(args, seed: int, condition=None, sets: bool = True):
         collector=args.collector,
         calibration_iterations=args.calibration_iterations,
         safety_tol=args.safety_tol,
-        estimator=args.estimator,
-        render_workers=args.render_workers,
-        condition=None if condition is None else condition.name,
-        pipeline=pipeline,
-        render=render,
-        policy=args.policy,
+        **_loop_options(args, condition),
         **({} if certify_runs is None else {"certify_runs": certify_runs}),
     )
 
@@ -462,19 +456,13 @@ def _certify(args, condition, dest) -> int:
     for w in caught:  # the file's warnings, naming the method (and follower) it is for
         where = args.method + ("" if follower is None else f", follower {follower}")
         warnings.warn(f"{where}: {w.message}", w.category, stacklevel=1)
-    render, pipeline = _camera_options(args, condition)
     config = ProtocolConfig(
         world=_world(args.overrides, condition.world()),
         methods=(args.method,),
         seed=args.seed,
         certify_runs=args.runs,
         certification_confidence=args.confidence,
-        estimator=args.estimator,
-        render_workers=args.render_workers,
-        condition=condition.name,
-        pipeline=pipeline,
-        render=render,
-        policy=args.policy,
+        **_loop_options(args, condition),
     )
     check_certifiable(config, args.method, calibration)  # before --out: a usage error
     _check_out(args.out)
@@ -499,9 +487,23 @@ def _certify(args, condition, dest) -> int:
     return 0
 
 
+def _loop_options(args, condition) -> dict[str, Any]:
+    """The :class:`~lf_bench.config.ProtocolConfig` fields that set the closed loop beside
+    its world: the estimator and its render workers, the condition's name, the nominal
+    policy, and the camera's render overrides and pipeline (the condition's, then
+    ``--render`` and ``--pipeline``, checked here, so a bad one fails before any work)."""
+    render, pipeline = _camera_options(args, condition)
+    return {
+        "estimator": args.estimator,
+        "render_workers": args.render_workers,
+        "condition": None if condition is None else condition.name,
+        "pipeline": pipeline,
+        "render": render,
+        "policy": args.policy,
+    }
+
+
 def _camera_options(args, condition) -> tuple[dict, Any]:
-    """The camera estimator's render overrides and pipeline: the condition's, then
-    ``--render`` and ``--pipeline`` (checked here, so a bad one fails before any work)."""
     render = {} if condition is None else dict(condition.render)
     pipeline = None if condition is None else condition.pipeline_spec()
     if not (args.render or args.pipeline):

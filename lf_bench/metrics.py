@@ -95,38 +95,22 @@ def _py(value):
 
 
 def trial_table(rollout, row_methods, seeds) -> TrialTable:
-    """Per-trial metrics from a test rollout."""
+    """Per-trial metrics from a test rollout.
+
+    A trial's metrics are reductions over its own steps alone, each a sum along one
+    contiguous row of time, so they are the same bit for bit whatever else is in the batch.
+    The trials are read :data:`_BLOCK_ROWS` at a time, so the temporaries stay small.
+    """
     r = rollout
+    bsz = r.fail_step.shape[0]
+    names = ("e_l", "e_alpha", "mean_margin", "min_h", "mean_intervention")
+    columns = {name: np.empty(bsz) for name in names}
+    for start in range(0, bsz, _BLOCK_ROWS):
+        block = slice(start, min(start + _BLOCK_ROWS, bsz))
+        for name, values in zip(names, _trial_metrics(r, block), strict=True):
+            columns[name][block] = values
+    mean_e_l, mean_e_a, mean_margin, min_h, mean_intervention = columns.values()
     steps = r.x_true.shape[0]
-    t_idx = np.arange(steps)[:, None]
-    upto = t_idx <= np.minimum(r.fail_step, steps - 1)[None, :]  # [T+1, B]
-    e = r.x_true[..., :2] - r.setpoint[:, :, None, :]
-    e_l = np.abs(e[..., 0]).mean(-1)
-    e_a = np.abs(wrap_angle(e[..., 1])).mean(-1)
-    h = barriers_and_min(r.x_true, r.safe_set, check_values=False)[1].min(-1)  # [T+1, B]
-    with np.errstate(invalid="ignore"):
-        masked = np.where(upto, 1.0, np.nan)
-        mean_e_l = np.nanmean(e_l * masked, axis=0)
-        mean_e_a = np.nanmean(e_a * masked, axis=0)
-        marg = np.where(np.isfinite(r.margin), r.margin, np.nan).mean(-1) * masked
-        # Each trial's nanmean over its own contiguous row (the sums of a 1-D nanmean).
-        marg = np.ascontiguousarray(marg.T)  # [B, T+1]
-        counted = ~np.isnan(marg)
-        n_counted = counted.sum(axis=1)
-        mean_margin = np.where(
-            n_counted > 0,
-            np.where(counted, marg, 0.0).sum(axis=1) / np.maximum(n_counted, 1),
-            np.nan,
-        )
-        min_h = np.nanmin(np.where(upto, h, np.nan), axis=0)
-        filtered = (r.fallback >= 0) & upto[..., None]  # [T+1, B, N]
-        steps_filtered = filtered.sum(axis=(0, 2))
-        mean_intervention = np.where(
-            steps_filtered > 0,
-            np.where(filtered, r.intervention, 0.0).sum(axis=(0, 2))
-            / np.maximum(steps_filtered, 1),
-            np.nan,
-        )
     success = ~(r.violated | r.infeasible)
     causes = []
     for b in range(len(seeds)):
@@ -145,6 +129,51 @@ def trial_table(rollout, row_methods, seeds) -> TrialTable:
         np.asarray(row_methods), np.asarray(seeds), success, np.asarray(causes), fail_t,
         mean_e_l, mean_e_a, mean_margin, min_h, mean_intervention,
     )  # fmt: skip
+
+
+#: Trials per block of :func:`trial_table`.
+_BLOCK_ROWS = 256
+
+
+def _trial_metrics(r, rows: slice) -> tuple[np.ndarray, ...]:
+    """``(e_l, e_alpha, mean_margin, min_h, mean_intervention)`` ``[k]`` of the trials
+    ``rows`` (see :class:`TrialTable`), each trial's from its own steps up to its failure."""
+    x = np.moveaxis(r.x_true[:, rows], 0, 1)  # [k, T+1, N, 3]
+    setpoint = np.moveaxis(r.setpoint[:, rows], 0, 1)[:, :, None, :]  # [k, T+1, 1, 2]
+    steps = x.shape[1]
+    upto = np.arange(steps)[None, :] <= np.minimum(r.fail_step[rows], steps - 1)[:, None]
+    e_l = np.abs(x[..., 0] - setpoint[..., 0]).mean(-1)  # [k, T+1]
+    e_a = np.abs(wrap_angle(x[..., 1] - setpoint[..., 1])).mean(-1)
+    h = barriers_and_min(x, r.safe_set, check_values=False)[1].min(-1)
+    margin = np.moveaxis(r.margin[:, rows], 0, 1)  # [k, T+1, N]
+    with np.errstate(invalid="ignore"):
+        margin = np.where(np.isfinite(margin), margin, np.nan).mean(-1)
+    filtered = (np.moveaxis(r.fallback[:, rows], 0, 1) >= 0) & upto[..., None]  # [k, T+1, N]
+    intervention = np.where(filtered, np.moveaxis(r.intervention[:, rows], 0, 1), 0.0)
+    n_filtered = filtered.sum(axis=(1, 2))
+    mean_intervention = np.where(
+        n_filtered > 0, _row_sums(intervention) / np.maximum(n_filtered, 1), np.nan
+    )
+    return (
+        _row_nanmean(np.where(upto, e_l, np.nan)),
+        _row_nanmean(np.where(upto, e_a, np.nan)),
+        _row_nanmean(np.where(upto, margin, np.nan)),
+        np.nanmin(np.where(upto, h, np.nan), axis=1),
+        mean_intervention,
+    )
+
+
+def _row_sums(values: np.ndarray) -> np.ndarray:
+    """``[k]`` each row's sum over its other axes, along one contiguous row (numpy's
+    pairwise summation, the same for a row whatever the other rows)."""
+    return np.ascontiguousarray(values).reshape(values.shape[0], -1).sum(axis=1)
+
+
+def _row_nanmean(values: np.ndarray) -> np.ndarray:
+    """``[k]`` each row's mean over its values that are not NaN (NaN where there are none)."""
+    counted = ~np.isnan(values)
+    n = counted.reshape(values.shape[0], -1).sum(axis=1)
+    return np.where(n > 0, _row_sums(np.where(counted, values, 0.0)) / np.maximum(n, 1), np.nan)
 
 
 def summarise(

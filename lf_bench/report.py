@@ -135,25 +135,25 @@ def calibrate(config: ProtocolConfig, progress: Callable[[int], None] | None = N
 
 
 def batch_rows(config: ProtocolConfig, methods) -> tuple[list[str], list[int], np.ndarray]:
-    """The rows of the batch of ``methods``' trials: per method (in order) its trials, then
-    its certification runs when it is calibrated and not a certified method (whose
-    certificate is its own) and ``config.certify_runs`` > 0.
+    """The rows of the batch of ``methods``' trials: every method's trials (in order), then
+    the certification runs of every method that is calibrated and not a certified method
+    (whose certificate is its own), when ``config.certify_runs`` > 0. The trials come first
+    so that they are one block of the batch (:meth:`~lf_bench.rollout.Rollout.take` of them
+    is a view).
 
     Returns:
         ``(row_methods [B], seeds [B], is_trial [B] bool)``.
     """
     trials, cert = config.trial_seeds(), config.certification_seeds()
+    blocks = [(m, trials, True) for m in methods]
+    blocks += [(m, cert, False) for m in methods if _certified_in_batch(m)]
     row_methods: list[str] = []
     seeds: list[int] = []
     kinds: list[bool] = []
-    for m in methods:
-        blocks = [(trials, True)]
-        if _certified_in_batch(m):
-            blocks.append((cert, False))
-        for block, is_trial in blocks:
-            row_methods += [m] * len(block)
-            seeds += block
-            kinds += [is_trial] * len(block)
+    for m, block, is_trial in blocks:
+        row_methods += [m] * len(block)
+        seeds += block
+        kinds += [is_trial] * len(block)
     return row_methods, seeds, np.array(kinds, dtype=bool)
 
 
@@ -178,14 +178,19 @@ def assemble(
     config: ProtocolConfig, cal: Calibrations, trials: list[Rollout], timings: dict | None = None
 ) -> Run:
     """The run of a protocol from its calibrations and its trials' rollouts (one for all
-    methods, or one per method in ``config.methods`` order: the rows are independent, so
-    both give the same numbers).
+    methods, or one per method in ``config.methods`` order, each the batch of
+    :func:`batch_rows`: the rows are independent, so both give the same numbers).
 
     Every calibrated method is certified on its certification rows; its calibrations carry
     their certificates from then on (a certified method's carry its own already).
     """
     t0 = time.perf_counter()
-    row_methods, row_seeds, is_trial = batch_rows(config, config.methods)
+    # The rows of the rollouts, in order: one batch of every method, or one per method.
+    groups = [config.methods] if len(trials) == 1 else [[m] for m in config.methods]
+    layouts = [batch_rows(config, g) for g in groups]
+    row_methods = [m for layout in layouts for m in layout[0]]
+    row_seeds = [s for layout in layouts for s in layout[1]]
+    is_trial = np.concatenate([layout[2] for layout in layouts])
     full = Rollout.concat(trials)
     if full.x_true.shape[1] != len(row_methods):
         raise ValueError(

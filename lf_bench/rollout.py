@@ -85,8 +85,12 @@ class Rollout:
         return cls(**fields, dt_s=first.dt_s, safe_set=first.safe_set)
 
     def take(self, rows: Sequence[int]) -> Rollout:
-        """The rollout of the rows ``rows`` only, in that order."""
+        """The rollout of the rows ``rows`` only, in that order (views of these arrays when
+        the rows are consecutive: treat the result as read-only)."""
         rows = np.asarray(rows, dtype=int)
+        inside = rows.size and 0 <= rows[0] and rows[-1] < self.fail_step.shape[0]
+        if inside and np.all(np.diff(rows) == 1):
+            rows = slice(int(rows[0]), int(rows[-1]) + 1)
         fields = {name: getattr(self, name)[:, rows] for name in _STEP_ARRAYS}
         fields.update({name: getattr(self, name)[rows] for name in _ROW_ARRAYS})
         return Rollout(**fields, dt_s=self.dt_s, safe_set=self.safe_set)

@@ -69,17 +69,16 @@ def trajectories(
     Returns:
         One :class:`~safety_filters.conformal.certificate.Trajectory` per row.
     """
-    rows = np.asarray(rows, dtype=int)
-    ran = roll.fallback[:, rows, follower] >= 0  # [T+1, k]; a prefix of each row
+    ran = roll.take(rows).fallback[:, :, follower] >= 0  # [T+1, k]; a prefix of each row
     ends = ran.sum(axis=0)
-    span = slice(0, int(ends.max(initial=0)) + 1)  # the steps some run reaches
-    h = roll.risk[span, rows, follower]  # [t_max + 1, k]
+    part = roll.take(rows, stop=int(ends.max(initial=0)) + 1)  # the steps some run reaches
+    h = part.risk[:, :, follower]  # [t_max + 1, k]
     bad = np.isnan(h)
     margin, _ = calibration.margin(np.where(bad, 0.0, h))  # [T+1, k] or [T+1, k, n_b]
     margin = np.where(bad[..., None] if margin.ndim == 3 else bad, np.nan, margin)
     group = np.where(bad, 0, calibration.group(np.where(bad, 0.0, h)))
-    x = roll.x_true[span, rows, follower]  # [t_max + 1, k, 3]
-    x_hat = roll.x_hat[span, rows, follower]
+    x = part.x_true[:, :, follower]  # [t_max + 1, k, 3]
+    x_hat = part.x_hat[:, :, follower]
     safe = barriers_and_min(x, roll.safe_set, check_values=False)[1] >= 0  # [T+1, k]
     out = []
     for j, seed in enumerate(seeds):

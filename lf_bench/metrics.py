@@ -102,32 +102,20 @@ def trial_table(rollout, row_methods, seeds) -> TrialTable:
     The trials are read :data:`_BLOCK_ROWS` at a time, so the temporaries stay small.
     """
     r = rollout
-    bsz = r.fail_step.shape[0]
+    bsz = r.num_rows
     names = ("e_l", "e_alpha", "mean_margin", "min_h", "mean_intervention")
     columns = {name: np.empty(bsz) for name in names}
-    for start in range(0, bsz, _BLOCK_ROWS):
-        block = slice(start, min(start + _BLOCK_ROWS, bsz))
-        for name, values in zip(names, _trial_metrics(r, block), strict=True):
-            columns[name][block] = values
-    mean_e_l, mean_e_a, mean_margin, min_h, mean_intervention = columns.values()
-    steps = r.x_true.shape[0]
-    success = ~(r.violated | r.infeasible)
     causes = []
-    for b in range(len(seeds)):
-        if success[b]:
-            causes.append("none")
-            continue
-        k = int(r.fail_step[b])
-        codes = r.fallback[min(k, steps - 1), b]
-        cause = "violation" if r.violated[b] else "infeasible"
-        for code in codes:
-            if int(code) in _FALLBACK_CAUSE and not r.violated[b]:
-                cause = _FALLBACK_CAUSE[int(code)]
-        causes.append(cause)
+    for start in range(0, bsz, _BLOCK_ROWS):
+        block = r.take(range(start, min(start + _BLOCK_ROWS, bsz)))
+        for name, values in zip(names, _trial_metrics(block), strict=True):
+            columns[name][start : start + block.num_rows] = values
+        causes += _causes(block)
+    success = ~(r.violated | r.infeasible)
     fail_t = np.where(success, np.nan, r.fail_step * r.dt_s)
     return TrialTable(
         np.asarray(row_methods), np.asarray(seeds), success, np.asarray(causes), fail_t,
-        mean_e_l, mean_e_a, mean_margin, min_h, mean_intervention,
+        *columns.values(),
     )  # fmt: skip
 
 
@@ -135,21 +123,21 @@ def trial_table(rollout, row_methods, seeds) -> TrialTable:
 _BLOCK_ROWS = 256
 
 
-def _trial_metrics(r, rows: slice) -> tuple[np.ndarray, ...]:
-    """``(e_l, e_alpha, mean_margin, min_h, mean_intervention)`` ``[k]`` of the trials
-    ``rows`` (see :class:`TrialTable`), each trial's from its own steps up to its failure."""
-    x = np.moveaxis(r.x_true[:, rows], 0, 1)  # [k, T+1, N, 3]
-    setpoint = np.moveaxis(r.setpoint[:, rows], 0, 1)[:, :, None, :]  # [k, T+1, 1, 2]
+def _trial_metrics(r) -> tuple[np.ndarray, ...]:
+    """``(e_l, e_alpha, mean_margin, min_h, mean_intervention)`` ``[k]`` of the trials of a
+    rollout (see :class:`TrialTable`), each trial's from its own steps up to its failure."""
+    x = np.moveaxis(r.x_true, 0, 1)  # [k, T+1, N, 3]
+    setpoint = np.moveaxis(r.setpoint, 0, 1)[:, :, None, :]  # [k, T+1, 1, 2]
     steps = x.shape[1]
-    upto = np.arange(steps)[None, :] <= np.minimum(r.fail_step[rows], steps - 1)[:, None]
+    upto = np.arange(steps)[None, :] <= np.minimum(r.fail_step, steps - 1)[:, None]
     e_l = np.abs(x[..., 0] - setpoint[..., 0]).mean(-1)  # [k, T+1]
     e_a = np.abs(wrap_angle(x[..., 1] - setpoint[..., 1])).mean(-1)
     h = barriers_and_min(x, r.safe_set, check_values=False)[1].min(-1)
-    margin = np.moveaxis(r.margin[:, rows], 0, 1)  # [k, T+1, N]
+    margin = np.moveaxis(r.margin, 0, 1)  # [k, T+1, N]
     with np.errstate(invalid="ignore"):
         margin = np.where(np.isfinite(margin), margin, np.nan).mean(-1)
-    filtered = (np.moveaxis(r.fallback[:, rows], 0, 1) >= 0) & upto[..., None]  # [k, T+1, N]
-    intervention = np.where(filtered, np.moveaxis(r.intervention[:, rows], 0, 1), 0.0)
+    filtered = (np.moveaxis(r.fallback, 0, 1) >= 0) & upto[..., None]  # [k, T+1, N]
+    intervention = np.where(filtered, np.moveaxis(r.intervention, 0, 1), 0.0)
     n_filtered = filtered.sum(axis=(1, 2))
     mean_intervention = np.where(
         n_filtered > 0, _row_sums(intervention) / np.maximum(n_filtered, 1), np.nan
@@ -161,6 +149,23 @@ def _trial_metrics(r, rows: slice) -> tuple[np.ndarray, ...]:
         np.nanmin(np.where(upto, h, np.nan), axis=1),
         mean_intervention,
     )
+
+
+def _causes(r) -> list[str]:
+    """Each trial's first failure cause (``"none"`` on success): a true violation, else the
+    shield's fallback at the failing step (``"infeasible"`` when it names none)."""
+    steps = r.num_steps
+    causes = []
+    for b in range(r.num_rows):
+        if not (r.violated[b] or r.infeasible[b]):
+            causes.append("none")
+            continue
+        cause = "violation" if r.violated[b] else "infeasible"
+        if not r.violated[b]:
+            for code in r.fallback[min(int(r.fail_step[b]), steps - 1), b]:
+                cause = _FALLBACK_CAUSE.get(int(code), cause)
+        causes.append(cause)
+    return causes
 
 
 def _row_sums(values: np.ndarray) -> np.ndarray:
@@ -229,7 +234,7 @@ def summarise(
             # miscoverage of every group each follower visits (Theorem 1 per follower plus
             # a union bound over followers).
             total = np.zeros(rows.size)
-            for i in range(rollout.x_hat.shape[2]):
+            for i in range(rollout.num_followers):
                 visited = _visited_groups(rollout, rows, i, thresholds, n_groups)  # [R, k]
                 per_follower = np.zeros(rows.size)
                 for g in range(n_groups):
@@ -244,8 +249,9 @@ def summarise(
 def _visited_groups(rollout, rows, follower: int, thresholds, n_groups: int) -> np.ndarray:
     """``[R, k]`` whether each row's cut estimate trajectory of one follower visits each
     risk group of h(x_hat) (cut at its first true violation, as the calibration data)."""
-    ends = rollout.cut_ends(rows, follower)
-    x_hat = rollout.x_hat[:, rows, follower]  # [T+1, k, 3]
+    part = rollout.take(rows)
+    ends = part.cut_ends(range(part.num_rows), follower)
+    x_hat = part.x_hat[:, :, follower]  # [T+1, k, 3]
     h_hat = barriers_and_min(x_hat, rollout.safe_set, check_values=False)[1]
     groups = risk_group(h_hat, thresholds, check_values=False)  # [T+1, k]
     kept = np.arange(groups.shape[0])[:, None] < ends[None, :]
@@ -255,10 +261,11 @@ def _visited_groups(rollout, rows, follower: int, thresholds, n_groups: int) -> 
 def _fallback_steps(rollout, rows) -> dict[str, int]:
     """Follower-steps of the rows by the shield's fallback (``none`` excluded), while live;
     ``estimate_held``: steps filtered on a held (invalid) estimate."""
-    code = rollout.fallback[:, rows]  # [T+1, k, N], -1 where not filtered
-    live = rollout.alive[:, rows, None] & (code >= 0)
+    part = rollout.take(rows)
+    code = part.fallback  # [T+1, k, N], -1 where not filtered
+    live = part.alive[:, :, None] & (code >= 0)
     out = {name: int(((code == i) & live).sum()) for i, name in enumerate(FALLBACKS) if i}
-    out["estimate_held"] = int((live & ~rollout.valid[:, rows]).sum())
+    out["estimate_held"] = int((live & ~part.valid).sum())
     return out
 
 

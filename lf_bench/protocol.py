@@ -81,7 +81,7 @@ def fit_calibrations(
     model = LeaderFollowerModel.from_config(config.world_config())
     methods = [m for m in config.methods if m in MARGIN_METHODS]
     source = {"collector": config.collector, "runs": config.calibration_runs, "seed": config.seed}
-    pairs = [data.cut_pairs(range(data.x_true.shape[1]), i) for i in range(config.followers)]
+    pairs = [data.cut_pairs(range(data.num_rows), i) for i in range(config.followers)]
     notes: dict[tuple[str, int], list[str]] = {}
 
     def fit(method: str, recipe: str, trues, ests, follower: int, src: dict) -> MarginSource:

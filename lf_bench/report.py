@@ -192,10 +192,8 @@ def assemble(
     row_seeds = [s for layout in layouts for s in layout[1]]
     is_trial = np.concatenate([layout[2] for layout in layouts])
     full = Rollout.concat(trials)
-    if full.x_true.shape[1] != len(row_methods):
-        raise ValueError(
-            f"the trials have {full.x_true.shape[1]} rows, the protocol {len(row_methods)}"
-        )
+    if full.num_rows != len(row_methods):
+        raise ValueError(f"the trials have {full.num_rows} rows, the protocol {len(row_methods)}")
     rows = np.flatnonzero(is_trial)
     trials = full if is_trial.all() else full.take(rows)
     methods = [row_methods[b] for b in rows]

@@ -5,7 +5,7 @@ it records (:class:`Rollout`).
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -15,6 +15,7 @@ from lf_env.config import SafeSetConfig
 from lf_env.core import World
 from lf_env.model import LeaderFollowerModel
 from lf_env.safe_set import barriers_and_min
+from lf_env.scenarios import Script
 from safety_filters import ConformalCBFShield
 from safety_filters.conformal import MarginSource, ZeroMargin
 from safety_filters.methods import METHODS as REGISTRY
@@ -22,19 +23,89 @@ from safety_filters.shield import RowMargins
 
 __all__ = ["Rollout", "rollout"]
 
-#: The recorded arrays with a time axis first and a row axis second, and those of one value
-#: per row.
-_STEP_ARRAYS = ("x_true", "x_hat", "valid", "setpoint", "regime", "margin", "risk", "fallback",
-                "intervention", "alive")  # fmt: skip
-_ROW_ARRAYS = ("fail_step", "violated", "infeasible")
+#: The recorded arrays, each with a time axis first and a row axis second: name -> (dtype,
+#: the value of a step and row not recorded, the shape of one entry: "n" a value per
+#: follower, "n3" a state per follower, "2" a setpoint, "" one value per row).
+_BLANKS = {
+    "x_true": (np.float64, np.nan, "n3"),
+    "x_hat": (np.float64, np.nan, "n3"),
+    "valid": (np.bool_, False, "n"),
+    "setpoint": (np.float64, np.nan, "2"),
+    "regime": (np.int8, 0, ""),
+    "margin": (np.float64, np.nan, "n"),
+    "risk": (np.float64, np.nan, "n"),
+    "fallback": (np.int8, -1, "n"),
+    "intervention": (np.float64, 0.0, "n"),
+    "alive": (np.bool_, False, ""),
+}
+#: What the world gives at a step (recorded as it happens), the rest being the shield's.
+_WORLD_ARRAYS = ("x_true", "x_hat", "valid", "setpoint", "regime", "alive")
 
-#: Steps of the recorded arrays filled at once before they are recorded (see _rollout).
+#: Steps of the recorded arrays filled at once before they are recorded (see _Recorder).
 _BLOCK = 64
 
 
-@dataclass
+def _entry(name: str, n: int) -> tuple[int, ...]:
+    return {"n3": (n, 3), "n": (n,), "2": (2,), "": ()}[_BLANKS[name][2]]
+
+
+@dataclass(frozen=True)
+class _Segment:
+    """Steps ``start .. start + len - 1`` of some rows: ``arrays[name]`` ``[len, k, ...]``, its
+    column j the rollout's row ``rows[j]``."""
+
+    start: int
+    rows: np.ndarray
+    arrays: dict[str, np.ndarray]
+
+    @property
+    def stop(self) -> int:
+        return self.start + self.arrays["alive"].shape[0]
+
+    def take(self, cols: np.ndarray, rows: np.ndarray) -> _Segment:
+        """The columns ``cols`` (views where they are consecutive) as rows ``rows``."""
+        if cols.size and np.all(np.diff(cols) == 1):
+            cols = slice(int(cols[0]), int(cols[-1]) + 1)
+        return _Segment(self.start, rows, {k: a[:, cols] for k, a in self.arrays.items()})
+
+
+@dataclass(frozen=True)
+class _Tail:
+    """Rows that left the world after step ``last``: their setpoints and regimes at the later
+    steps are the script's, as the world would have given them (``step`` ``[k]`` their
+    episode step at ``last``, ``speed`` ``[k]`` their leader speed factors)."""
+
+    last: int
+    rows: np.ndarray
+    step: np.ndarray
+    speed: np.ndarray
+    script: Script
+
+    def take(self, keep: np.ndarray, rows: np.ndarray) -> _Tail:
+        return _Tail(self.last, rows, self.step[keep], self.speed[keep], self.script)
+
+
+class _Recorded:
+    """One recorded array of a :class:`Rollout` ``[T+1, B, ...]``, assembled from its
+    segments when first read."""
+
+    def __set_name__(self, owner, name: str) -> None:
+        self.name = name
+
+    def __get__(self, roll, owner=None):
+        if roll is None:
+            return self
+        return roll.array(self.name)
+
+
+@dataclass(eq=False)
 class Rollout:
     """Recorded arrays of a batched run: T+1 time steps, B rows, N followers.
+
+    The arrays are kept as the run recorded them, a segment of rows and steps at a time (a
+    row that is done is not recorded further, see :func:`rollout`); each is assembled as
+    the ``[T+1, B, ...]`` array below when first read. Read big rollouts a block of rows
+    at a time (:meth:`take`), which assembles only those.
 
     Attributes:
         x_true: ``[T+1, B, N, 3]`` true relative states (NaN after a done row was dropped
@@ -53,64 +124,179 @@ class Rollout:
         infeasible: ``[B]`` the failure was (or included) an infeasible QP.
         dt_s: Control period.
         safe_set: The safe set the trials were judged on.
+        num_steps: T+1.
+        num_followers: N.
     """
 
-    x_true: np.ndarray
-    x_hat: np.ndarray
-    valid: np.ndarray
-    setpoint: np.ndarray
-    regime: np.ndarray
-    margin: np.ndarray
-    risk: np.ndarray
-    fallback: np.ndarray
-    intervention: np.ndarray
-    alive: np.ndarray
     fail_step: np.ndarray
     violated: np.ndarray
     infeasible: np.ndarray
     dt_s: float
     safe_set: SafeSetConfig
+    num_steps: int
+    num_followers: int
+    _segments: list[_Segment] = field(repr=False)
+    _tails: list[_Tail] = field(default_factory=list, repr=False)
+    _arrays: dict[str, np.ndarray] = field(default_factory=dict, init=False, repr=False)
+
+    x_true = _Recorded()
+    x_hat = _Recorded()
+    valid = _Recorded()
+    setpoint = _Recorded()
+    regime = _Recorded()
+    margin = _Recorded()
+    risk = _Recorded()
+    fallback = _Recorded()
+    intervention = _Recorded()
+    alive = _Recorded()
+
+    @classmethod
+    def from_arrays(
+        cls, arrays: dict[str, np.ndarray], fail_step, violated, infeasible, dt_s, safe_set
+    ) -> Rollout:
+        """A rollout of whole ``[T+1, B, ...]`` arrays (every name of :data:`_BLANKS`)."""
+        steps, bsz, n = arrays["x_true"].shape[:3]
+        segment = _Segment(0, np.arange(bsz), {k: arrays[k] for k in _BLANKS})
+        return cls(fail_step, violated, infeasible, dt_s, safe_set, steps, n, [segment])
+
+    @property
+    def num_rows(self) -> int:
+        """B."""
+        return self.fail_step.shape[0]
+
+    def array(self, name: str) -> np.ndarray:
+        """The recorded array ``name`` ``[T+1, B, ...]`` (assembled once, then kept)."""
+        if name not in self._arrays:
+            self._arrays[name] = self._assemble(name)
+        return self._arrays[name]
+
+    def _assemble(self, name: str) -> np.ndarray:
+        steps, bsz = self.num_steps, self.num_rows
+        if len(self._segments) == 1 and not self._tails:
+            (seg,) = self._segments
+            whole = seg.start == 0 and seg.stop >= steps and seg.rows.size == bsz
+            if whole and np.array_equal(seg.rows, np.arange(bsz)):
+                return seg.arrays[name][:steps]
+        dtype, blank, _ = _BLANKS[name]
+        out = np.full((steps, bsz) + _entry(name, self.num_followers), blank, dtype)
+        for seg in self._segments:  # in order: a later segment's steps are newer
+            stop = min(seg.stop, steps)
+            if stop > seg.start:
+                out[seg.start : stop, seg.rows] = seg.arrays[name][: stop - seg.start]
+        if name in ("setpoint", "regime"):
+            for tail in self._tails:
+                if tail.last + 1 < steps:
+                    k = steps - tail.last - 1
+                    step = tail.step[None, :] + np.arange(1, k + 1)[:, None]  # [k, rows]
+                    _, sp, regime = tail.script.lookup(step * self.dt_s, tail.speed[None, :])
+                    out[tail.last + 1 :, tail.rows] = sp if name == "setpoint" else regime
+        return out
 
     @classmethod
     def concat(cls, parts: Sequence[Rollout]) -> Rollout:
-        """The rollouts of several batches side by side (their rows in order)."""
+        """The rollouts of several batches side by side (their rows in order; the same
+        number of steps)."""
         first = parts[0]
         if len(parts) == 1:
             return first
-        fields = {}
-        for name in _STEP_ARRAYS:
-            fields[name] = np.concatenate([getattr(p, name) for p in parts], axis=1)
-        for name in _ROW_ARRAYS:
-            fields[name] = np.concatenate([getattr(p, name) for p in parts])
-        return cls(**fields, dt_s=first.dt_s, safe_set=first.safe_set)
+        if len({p.num_steps for p in parts}) != 1:
+            raise ValueError(f"the rollouts have {[p.num_steps for p in parts]} steps")
+        segments, tails, offset = [], [], 0
+        for p in parts:
+            segments += [_Segment(s.start, s.rows + offset, s.arrays) for s in p._segments]
+            tails += [replace(t, rows=t.rows + offset) for t in p._tails]
+            offset += p.num_rows
+        rows = {k: np.concatenate([getattr(p, k) for p in parts])
+                for k in ("fail_step", "violated", "infeasible")}  # fmt: skip
+        return cls(**rows, dt_s=first.dt_s, safe_set=first.safe_set, num_steps=first.num_steps,
+                   num_followers=first.num_followers, _segments=segments, _tails=tails)  # fmt: skip
 
-    def take(self, rows: Sequence[int]) -> Rollout:
-        """The rollout of the rows ``rows`` only, in that order (views of these arrays when
-        the rows are consecutive: treat the result as read-only)."""
-        rows = np.asarray(rows, dtype=int)
-        inside = rows.size and 0 <= rows[0] and rows[-1] < self.fail_step.shape[0]
-        if inside and np.all(np.diff(rows) == 1):
-            rows = slice(int(rows[0]), int(rows[-1]) + 1)
-        fields = {name: getattr(self, name)[:, rows] for name in _STEP_ARRAYS}
-        fields.update({name: getattr(self, name)[rows] for name in _ROW_ARRAYS})
-        return Rollout(**fields, dt_s=self.dt_s, safe_set=self.safe_set)
+    def take(self, rows: Sequence[int], stop: int | None = None) -> Rollout:
+        """The rollout of the rows ``rows`` only (distinct), in that order, and of its steps
+        before ``stop`` (default all). Nothing is assembled: it shares these arrays (views
+        where it can), so treat both as read-only."""
+        rows = np.asarray(rows, dtype=int).reshape(-1)
+        where = np.full(self.num_rows, -1)
+        where[rows] = np.arange(rows.size)
+        if np.unique(rows).size != rows.size:
+            raise ValueError(f"take needs distinct rows, got {rows.tolist()}")
+        segments, tails = [], []
+        for seg in self._segments:
+            pos = where[seg.rows]
+            cols = np.flatnonzero(pos >= 0)
+            if cols.size:
+                segments.append(seg.take(cols, pos[cols]))
+        for tail in self._tails:
+            pos = where[tail.rows]
+            keep = np.flatnonzero(pos >= 0)
+            if keep.size:
+                tails.append(tail.take(keep, pos[keep]))
+        steps = self.num_steps if stop is None else min(int(stop), self.num_steps)
+        return Rollout(
+            self.fail_step[rows], self.violated[rows], self.infeasible[rows], self.dt_s,
+            self.safe_set, steps, self.num_followers, segments, tails,
+        )  # fmt: skip
 
     def cut_ends(self, rows: Sequence[int], follower: int) -> np.ndarray:
         """``[k]`` the length of each row's trajectory of one follower up to (excluding) its
         first true violation (h(x) < 0)."""
-        rows = np.asarray(rows, dtype=int)
-        _, h = barriers_and_min(self.x_true[:, rows, follower], self.safe_set, check_values=False)
+        x = self.take(rows).x_true[:, :, follower]
+        _, h = barriers_and_min(x, self.safe_set, check_values=False)
         bad = h < 0  # [T+1, k]
         return np.where(bad.any(axis=0), bad.argmax(axis=0), h.shape[0])
 
     def cut_pairs(self, rows: Sequence[int], follower: int) -> tuple[list, list]:
         """Per row, one follower's (x ``[T_j, 3]``, x_hat ``[T_j, 3]``) up to (excluding) its
         first true violation (:meth:`cut_ends`); two lists in the order of ``rows``."""
-        rows = np.asarray(rows, dtype=int)
-        ends = self.cut_ends(rows, follower)
-        trues = [self.x_true[:end, b, follower] for b, end in zip(rows, ends.tolist(), strict=True)]
-        ests = [self.x_hat[:end, b, follower] for b, end in zip(rows, ends.tolist(), strict=True)]
+        part = self.take(rows)
+        ends = part.cut_ends(range(part.num_rows), follower).tolist()
+        x, x_hat = part.x_true[:, :, follower], part.x_hat[:, :, follower]
+        trues = [x[:end, j] for j, end in enumerate(ends)]
+        ests = [x_hat[:end, j] for j, end in enumerate(ends)]
         return trues, ests
+
+
+class _Recorder:
+    """The recording of a rollout's arrays: its segments so far and the current one (the
+    world's rows, from step ``start`` on), whose steps are filled with their blanks a block
+    at a time just before they are recorded: one sequential write (where the rows' scattered
+    writes would fault the fresh pages in one by one), and only the blocks a run reaches."""
+
+    def __init__(self, start: int, rows: np.ndarray, steps: int, n: int) -> None:
+        self.done: list[_Segment] = []
+        self._open(start, rows, steps, n)
+
+    def _open(self, start: int, rows: np.ndarray, steps: int, n: int) -> None:
+        self.start, self.rows, self.filled, self.last = start, rows, start, start - 1
+        size = (steps + 1 - start, rows.size)
+        self.arrays = {k: np.empty(size + _entry(k, n), dtype)
+                       for k, (dtype, *_) in _BLANKS.items()}  # fmt: skip
+
+    def at(self, t: int, *names: str) -> list[np.ndarray]:
+        """The current segment's arrays ``names`` at step ``t`` (``[k, ...]`` views to write
+        into), the step's blanks filled first."""
+        if t >= self.filled:
+            block = slice(t - self.start, t - self.start + _BLOCK)
+            for name, (_, blank, _) in _BLANKS.items():
+                self.arrays[name][block] = blank
+            self.filled = t + _BLOCK
+        self.last = max(self.last, t)
+        return [self.arrays[k][t - self.start] for k in names]
+
+    def close(self) -> None:
+        """End the current segment at the last step recorded."""
+        arrays = {k: a[: self.last + 1 - self.start] for k, a in self.arrays.items()}
+        self.done.append(_Segment(self.start, self.rows, arrays))
+
+    def keep(self, stay: np.ndarray, t: int, steps: int, n: int) -> None:
+        """Go on from step ``t`` (recorded for every current row) with the current rows
+        ``stay`` only: a new segment that starts with their step ``t`` as the world recorded
+        it."""
+        before = [self.arrays[k][t - self.start][stay] for k in _WORLD_ARRAYS]
+        self.close()
+        self._open(t, self.rows[stay], steps, n)
+        for view, value in zip(self.at(t, *_WORLD_ARRAYS), before, strict=True):
+            view[...] = value
 
 
 def rollout(
@@ -191,35 +377,8 @@ def _rollout(config, wcfg, model, world, seeds, row_methods, margins, progress, 
     row_margins = RowMargins(sources, index.reshape(-1))
     shield = ConformalCBFShield(model, cbf_gain=config.cbf_gain, backend=config.qp_backend)
 
-    # The step arrays [steps + 1, B, ...] and the value of a step and row not recorded. A
-    # block of steps is filled with it just before it is recorded: one sequential write
-    # (where the rows' scattered writes would fault the fresh pages in one by one), and
-    # only the blocks a run until cut reaches.
-    shape = (steps + 1, bsz, n)
-    blank = {
-        "x_true": (shape + (3,), np.float64, np.nan),
-        "x_hat": (shape + (3,), np.float64, np.nan),
-        "valid": (shape, bool, False),
-        "setpoint": ((steps + 1, bsz, 2), np.float64, np.nan),
-        "regime": ((steps + 1, bsz), np.int8, 0),
-        "margin": (shape, np.float64, np.nan),
-        "risk": (shape, np.float64, np.nan),
-        "fallback": (shape, np.int8, -1),
-        "intervention": (shape, np.float64, 0.0),
-        "alive": ((steps + 1, bsz), bool, False),
-    }
-    arrays = {name: np.empty(size, dtype) for name, (size, dtype, _) in blank.items()}
-    x_true, x_hat, valid, setpoint, regime = (arrays[k] for k in _STEP_ARRAYS[:5])
-    margin, risk, fallback, intervention, alive = (arrays[k] for k in _STEP_ARRAYS[5:])
-
-    filled = [0]  # the steps filled so far
-
-    def prefill(t: int, block: int = _BLOCK) -> None:
-        """Fill the steps from t on (a block of them, at least) unless they are filled."""
-        if t >= filled[0]:
-            for name, (_, _, value) in blank.items():
-                arrays[name][t : t + block] = value
-            filled[0] = t + block
+    # The recorded arrays: a segment of the world's rows from the step they were kept on.
+    recorder = _Recorder(0, np.arange(bsz), steps, n)
 
     violated = np.zeros(bsz, dtype=bool)
     infeasible = np.zeros(bsz, dtype=bool)
@@ -230,14 +389,12 @@ def _rollout(config, wcfg, model, world, seeds, row_methods, margins, progress, 
     kept: np.ndarray | None = None
 
     def record(t: int, s) -> None:
-        prefill(t)
-        for arr, value in ((x_true, s.x_true), (x_hat, s.x_hat), (valid, s.detected),
-                           (setpoint, s.setpoint), (regime, s.regime)):  # fmt: skip
-            _put(arr, t, kept, value)
+        values = (s.x_true, s.x_hat, s.detected, s.setpoint, s.regime)
+        for view, value in zip(recorder.at(t, *_WORLD_ARRAYS[:5]), values, strict=True):
+            view[...] = value
 
-    # Rows dropped from the world: (rows, their last recorded step, its episode step, their
-    # leader speeds); their later steps are filled once the arrays' length is known.
-    dropped: list[tuple[np.ndarray, int, np.ndarray, np.ndarray]] = []
+    # Rows dropped from the world, whose later setpoints and regimes are the script's.
+    tails: list[_Tail] = []
 
     # The margins of the filtered rows, found again only when those rows change.
     margins_of: list = [None, None]
@@ -248,7 +405,7 @@ def _rollout(config, wcfg, model, world, seeds, row_methods, margins, progress, 
         return margins_of[1]
 
     record(0, snap)
-    alive[0] = True
+    recorder.at(0, "alive")[0][...] = True
     live = np.ones(bsz, dtype=bool)
     cut = snap.h < 0  # [B, N] trajectory already cut
     truth_rows = np.flatnonzero(use_truth)
@@ -291,11 +448,9 @@ def _rollout(config, wcfg, model, world, seeds, row_methods, margins, progress, 
                 broadcast_age=snap.broadcast_age_steps.reshape(-1)[inst],
             )
             u[sel] = uf.reshape(-1, n, 2)
-            out = kept if every else (rows_f if kept is None else kept[rows_f])
-            _put(margin, t, out, rep.margin.reshape(-1, n))
-            _put(risk, t, out, rep.risk.reshape(-1, n))
-            _put(fallback, t, out, rep.fallback.reshape(-1, n))
-            _put(intervention, t, out, rep.intervention.reshape(-1, n))
+            names = ("margin", "risk", "fallback", "intervention")
+            for view, name in zip(recorder.at(t, *names), names, strict=True):
+                view[sel] = getattr(rep, name).reshape(-1, n)
             infeas_now[sel] = ~np.all(rep.feasible.reshape(-1, n), axis=-1)
         rows_u = np.flatnonzero(act & ~filtered)
         u[rows_u] = u_nom[rows_u]
@@ -308,7 +463,7 @@ def _rollout(config, wcfg, model, world, seeds, row_methods, margins, progress, 
         snap = world.step(u, need=live | ~np.all(cut, axis=-1))
         cut |= snap.h < 0
         record(t + 1, snap)
-        _put(alive, t + 1, kept, live)
+        recorder.at(t + 1, "alive")[0][...] = live
         chunk += 1
         done = ~live & cut.all(axis=-1)  # [k] nothing later of these rows is read
         if until_cut and done.all():
@@ -321,11 +476,12 @@ def _rollout(config, wcfg, model, world, seeds, row_methods, margins, progress, 
                 compact = False  # the estimator cannot drop rows: every row steps
             else:
                 rows = np.arange(k) if kept is None else kept
-                dropped.append((rows[done], t + 1, snap.step[done], speed))
+                tails.append(_Tail(t + 1, rows[done], snap.step[done], speed, world.script))
                 if done.all():  # nothing left to step
                     chunk += steps - (t + 1)
                     break
                 stay = np.flatnonzero(~done)
+                recorder.keep(stay, t + 1, steps, n)
                 snap, kept = snap.take(stay), rows[stay]
                 live, cut = live[stay], cut[stay]
                 use_truth, filtered = use_truth[stay], filtered[stay]
@@ -341,52 +497,14 @@ def _rollout(config, wcfg, model, world, seeds, row_methods, margins, progress, 
         fail_step[_rows_of(kept, viol_last)] = steps
     if progress is not None and chunk:
         progress(chunk)
-    if filled[0] <= steps:  # the steps after every row was done
-        prefill(filled[0], steps + 1 - filled[0])
-    for rows, t, step_t, speed in dropped:  # their states stay NaN, valid False
-        _fill_script(setpoint, regime, rows, t, steps, step_t, speed, world.script, wcfg.dt_s)
-    end = steps + 1
+    recorder.close()
     return Rollout(
-        x_true[:end], x_hat[:end], valid[:end], setpoint[:end], regime[:end], margin[:end],
-        risk[:end], fallback[:end], intervention[:end], alive[:end], fail_step, violated,
-        infeasible, wcfg.dt_s, wcfg.safe_set,
+        fail_step, violated, infeasible, wcfg.dt_s, wcfg.safe_set, steps + 1, n,
+        recorder.done, tails,
     )  # fmt: skip
-
-
-def _put(arr: np.ndarray, t: int, rows: np.ndarray | None, value: np.ndarray) -> None:
-    """``arr[t, rows] = value`` (``rows`` None: every row), through the view ``arr[t]``
-    (numpy's indexing of one axis by an array is several times faster than of two by an int
-    and an array)."""
-    if rows is None:
-        arr[t] = value
-    else:
-        arr[t][rows] = value
 
 
 def _rows_of(kept: np.ndarray | None, mask: np.ndarray) -> np.ndarray:
     """The batch's rows of the world's rows ``mask`` ``[k]``."""
     at = np.flatnonzero(mask)
     return at if kept is None else kept[at]
-
-
-def _fill_script(setpoint, regime, rows, t, steps, step_t, speed, script, dt_s) -> None:
-    """The setpoint and regime of the recorded steps after ``t`` of rows ``rows`` that left
-    the world after step t: the script's, as the world would have given them (at
-    ``step * dt_s`` for the row's leader speed ``speed``).
-
-    Args:
-        setpoint: ``[T+1, B, 2]`` the recorded setpoints.
-        regime: ``[T+1, B]`` the recorded regimes.
-        rows: ``[k]`` the rows' indices in them.
-        t: The last recorded step of the rows.
-        steps: The last step of the arrays.
-        step_t: ``[k]`` the rows' episode step at t (:attr:`Snapshot.step`).
-        speed: ``[k]`` their leader speed factors (:attr:`lf_env.core.World.speed_scale`).
-        script: The world's script.
-        dt_s: Control period.
-    """
-    if t >= steps:
-        return
-    later = slice(t + 1, steps + 1)
-    step = step_t[None, :] + np.arange(1, steps - t + 1)[:, None]  # [steps - t, k]
-    _, setpoint[later, rows], regime[later, rows] = script.lookup(step * dt_s, speed[None, :])

@@ -282,7 +282,7 @@ def _assert_outputs_equal(a: dict, b: dict) -> None:
 
 
 def test_compacted_trials_give_the_numbers_of_the_whole_batch(paper):
-    from lf_bench.rollout import rollout
+    from lf_bench.rollout import Rollout, rollout
 
     config, cal, row_methods, seeds = paper
     whole = rollout(config, seeds, row_methods, cal.by_method, compact=False)
@@ -293,12 +293,36 @@ def test_compacted_trials_give_the_numbers_of_the_whole_batch(paper):
     # Nothing reads a dropped row's states: poisoned with states far out of the safe set
     # or deep inside it, with valid estimates, they give the same numbers.
     for poison in ([0.01, 3.0, -3.0], [1.2, 0.0, 0.0]):
-        bad = replace(compacted, x_true=compacted.x_true.copy(), x_hat=compacted.x_hat.copy(),
-                      valid=compacted.valid.copy())  # fmt: skip
-        dropped = np.isnan(bad.x_true[..., 0])
-        bad.x_true[dropped] = bad.x_hat[dropped] = poison
-        bad.valid[dropped] = True
+        arrays = {name: getattr(compacted, name).copy() for name in ARRAYS[:10]}
+        dropped = np.isnan(arrays["x_true"][..., 0])
+        arrays["x_true"][dropped] = arrays["x_hat"][dropped] = poison
+        arrays["valid"][dropped] = True
+        bad = Rollout.from_arrays(
+            arrays, compacted.fail_step, compacted.violated, compacted.infeasible,
+            compacted.dt_s, compacted.safe_set,
+        )  # fmt: skip
         _assert_outputs_equal(_outputs(config, cal, bad, row_methods, seeds), reference)
+
+
+def test_a_compacted_rollout_records_only_the_rows_still_running(paper):
+    """The dropped rows' later steps are not stored: the segments hold the row-steps the
+    world stepped, and every block of rows assembles as the whole batch's."""
+    from lf_bench.rollout import rollout
+
+    config, cal, row_methods, seeds = paper
+    whole = rollout(config, seeds, row_methods, cal.by_method, compact=False)
+    compacted = rollout(config, seeds, row_methods, cal.by_method)
+    stored = sum(s.rows.size * (s.stop - s.start) for s in compacted._segments)
+    assert stored < 0.6 * whole.num_rows * whole.num_steps, stored
+    order = np.random.default_rng(0).permutation(whole.num_rows)
+    for rows in (order[:7], order[7:8], np.arange(3, 40), order):
+        for stop in (None, 70):
+            part, ref = compacted.take(rows, stop=stop), whole.take(rows, stop=stop)
+            for name in ("setpoint", "regime", "margin", "risk", "fallback", "alive"):
+                np.testing.assert_array_equal(getattr(part, name), getattr(ref, name), name)
+            np.testing.assert_array_equal(part.fail_step, compacted.fail_step[rows])
+    with pytest.raises(ValueError, match="distinct rows"):
+        compacted.take([1, 1])
 
 
 def test_compacted_runs_until_cut_and_calibration_runs_are_those_of_the_whole_batch(paper):

@@ -267,15 +267,18 @@ def _check_pairs(
                 f"trajectory {j}: state dimension {x.shape[1]} (shape {x.shape}) differs from "
                 f"the first trajectory's {dim}; {layout} (transposed [n, T_j] arrays: x.T)"
             )
-        for label, arr in (("true", x), ("estimated", x_hat)):
-            bad = ~np.isfinite(arr)
-            if bad.any():
-                t, i = (int(v) for v in np.argwhere(bad)[0])
-                raise ValueError(
-                    f"trajectory {j}: {label} state is not finite ({arr[t, i]}) at step {t}, "
-                    f"component {i}"
-                )
         pairs.append((x, x_hat))
+    # One pass over every state; only when it fails is the first bad entry looked for.
+    if pairs and not np.isfinite(np.concatenate([a.reshape(-1) for p in pairs for a in p])).all():
+        for j, (x, x_hat) in enumerate(pairs):
+            for label, arr in (("true", x), ("estimated", x_hat)):
+                bad = ~np.isfinite(arr)
+                if bad.any():
+                    t, i = (int(v) for v in np.argwhere(bad)[0])
+                    raise ValueError(
+                        f"trajectory {j}: {label} state is not finite ({arr[t, i]}) at step "
+                        f"{t}, component {i}"
+                    )
     steps = max((x.shape[0] for x, _ in pairs), default=0)
     if dim is not None and dim > 3 and steps < dim:
         raise ValueError(

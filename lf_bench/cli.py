@@ -231,6 +231,9 @@ def _parser() -> argparse.ArgumentParser:
     )
     rep.add_argument("--seed", type=_non_negative_int, default=d.seed, help="base seed")
     rep.add_argument("--out", type=Path, default=Path("results"), help="output folder")
+    rep.add_argument("--jobs", type=_positive_int, default=min(2, os.cpu_count() or 1),
+                     help="processes: with 2, the trials of the methods calibrated offline run "
+                     "beside the in-loop calibration (results do not depend on it)")  # fmt: skip
     sw = sub.add_parser(
         "sweep", help="the protocol over several seeds, with the spread", formatter_class=fmt
     )
@@ -542,7 +545,8 @@ def _check_out(out: Path) -> None:
 def _run_one(args, seed: int, dest, sub: str, condition) -> dict:
     from lf_bench.report import run_reproduction
 
-    run = run_reproduction(_config(args, seed, condition), progress=not args.quiet)
+    jobs = args.jobs if args.command == "reproduce" else 1
+    run = run_reproduction(_config(args, seed, condition), progress=not args.quiet, jobs=jobs)
     return _report(args, run, dest, sub)
 
 

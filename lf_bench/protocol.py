@@ -30,7 +30,7 @@ from lf_env.model import LeaderFollowerModel
 from safety_filters import ConformalWarning
 from safety_filters.conformal import MarginSource
 
-__all__ = ["Calibrations", "collect", "fit_calibrations", "run_together"]
+__all__ = ["Calibrations", "collect", "fit_calibrations", "in_loop_methods", "run_together"]
 
 
 @dataclass
@@ -60,8 +60,24 @@ def collect(config: ProtocolConfig, progress: Callable[[int], None] | None = Non
     return rollout(config, seeds, [config.collector] * len(seeds), progress=progress)
 
 
+def in_loop_methods(config: ProtocolConfig) -> list[str]:
+    """The methods of ``config.methods`` whose calibrations :func:`fit_calibrations` makes in
+    their own closed loop (the refined, closed-loop and certified ones); every other
+    method's is final after the offline fits."""
+    margin = [m for m in config.methods if m in MARGIN_METHODS]
+    refined = (
+        [m for m in margin if m not in CERTIFIED]
+        if config.calibration_iterations
+        else [m for m in margin if m in CLOSED_LOOP]
+    )
+    return [m for m in margin if m in refined or m in CERTIFIED]
+
+
 def fit_calibrations(
-    config: ProtocolConfig, data: Rollout, progress: Callable[[int], None] | None = None
+    config: ProtocolConfig,
+    data: Rollout,
+    progress: Callable[[int], None] | None = None,
+    offline_done: Callable[[dict[str, list[MarginSource]]], None] | None = None,
 ) -> Calibrations:
     """Fit every margin method of ``config.methods`` per follower (:mod:`lf_bench.methods`).
 
@@ -75,7 +91,9 @@ def fit_calibrations(
     (:func:`~lf_bench.certification.certified_steps`). The refinement rounds and every
     certified method's iterations run together (:func:`run_together`): the k-th batch holds
     the k-th round's rows and every certified method's k-th step. Warnings of the fits are
-    re-emitted once each, naming the method and the follower.
+    re-emitted once each, naming the method and the follower. ``offline_done`` is called
+    with the calibrations by method once the offline fits are done (those of the methods
+    not in :func:`in_loop_methods` are final then).
     """
     t0 = time.perf_counter()
     model = LeaderFollowerModel.from_config(config.world_config())
@@ -99,6 +117,8 @@ def fit_calibrations(
             for i, (t, e) in enumerate(pairs)
         ]
     t1 = time.perf_counter()
+    if offline_done is not None:
+        offline_done(dict(by_method))
     certified_methods = [m for m in methods if m in CERTIFIED]
     procedures = [_refinement_steps(config, methods, by_method, pairs, fit)]
     procedures += [certified_steps(config, m, by_method[m]) for m in certified_methods]

@@ -25,7 +25,7 @@ from lf_bench.metrics import (
     validity_verdict,
 )
 from lf_bench.outputs import publish
-from lf_bench.protocol import Calibrations, collect, fit_calibrations
+from lf_bench.protocol import Calibrations, collect, fit_calibrations, in_loop_methods
 from lf_bench.rollout import Rollout, rollout
 from lf_env import paper
 from lf_env.config import SafeSetConfig
@@ -79,6 +79,7 @@ def run_reproduction(
     config: ProtocolConfig,
     progress: bool = True,
     step_callback: Callable[[int], None] | None = None,
+    jobs: int = 1,
 ) -> Run:
     """Calibrate, test every method on the same fresh seeds and certify every calibrated one
     on its own fresh runs (in the batch of the trials), compute the metrics.
@@ -87,6 +88,11 @@ def run_reproduction(
         config: The protocol.
         progress: Show a tqdm progress bar (on stderr) over all simulated steps.
         step_callback: Also called with the number of steps simulated since the last call.
+        jobs: Processes. With 2 or more, the trials (and certification runs) of the methods
+            whose calibrations are final after the offline fits run in a second process
+            while this one makes the in-loop calibrations (:func:`_TrialsAside`; not with
+            torch loaded, e.g. under a policy or the camera estimator). The numbers are
+            the same either way: the rows are independent.
     """
     from tqdm.auto import tqdm
 
@@ -98,20 +104,120 @@ def run_reproduction(
         if step_callback is not None:
             step_callback(n)
 
+    aside: list[_TrialsAside] = []
+
+    def offline_done(by_method: dict) -> None:
+        early = [m for m in config.methods if m not in in_loop_methods(config)]
+        if jobs > 1 and early and _can_fork(config):
+            aside.append(_TrialsAside(config, by_method, early, update))
+
     try:
         t0 = time.perf_counter()
         bar.set_postfix_str(f"calibration: {config.calibration_runs} runs")
-        cal = calibrate(config, progress=update)
+        cal = fit_calibrations(config, collect(config, update), update, offline_done)
         t1 = time.perf_counter()
         bar.set_postfix_str(
             f"test: {len(config.methods)} methods x {config.trials} trials"
             + (f" + {config.certify_runs} certification runs" if config.certify_runs else "")
         )
-        trials = run_trials(config, cal, config.methods, progress=update)
+        if aside:  # the methods calibrated offline are running beside
+            rest = [m for m in config.methods if m not in aside[0].methods]
+            own = [run_trials(config, cal, rest, progress=update)] if rest else []
+            parts, groups = [aside[0].result(), *own], [aside[0].methods] + ([rest] if rest else [])
+        else:
+            parts, groups = [run_trials(config, cal, config.methods, update)], [config.methods]
         t2 = time.perf_counter()
     finally:
+        for worker in aside:
+            worker.close()
         bar.close()
-    return assemble(config, cal, [trials], {"calibration": t1 - t0, "trials": t2 - t1})
+    timings = {"calibration": t1 - t0, "trials": t2 - t1}
+    return assemble(config, cal, parts, timings, groups=groups)
+
+
+def _can_fork(config: ProtocolConfig) -> bool:
+    """A forked process can run this protocol's trials: POSIX, no torch in this process (its
+    thread pools do not survive a fork), the surrogate estimator."""
+    import sys
+
+    return os.name == "posix" and "torch" not in sys.modules and config.estimator != "camera"
+
+
+class _TrialsAside:
+    """The trials of ``methods`` (:func:`run_trials`) in a forked process, started at once;
+    :meth:`result` waits for their rollout. Its progress reaches ``update`` as it goes
+    (a thread of this process reads it), its warnings are re-emitted here."""
+
+    def __init__(self, config, margins: dict, methods: list[str], update) -> None:
+        import multiprocessing as mp
+        import threading
+
+        ctx = mp.get_context("fork")
+        self.methods = methods
+        receive, send = ctx.Pipe(duplex=False)
+        cal = Calibrations({m: margins[m] for m in methods if m in margins}, None, [])
+        self._proc = ctx.Process(target=_trials_aside, args=(send, config, cal, methods))
+        self._proc.daemon = True
+        self._proc.start()
+        send.close()
+        self._outcome: list = []
+        self._reader = threading.Thread(target=self._read, args=(receive, update), daemon=True)
+        self._reader.start()
+
+    def _read(self, receive, update) -> None:
+        try:
+            while True:
+                kind, value = receive.recv()
+                if kind == "steps":
+                    update(value)
+                else:
+                    self._outcome[:] = [kind, value]
+                    return
+        except EOFError:
+            self._outcome[:] = ["error", RuntimeError("the trials' process died (out of memory?)")]
+        finally:
+            receive.close()
+
+    def result(self) -> Rollout:
+        """The trials' rollout (re-raises the process's error)."""
+        import warnings
+
+        self._reader.join()
+        kind, value = self._outcome
+        if kind == "error":
+            raise value
+        roll, caught = value
+        for message, category in caught:
+            warnings.warn(message, category, stacklevel=2)
+        return roll
+
+    def close(self) -> None:
+        """Stop the process if it still runs (an error or Ctrl-C here)."""
+        if self._proc.is_alive():
+            self._proc.terminate()
+        self._proc.join(timeout=5)
+
+
+def _trials_aside(send, config, cal, methods) -> None:
+    """The process of :class:`_TrialsAside`: Ctrl-C is the parent's to handle."""
+    import pickle
+    import signal
+    import warnings
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            roll = run_trials(config, cal, methods, progress=lambda n: send.send(("steps", n)))
+        send.send(("done", (roll, [(str(w.message), w.category) for w in caught])))
+    except BaseException as exc:  # noqa: BLE001 - the parent re-raises it
+        try:
+            pickle.dumps(exc)
+        except Exception:  # noqa: BLE001 - an exception that cannot travel: its text
+            exc = RuntimeError(f"{type(exc).__name__}: {exc}")
+        send.send(("error", exc))
+    finally:
+        send.close()
 
 
 def protocol_steps(config: ProtocolConfig) -> int:
@@ -175,18 +281,25 @@ def run_trials(
 
 
 def assemble(
-    config: ProtocolConfig, cal: Calibrations, trials: list[Rollout], timings: dict | None = None
+    config: ProtocolConfig,
+    cal: Calibrations,
+    trials: list[Rollout],
+    timings: dict | None = None,
+    groups: list[list[str]] | None = None,
 ) -> Run:
-    """The run of a protocol from its calibrations and its trials' rollouts (one for all
-    methods, or one per method in ``config.methods`` order, each the batch of
-    :func:`batch_rows`: the rows are independent, so both give the same numbers).
+    """The run of a protocol from its calibrations and its trials' rollouts: each the batch
+    (:func:`batch_rows`) of one group of methods, ``groups`` (default: every method in
+    one, or one per method in ``config.methods`` order). The rows are independent, so any
+    grouping gives the same numbers; the trials are taken in ``config.methods`` order.
 
     Every calibrated method is certified on its certification rows; its calibrations carry
     their certificates from then on (a certified method's carry its own already).
     """
     t0 = time.perf_counter()
-    # The rows of the rollouts, in order: one batch of every method, or one per method.
-    groups = [config.methods] if len(trials) == 1 else [[m] for m in config.methods]
+    if groups is None:
+        groups = [config.methods] if len(trials) == 1 else [[m] for m in config.methods]
+    if len(groups) != len(trials) or sorted(m for g in groups for m in g) != sorted(config.methods):
+        raise ValueError(f"{len(trials)} rollouts for the method groups {groups}")
     layouts = [batch_rows(config, g) for g in groups]
     row_methods = [m for layout in layouts for m in layout[0]]
     row_seeds = [s for layout in layouts for s in layout[1]]
@@ -194,8 +307,11 @@ def assemble(
     full = Rollout.concat(trials)
     if full.num_rows != len(row_methods):
         raise ValueError(f"the trials have {full.num_rows} rows, the protocol {len(row_methods)}")
-    rows = np.flatnonzero(is_trial)
-    trials = full if is_trial.all() else full.take(rows)
+    rank = {m: i for i, m in enumerate(config.methods)}
+    rows = np.array(sorted(np.flatnonzero(is_trial), key=lambda b: rank[row_methods[b]]), int)
+    trials = (
+        full if is_trial.all() and np.array_equal(rows, np.arange(rows.size)) else (full.take(rows))
+    )
     methods = [row_methods[b] for b in rows]
     seeds = [row_seeds[b] for b in rows]
     table = trial_table(trials, methods, seeds)

@@ -24,8 +24,11 @@ __all__ = [
     "STREAM_SENSOR_INIT",
     "episode_key",
     "normal",
+    "normal_row",
+    "row_base",
     "seed_key",
     "uniform",
+    "unit",
 ]
 
 #: Stream ids of the world's draws; each use has its own, so the uses stay independent.
@@ -74,39 +77,47 @@ def _mix(z: np.ndarray) -> np.ndarray:
 
 
 @jit
-def _row_base(key: np.uint64, counter: np.uint64, stream: int) -> np.uint64:
-    """The hash of (key, stream, counter) that a row's element hashes start from."""
+def row_base(key: np.uint64, counter: np.uint64, stream: int) -> np.uint64:
+    """The hash of (key, stream, counter) that a row's element hashes start from (a
+    building block of the kernels that draw: pass ``counter`` as a uint64)."""
     base = mix(key ^ (np.uint64(stream + 1) * _STREAM))
     return mix(base + counter * _COUNTER)
 
 
 @jit
-def _unit(base: np.uint64, element: int) -> float:
-    """The uniform in (0, 1) of element ``element`` (from 1) of a row: the top 53 bits of
-    its hash, centred in their interval."""
+def unit(base: np.uint64, element: int) -> float:
+    """The uniform in (0, 1) of element ``element`` (from 1) of a row (:func:`row_base`):
+    the top 53 bits of its hash, centred in their interval. Element j - 1 of
+    :func:`uniform`'s row."""
     bits = mix(base + np.uint64(element) * _ELEMENT) >> _S11
     return (float(bits) + 0.5) * (1.0 / 9007199254740992.0)
 
 
 @jit
+def normal_row(key: np.uint64, counter: np.uint64, stream: int, out: np.ndarray) -> None:
+    """One row of :func:`normal` into ``out [2P]``: Box-Muller on uniforms 1..P (radius)
+    and P+1..2P (angle), both outputs of each pair used."""
+    pairs = out.shape[0] // 2
+    base = row_base(key, counter, stream)
+    for j in range(pairs):
+        radius = math.sqrt(math.log(unit(base, j + 1)) * -2.0)
+        angle = unit(base, pairs + j + 1) * (2.0 * np.pi)
+        out[j] = radius * math.cos(angle)
+        out[pairs + j] = radius * math.sin(angle)
+
+
+@jit
 def _uniform_rows(key, counter, stream, out) -> None:
     for r in range(out.shape[0]):
-        base = _row_base(key[r], counter[r], stream)
+        base = row_base(key[r], counter[r], stream)
         for j in range(out.shape[1]):
-            out[r, j] = _unit(base, j + 1)
+            out[r, j] = unit(base, j + 1)
 
 
 @jit
 def _normal_rows(key, counter, stream, out) -> None:
-    # Box-Muller on uniforms 1..P (radius) and P+1..2P (angle), both outputs used.
-    pairs = out.shape[1] // 2
     for r in range(out.shape[0]):
-        base = _row_base(key[r], counter[r], stream)
-        for j in range(pairs):
-            radius = math.sqrt(math.log(_unit(base, j + 1)) * -2.0)
-            angle = _unit(base, pairs + j + 1) * (2.0 * np.pi)
-            out[r, j] = radius * math.cos(angle)
-            out[r, pairs + j] = radius * math.sin(angle)
+        normal_row(key[r], counter[r], stream, out[r])
 
 
 def seed_key(seed: int | np.ndarray) -> np.ndarray:

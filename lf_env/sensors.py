@@ -14,16 +14,19 @@ from dataclasses import dataclass
 import numpy as np
 
 from lf_env.config import SafeSetConfig, SensorConfig
-from lf_env.geometry import wrap_angle
+from lf_env.geometry import wrap
 from lf_env.jit import as_rows, jit, maximum, minimum
 
 __all__ = [
     "NoiseState",
     "PerceptionOutput",
+    "alpha_hat",
+    "ar1_step",
     "bearing_bin_centers",
     "leader_bearing",
     "measure_camera",
     "measure_headings",
+    "noisy_heading",
     "perceive",
     "visibility",
     "visible_part",
@@ -51,15 +54,12 @@ class NoiseState:
         """Stationary initial states from standard normal ``draws [..., 4]``."""
         return cls(draws[..., 0], draws[..., 1], draws[..., 2], draws[..., 3])
 
-    def advance(self, rho: float, draws: np.ndarray) -> NoiseState:
-        """One AR(1) step with innovations ``draws [..., 4]`` (keeps unit variance)."""
-        s = np.sqrt(1.0 - rho * rho)
-        return NoiseState(
-            rho * self.bearing + s * draws[..., 0],
-            rho * self.range + s * draws[..., 1],
-            rho * self.heading_own + s * draws[..., 2],
-            rho * self.heading_pred + s * draws[..., 3],
-        )
+
+@jit
+def ar1_step(state: float, rho: float, scale: float, draw: float) -> float:
+    """One AR(1) step of a unit-variance noise state: ``rho state + scale draw``, with
+    ``scale = sqrt(1 - rho^2)`` and a standard normal innovation ``draw``."""
+    return rho * state + scale * draw
 
 
 @dataclass
@@ -153,8 +153,6 @@ def measure_camera(
         what to hold).
     """
     lead, (xr, misclass) = as_rows(np.asarray(x, dtype=float), np.asarray(misclass_uniform))
-    bearing_noise = np.broadcast_to(np.asarray(bearing_noise, dtype=float), lead)
-    range_noise = np.broadcast_to(np.asarray(range_noise, dtype=float), lead)
     out = np.empty((4, xr.shape[0]))
     params = np.array(
         [
@@ -167,11 +165,18 @@ def measure_camera(
         dtype=float,
     )  # fmt: skip
     _camera_rows(
-        xr, np.ascontiguousarray(bearing_noise).reshape(-1),
-        np.ascontiguousarray(range_noise).reshape(-1), misclass, params, out,
+        xr, _flat(bearing_noise, lead), _flat(range_noise, lead), misclass, params, out
     )  # fmt: skip
     l_hat, phi_hat, detected, cut = (row.reshape(lead) for row in out)
     return l_hat, phi_hat, detected > 0.5, cut
+
+
+def _flat(a: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
+    """``a`` broadcast to ``shape``, as a flat contiguous float64 array."""
+    a = np.asarray(a, dtype=float)
+    if a.shape != shape:
+        a = np.broadcast_to(a, shape)
+    return np.ascontiguousarray(a).reshape(-1)
 
 
 @jit
@@ -204,6 +209,19 @@ def _camera_rows(x, bearing_noise, range_noise, misclass, params, out) -> None:
         out[3, i] = cut
 
 
+@jit
+def noisy_heading(heading: float, noise: float, sigma: float) -> float:
+    """A heading as a sensor reads it: ``wrap(heading + sigma noise)`` (the formula of
+    :func:`measure_headings`)."""
+    return wrap(heading + sigma * noise)
+
+
+@jit
+def alpha_hat(theta_pred: float, theta_imu: float, phi_hat: float) -> float:
+    """``wrap(theta_pred - theta_imu - phi_hat)`` (the formula of :func:`leader_bearing`)."""
+    return wrap(theta_pred - theta_imu - phi_hat)
+
+
 def measure_headings(
     heading_own: np.ndarray,
     heading_pred: np.ndarray,
@@ -223,14 +241,37 @@ def measure_headings(
     Returns:
         ``(theta_imu, theta_pred)`` wrapped to [-pi, pi).
     """
-    th_own = wrap_angle(heading_own + sensor.heading_noise_rad * own_noise)
-    th_pred = wrap_angle(heading_pred + sensor.heading_noise_rad * pred_noise)
+    sigma = (float(sensor.heading_noise_rad),)
+    th_own = _elementwise(_noisy_heading_all, (heading_own, own_noise), sigma)
+    th_pred = _elementwise(_noisy_heading_all, (heading_pred, pred_noise), sigma)
     return th_own, th_pred
 
 
 def leader_bearing(theta_pred: np.ndarray, theta_imu: np.ndarray, phi_hat: np.ndarray):
-    """alpha_hat = wrap(theta_pred - theta_imu - phi_hat) (docs/conventions.md §2 sign)."""
-    return wrap_angle(theta_pred - theta_imu - phi_hat)
+    """alpha_hat = wrap(theta_pred - theta_imu - phi_hat) (docs/conventions.md §2 sign), for
+    arrays that broadcast."""
+    return _elementwise(_alpha_hat_all, (theta_pred, theta_imu, phi_hat))
+
+
+def _elementwise(kernel, arrays, scalars=()):
+    """``kernel(*flat arrays, *scalars, out)`` over the broadcast elements of ``arrays``:
+    float64 of their broadcast shape (a numpy scalar for scalars)."""
+    arrays = np.broadcast_arrays(*(np.asarray(a, dtype=float) for a in arrays))
+    out = np.empty(arrays[0].shape)
+    kernel(*(np.ascontiguousarray(a).reshape(-1) for a in arrays), *scalars, out.reshape(-1))
+    return out if out.ndim else out[()]
+
+
+@jit
+def _noisy_heading_all(heading, noise, sigma, out) -> None:
+    for i in range(out.shape[0]):
+        out[i] = noisy_heading(heading[i], noise[i], sigma)
+
+
+@jit
+def _alpha_hat_all(theta_pred, theta_imu, phi_hat, out) -> None:
+    for i in range(out.shape[0]):
+        out[i] = alpha_hat(theta_pred[i], theta_imu[i], phi_hat[i])
 
 
 def perceive(

@@ -14,8 +14,10 @@ from lf_env import checks as check
 from lf_env import rng
 from lf_env.config import WorldConfig, world_fingerprint
 from lf_env.estimation.protocol import Estimate, GroundTruth
-from lf_env.geometry import wrap_angle
-from lf_env.sensors import NoiseState, leader_bearing, measure_headings
+from lf_env.geometry import wrap
+from lf_env.jit import jit
+from lf_env.rng import normal_row, row_base, unit
+from lf_env.sensors import NoiseState, alpha_hat, ar1_step, noisy_heading
 
 __all__ = ["IMU_FIELDS", "FrameEstimator"]
 
@@ -25,9 +27,12 @@ IMU_FIELDS = ("heading_noise_rad", "correlation")
 
 # The per-world state of a FrameEstimator, first axis the world (what keep subsets besides
 # the noise states), and the frame ring, second axis the world.
-_ROW_STATE = ("_x_hat", "_valid", "_since", "_frame_step", "_th_imu", "_th_pred", "_lost",
+_ROW_STATE = ("_x_hat", "_valid", "_since", "_frame_time_s", "_th_imu", "_th_pred", "_lost",
               "_drift_sign")  # fmt: skip
 _RING_STATE = ("_ring_x", "_ring_det", "_ring_imu", "_ring_pred")
+# The streams of the draws the kernels make.
+_SENSOR_INIT, _SENSOR, _IMU_DRIFT = rng.STREAM_SENSOR_INIT, rng.STREAM_SENSOR, rng.STREAM_IMU_DRIFT
+_DROPOUT, _NAN = rng.STREAM_DROPOUT, rng.STREAM_NAN
 
 
 class FrameEstimator:
@@ -56,15 +61,17 @@ class FrameEstimator:
         self.delay_steps = timing.delay_steps(config.dt_s)
         self._every = timing.every_step(config.dt_s)
         self._direct = self.delay_steps == 0 and self._every
-        self._noise = NoiseState.fresh(np.zeros((b, n, 4)))
+        # The AR(1) noise states (bearing, range, IMU heading, broadcast heading), in place.
+        self._noise = np.zeros((4, b, n))
+        # The hold: new arrays at every step, so that returned estimates never change.
         self._x_hat = np.zeros((b, n, 3))
         self._valid = np.zeros((b, n), dtype=bool)
         self._since = np.zeros((b, n), dtype=np.int64)
-        self._frame_step = np.zeros((b, n), dtype=np.int64)
+        self._frame_time_s = np.zeros((b, n))
         self._th_imu = np.zeros((b, n))
         self._th_pred = np.zeros((b, n))
-        self._lost = np.zeros((b, n), dtype=bool)  # detection-dropout state
-        self._drift_sign = np.ones((b, n))  # the IMU drift's sign, per episode
+        self._lost = np.zeros((b, n), dtype=bool)  # detection-dropout state, in place
+        self._drift_sign = np.ones((b, n))  # the IMU drift's sign, per episode, in place
         self._is_frame = np.zeros(0, dtype=bool)
         self._deliver = np.zeros(0, dtype=np.int64)
         if not self._direct:
@@ -135,91 +142,65 @@ class FrameEstimator:
         return self._is_frame, self._deliver
 
     # ------------------------------------------------------------------ frames
-    def _frames(
-        self, truth: GroundTruth, rows: np.ndarray | None, need: np.ndarray | None
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Take frames in worlds ``rows`` (None: all): ``(x, detected, th_imu, th_pred)``."""
+    def _step(self, truth: GroundTruth, active: np.ndarray, need: np.ndarray, fresh: bool):
+        """One estimator step of the worlds ``active`` ([B] bool): take their frames (all of
+        them if ``fresh``, the start of an episode; else those of the schedule), measure the
+        ``need``-ed ones with :meth:`_measure`, and deliver and hold into NEW state arrays
+        (returned estimates stay untouched)."""
         cfg = self.config
-        n = cfg.num_followers
-        sub = truth.take(rows)
-        draws = rng.normal(sub.rng_key, sub.step, rng.STREAM_SENSOR, 4 * n).reshape(-1, n, 4)
-        if rows is None:
-            self._noise = noise = self._noise.advance(cfg.sensor.correlation, draws)
+        b, n = self.num_worlds, cfg.num_followers
+        sensor, faults = cfg.sensor, cfg.faults
+        if self._direct:
+            is_frame = deliver = _NO_SCHEDULE
         else:
-            noise = _noise_rows(self._noise, rows).advance(cfg.sensor.correlation, draws)
-            self._noise = _noise_put(self._noise, rows, noise)
-        x, det, th_imu, th_pred = self._frame(
-            sub, rows, noise, need if rows is None or need is None else need[rows]
-        )
-        faults = cfg.faults
-        if faults.dropout_rate > 0:
-            u = rng.uniform(sub.rng_key, sub.step, rng.STREAM_DROPOUT, n)
-            was = self._lost if rows is None else self._lost[rows]
-            lost = np.where(was, u >= 1.0 / faults.dropout_mean_frames,
-                            u < faults.dropout_start_prob)  # fmt: skip
-            if rows is None:
-                self._lost = lost
-            else:
-                self._lost = self._lost.copy()
-                self._lost[rows] = lost
-            det = det & ~lost
-            x = np.where(lost[..., None], np.nan, x)
-        if faults.nan_rate > 0:  # the pipeline returns NaN: the seam holds the last estimate
-            bad = rng.uniform(sub.rng_key, sub.step, rng.STREAM_NAN, n) < faults.nan_rate
-            det = det & ~bad
-            x = np.where(bad[..., None], np.nan, x)
-        return x, det, th_imu, th_pred
-
-    def _frame(
-        self,
-        truth: GroundTruth,
-        rows: np.ndarray | None,
-        noise: NoiseState,
-        need: np.ndarray | None,
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """One frame of the worlds of ``truth`` (already taken): headings, the camera's
-        measurement of the needed worlds, and alpha_hat from that frame's headings."""
-        n = self.config.num_followers
-        own = truth.poses[:, 1:, 2]
-        drift = self.config.faults.imu_drift_radps
-        if drift:  # an uncalibrated gyro bias integrates into the heading
-            sign = self._drift_sign if rows is None else self._drift_sign[rows]
-            own = own + (drift * truth.time_s)[:, None] * sign
-        th_imu, th_pred = measure_headings(
-            own, truth.predecessor_heading, noise.heading_own, noise.heading_pred,
-            self.config.sensor,
+            is_frame, deliver = self._schedule(int(truth.step.max()))
+        rho = float(sensor.correlation)
+        frames = np.empty(b, dtype=np.int64)  # the worlds that take a frame
+        measured = np.empty(b, dtype=np.int64)  # those of them that are measured
+        pos = np.empty(b, dtype=np.int64)  # each world's index in `measured`, or -1
+        noise = np.empty((4, b, n))  # the measured worlds' noise states of this frame
+        th_imu = np.empty((b, n))  # the frames' headings, by world
+        th_pred = np.empty((b, n))
+        k, m = _take_frames(
+            active, need, fresh, self._direct, is_frame, truth.step, truth.rng_key,
+            truth.time_s, truth.poses, truth.predecessor_heading, self._noise, rho,
+            math.sqrt(1.0 - rho * rho), float(sensor.heading_noise_rad),
+            float(cfg.faults.imu_drift_radps), self._drift_sign, self._lost, frames,
+            measured, pos, noise, th_imu, th_pred,
         )  # fmt: skip
-        if need is None or need.all():
-            l_hat, phi_hat, det = self._measure(truth, rows, noise)
+        l_hat = phi_hat = _NO_MEASUREMENT
+        det = _NO_DETECTION
+        if m:
+            rows = None if m == b else measured[:m]
+            part = NoiseState(*noise[:, :m])
+            l_hat, phi_hat, det = self._measure(truth.take(rows), rows, part)
+            l_hat, phi_hat, det = _checked_measurement(type(self), l_hat, phi_hat, det, (m, n))
+        new = (
+            np.empty((b, n, 3)), np.empty((b, n), dtype=bool), np.empty((b, n), dtype=np.int64),
+            np.empty((b, n)), np.empty((b, n)), np.empty((b, n)),
+        )  # fmt: skip
+        if self._direct:
+            ring = _NO_RING
         else:
-            # Only the needed worlds are measured; the others' frames have no detection.
-            k = truth.poses.shape[0]
-            l_hat = np.full((k, n), np.nan)
-            phi_hat = np.full((k, n), np.nan)
-            det = np.zeros((k, n), dtype=bool)
-            sel = np.flatnonzero(need)
-            if sel.size:
-                every = np.arange(k) if rows is None else rows
-                l_hat[sel], phi_hat[sel], det[sel] = self._measure(
-                    truth.take(sel), every[sel], _noise_rows(noise, sel)
-                )
-        x = np.empty(l_hat.shape + (3,))
-        x[..., 0] = l_hat
-        x[..., 1] = leader_bearing(th_pred, th_imu, phi_hat)
-        x[..., 2] = phi_hat
-        det = np.asarray(det, dtype=bool)
-        # A measurement that is not finite (a failed inference) is no detection.
-        finite = np.all(np.isfinite(x), axis=-1)
-        if not finite.all():
-            det = det & finite
-        return x, det, th_imu, th_pred
+            ring = (self._ring_x, self._ring_det, self._ring_imu, self._ring_pred)
+        dropout = faults.dropout_rate > 0
+        _deliver(
+            active, fresh, self._direct, is_frame, deliver, truth.step, truth.rng_key,
+            truth.setpoint, cfg.dt_s, pos, l_hat, phi_hat, det, th_imu, th_pred,
+            dropout, 1.0 / faults.dropout_mean_frames if dropout else 0.0,
+            faults.dropout_start_prob, faults.nan_rate, self._lost, *ring,
+            self._x_hat, self._valid, self._since, self._frame_time_s, self._th_imu,
+            self._th_pred, *new,
+        )  # fmt: skip
+        (self._x_hat, self._valid, self._since, self._frame_time_s, self._th_imu,
+         self._th_pred) = new  # fmt: skip
 
     def _estimate(self) -> Estimate:
         return Estimate(
             self._x_hat,
             self._valid,
             self._since,
-            self._frame_step * self.config.dt_s,
+            self._frame_time_s,
             self._th_imu,
             self._th_pred,
         )
@@ -232,75 +213,28 @@ class FrameEstimator:
         mask: np.ndarray | None = None,
     ) -> Estimate:
         """Start new episodes in the worlds of ``mask`` (see :class:`Estimator`)."""
-        b, n = self.num_worlds, self.config.num_followers
-        rows = np.arange(b) if mask is None else np.flatnonzero(mask)
+        b = self.num_worlds
+        active = _world_mask("mask", mask, b)
+        rows = np.flatnonzero(active)
         if rows.size == 0:
             return self._estimate()
         seeds = [None] * b if seeds is None else list(seeds)
         if len(seeds) != b:
             raise ValueError(f"seeds must have length {b}, got {len(seeds)}")
-        key = truth.rng_key[rows]
-        zero = np.zeros(rows.size, dtype=np.uint64)
-        draws = rng.normal(key, zero, rng.STREAM_SENSOR_INIT, 4 * n).reshape(-1, n, 4)
-        self._noise = _noise_put(self._noise, rows, NoiseState.fresh(draws))
-        self._lost = self._lost.copy()
-        self._lost[rows] = False
-        if self.config.faults.imu_drift_radps:
-            u = rng.uniform(key, zero, rng.STREAM_IMU_DRIFT, n)
-            self._drift_sign = self._drift_sign.copy()
-            self._drift_sign[rows] = np.where(u < 0.5, -1.0, 1.0)
         self._start(rows, [seeds[r] for r in rows], truth)
-        # Frame 0: NOT advanced (the fresh states are stationary), taken whatever it shows.
-        sub = truth.take(rows)
-        x, det, th_imu, th_pred = self._frame(sub, rows, _noise_rows(self._noise, rows), None)
-        if not self._direct:
-            self._ring_x[0, rows] = x
-            self._ring_det[0, rows] = det
-            self._ring_imu[0, rows] = th_imu
-            self._ring_pred[0, rows] = th_pred
-        prior = np.empty_like(x)
-        prior[..., 0] = sub.setpoint[:, None, 0]
-        prior[..., 1] = wrap_angle(th_pred - th_imu)
-        prior[..., 2] = 0.0
-        usable = det[..., None] | np.all(np.isfinite(x), axis=-1, keepdims=True)
-        self._put(rows, np.where(usable, x, prior), det, 0, 0, th_imu, th_pred)
+        # Frame 0: fresh stationary noise states, taken whatever it shows.
+        self._step(truth, active, np.ones(b, dtype=bool), fresh=True)
         return self._estimate()
 
     def estimate(
         self, truth: GroundTruth, mask: np.ndarray | None = None, need: np.ndarray | None = None
     ) -> Estimate:
         """The estimate after one step of the worlds in ``mask`` (see :class:`Estimator`)."""
-        if mask is not None and mask.all():
-            mask = None
-        if self._direct:
-            rows = None if mask is None else np.flatnonzero(mask)
-            if rows is not None and rows.size == 0:
-                return self._estimate()
-            x, det, th_imu, th_pred = self._frames(truth, rows, need)
-            step = truth.step if rows is None else truth.step[rows]
-        else:
-            rows = np.arange(self.num_worlds) if mask is None else np.flatnonzero(mask)
-            if rows.size == 0:
-                return self._estimate()
-            step = truth.step[rows]
-            is_frame, deliver = self._schedule(int(step.max()))
-            take = is_frame[step]
-            if take.any():
-                fr = rows[take]
-                xf, df, tif, tpf = self._frames(truth, fr, need)
-                slot = step[take] % self._slots
-                self._ring_x[slot, fr] = xf
-                self._ring_det[slot, fr] = df
-                self._ring_imu[slot, fr] = tif
-                self._ring_pred[slot, fr] = tpf
-            src = deliver[step]
-            slot = src % self._slots
-            x = self._ring_x[slot, rows]
-            det = self._ring_det[slot, rows]
-            th_imu = self._ring_imu[slot, rows]
-            th_pred = self._ring_pred[slot, rows]
-            step = src  # the frame's own step
-        self._hold(rows, x, det, step, th_imu, th_pred)
+        b = self.num_worlds
+        active = _world_mask("mask", mask, b)
+        if mask is not None and not active.any():
+            return self._estimate()
+        self._step(truth, active, _world_mask("need", need, b), fresh=False)
         return self._estimate()
 
     def keep(self, rows: np.ndarray | list[int]) -> None:
@@ -317,7 +251,7 @@ class FrameEstimator:
         """
         rows = check.row_selection("rows", rows, self.num_worlds)
         self._keep(rows)
-        self._noise = _noise_rows(self._noise, rows)
+        self._noise = self._noise[:, rows]
         for name in _ROW_STATE:
             setattr(self, name, getattr(self, name)[rows])
         if not self._direct:
@@ -325,45 +259,178 @@ class FrameEstimator:
                 setattr(self, name, getattr(self, name)[:, rows])
         self.num_worlds = int(rows.size)
 
-    # ------------------------------------------------------------------ state
-    def _hold(self, rows, x, det, frame_step, th_imu, th_pred) -> None:
-        """Hold-last-valid on the delivered frames of worlds ``rows`` (None: all)."""
-        if rows is None:
-            self._since = np.where(det, 0, self._since + 1)
-            self._x_hat = np.where(det[..., None], x, self._x_hat)
-            self._frame_step = np.where(det, np.asarray(frame_step)[:, None], self._frame_step)
-            self._valid, self._th_imu, self._th_pred = det, th_imu, th_pred
-            return
-        since = np.where(det, 0, self._since[rows] + 1)
-        held = np.where(det[..., None], x, self._x_hat[rows])
-        fstep = np.where(det, np.asarray(frame_step)[:, None], self._frame_step[rows])
-        self._put(rows, held, det, since, fstep, th_imu, th_pred)
 
-    def _put(self, rows, x_hat, valid, since, frame_step, th_imu, th_pred) -> None:
-        """Write worlds ``rows`` into NEW state arrays (returned estimates stay untouched)."""
-        for name, value in (
-            ("_x_hat", x_hat),
-            ("_valid", valid),
-            ("_since", since),
-            ("_frame_step", frame_step),
-            ("_th_imu", th_imu),
-            ("_th_pred", th_pred),
-        ):
-            arr = getattr(self, name).copy()
-            arr[rows] = value
-            setattr(self, name, arr)
+# Stand-ins of the arrays a kernel does not read on a path (no frame ring, no measurement).
+_NO_SCHEDULE = np.zeros(0, dtype=np.int64)
+_NO_MEASUREMENT = np.zeros((0, 0))
+_NO_DETECTION = np.zeros((0, 0), dtype=bool)
+_NO_RING = (np.zeros((0, 0, 0, 3)), np.zeros((0, 0, 0), dtype=bool), np.zeros((0, 0, 0)),
+            np.zeros((0, 0, 0)))  # fmt: skip
 
 
-def _noise_rows(noise: NoiseState, rows: np.ndarray) -> NoiseState:
-    return NoiseState(
-        noise.bearing[rows], noise.range[rows], noise.heading_own[rows], noise.heading_pred[rows]
+def _world_mask(name: str, mask: np.ndarray | None, b: int) -> np.ndarray:
+    """``mask`` as a [B] bool array (None: all True)."""
+    if mask is None:
+        return np.ones(b, dtype=bool)
+    mask = np.asarray(mask, dtype=bool)
+    if mask.shape != (b,):
+        raise ValueError(f"{name} must be a bool array of shape ({b},), got shape {mask.shape}")
+    return mask
+
+
+def _checked_measurement(kind, l_hat, phi_hat, det, shape):
+    """``_measure``'s outputs as contiguous float64, float64 and bool arrays of ``shape``."""
+    out = (
+        np.ascontiguousarray(l_hat, dtype=np.float64),
+        np.ascontiguousarray(phi_hat, dtype=np.float64),
+        np.ascontiguousarray(det, dtype=bool),
     )
+    for name, value in zip(("l_hat", "phi_hat", "detected"), out, strict=True):
+        if value.shape != shape:
+            raise ValueError(
+                f"{kind.__name__}._measure returned {name} of shape {value.shape}, "
+                f"expected {shape} (the measured worlds x followers)"
+            )
+    return out
 
 
-def _noise_put(noise: NoiseState, rows: np.ndarray, part: NoiseState) -> NoiseState:
-    out = []
-    for name in ("bearing", "range", "heading_own", "heading_pred"):
-        arr = getattr(noise, name).copy()
-        arr[rows] = getattr(part, name)
-        out.append(arr)
-    return NoiseState(*out)
+@jit
+def _take_frames(
+    active, need, fresh, direct, is_frame, step, key, time_s, poses, pred_heading, noise,
+    rho, scale, sigma_heading, drift, drift_sign, lost, frames, measured, pos, noise_out,
+    th_imu, th_pred,
+):  # fmt: skip
+    """The frames of one step: which worlds take one (``frames``) and which of them are
+    measured (``measured``, ``pos``); their noise states (advanced by one AR(1) step, or
+    fresh at an episode's start, in ``noise [4, B, N]`` in place; the measured ones copied
+    to ``noise_out``) and their IMU and broadcast headings (``th_imu``, ``th_pred`` by
+    world). At a start (``fresh``) also the episode's dropout state and IMU drift sign.
+    Returns ``(k frames, m measured)``."""
+    n = noise.shape[2]
+    draws = np.empty(4 * n)
+    k = 0
+    m = 0
+    for r in range(active.shape[0]):
+        pos[r] = -1
+        if not active[r] or not (fresh or direct or is_frame[step[r]]):
+            continue
+        frames[k] = r
+        k += 1
+        if fresh:
+            normal_row(key[r], np.uint64(0), _SENSOR_INIT, draws)
+            for j in range(n):
+                for c in range(4):
+                    noise[c, r, j] = draws[4 * j + c]
+                lost[r, j] = False
+            if drift:
+                base = row_base(key[r], np.uint64(0), _IMU_DRIFT)
+                for j in range(n):
+                    drift_sign[r, j] = -1.0 if unit(base, j + 1) < 0.5 else 1.0
+        else:
+            normal_row(key[r], np.uint64(step[r]), _SENSOR, draws)
+            for j in range(n):
+                for c in range(4):
+                    noise[c, r, j] = ar1_step(noise[c, r, j], rho, scale, draws[4 * j + c])
+        for j in range(n):
+            own = poses[r, j + 1, 2]
+            if drift:  # an uncalibrated gyro bias integrates into the heading
+                own = own + (drift * time_s[r]) * drift_sign[r, j]
+            th_imu[r, j] = noisy_heading(own, noise[2, r, j], sigma_heading)
+            th_pred[r, j] = noisy_heading(pred_heading[r, j], noise[3, r, j], sigma_heading)
+        if need[r]:
+            pos[r] = m
+            for c in range(4):
+                for j in range(n):
+                    noise_out[c, m, j] = noise[c, r, j]
+            measured[m] = r
+            m += 1
+    return k, m
+
+
+@jit
+def _deliver(
+    active, fresh, direct, is_frame, deliver, step, key, setpoint, dt_s, pos, l_hat,
+    phi_hat, det, th_imu, th_pred, dropout, dropout_end, dropout_start, nan_rate, lost,
+    ring_x, ring_det, ring_imu, ring_pred, x_hat, valid, since, frame_time_s, imu, pred,
+    x_hat_out, valid_out, since_out, frame_time_out, imu_out, pred_out,
+):  # fmt: skip
+    """Assemble each frame of this step (alpha_hat from its headings; a measurement that is
+    not finite, a dropout or a NaN fault is no detection), store it in the frame ring,
+    deliver each active world's due frame and hold the last valid estimate: the ``*_out``
+    state arrays (the inactive worlds' copied). At an episode's start (``fresh``) the frame
+    is delivered at once without faults, and a value that is not finite gives way to the
+    prior (the setpoint's L, alpha from the headings, phi = 0)."""
+    n = x_hat.shape[1]
+    slots = ring_x.shape[0]
+    for r in range(active.shape[0]):
+        if not active[r]:
+            for j in range(n):
+                for c in range(3):
+                    x_hat_out[r, j, c] = x_hat[r, j, c]
+                valid_out[r, j] = valid[r, j]
+                since_out[r, j] = since[r, j]
+                frame_time_out[r, j] = frame_time_s[r, j]
+                imu_out[r, j] = imu[r, j]
+                pred_out[r, j] = pred[r, j]
+            continue
+        t = step[r]
+        frame = fresh or direct or is_frame[t]
+        p = pos[r]
+        for j in range(n):
+            if frame:
+                l, phi, ok = np.nan, np.nan, False  # not measured: no detection
+                if p >= 0:
+                    l, phi, ok = l_hat[p, j], phi_hat[p, j], det[p, j]
+                a = alpha_hat(th_pred[r, j], th_imu[r, j], phi)
+                finite = np.isfinite(l) and np.isfinite(a) and np.isfinite(phi)
+                ok = ok and finite
+                if fresh:
+                    valid_out[r, j] = ok
+                    since_out[r, j] = 0
+                    frame_time_out[r, j] = 0.0
+                    imu_out[r, j] = th_imu[r, j]
+                    pred_out[r, j] = th_pred[r, j]
+                    if finite:
+                        x_hat_out[r, j, 0], x_hat_out[r, j, 1], x_hat_out[r, j, 2] = l, a, phi
+                    else:
+                        x_hat_out[r, j, 0] = setpoint[r, 0]
+                        x_hat_out[r, j, 1] = wrap(th_pred[r, j] - th_imu[r, j])
+                        x_hat_out[r, j, 2] = 0.0
+                else:
+                    if dropout:
+                        u = unit(row_base(key[r], np.uint64(t), _DROPOUT), j + 1)
+                        gone = u >= dropout_end if lost[r, j] else u < dropout_start
+                        lost[r, j] = gone
+                        if gone:
+                            l, a, phi, ok = np.nan, np.nan, np.nan, False
+                    if nan_rate > 0:  # the pipeline returns NaN: the hold keeps the last one
+                        if unit(row_base(key[r], np.uint64(t), _NAN), j + 1) < nan_rate:
+                            l, a, phi, ok = np.nan, np.nan, np.nan, False
+                if not direct:
+                    slot = 0 if fresh else t % slots
+                    ring_x[slot, r, j, 0], ring_x[slot, r, j, 1], ring_x[slot, r, j, 2] = l, a, phi
+                    ring_det[slot, r, j] = ok
+                    ring_imu[slot, r, j] = th_imu[r, j]
+                    ring_pred[slot, r, j] = th_pred[r, j]
+            if fresh:
+                continue
+            if direct:
+                src, ti, tp = t, th_imu[r, j], th_pred[r, j]
+            else:  # the due frame from the ring
+                src = deliver[t]
+                slot = src % slots
+                l, a, phi = ring_x[slot, r, j, 0], ring_x[slot, r, j, 1], ring_x[slot, r, j, 2]
+                ok, ti, tp = ring_det[slot, r, j], ring_imu[slot, r, j], ring_pred[slot, r, j]
+            # Hold-last-valid.
+            if ok:
+                x_hat_out[r, j, 0], x_hat_out[r, j, 1], x_hat_out[r, j, 2] = l, a, phi
+                since_out[r, j] = 0
+                frame_time_out[r, j] = src * dt_s
+            else:
+                for c in range(3):
+                    x_hat_out[r, j, c] = x_hat[r, j, c]
+                since_out[r, j] = since[r, j] + 1
+                frame_time_out[r, j] = frame_time_s[r, j]
+            valid_out[r, j] = ok
+            imu_out[r, j] = ti
+            pred_out[r, j] = tp

@@ -150,23 +150,22 @@ class FrameEstimator:
         cfg = self.config
         b, n = self.num_worlds, cfg.num_followers
         sensor, faults = cfg.sensor, cfg.faults
+        step, key, time_s, poses, heading, setpoint = _truth_arrays(truth, b, n)
         if self._direct:
-            is_frame = deliver = _NO_SCHEDULE
+            is_frame, deliver = _NO_FRAMES, _NO_DELIVERY
         else:
-            is_frame, deliver = self._schedule(int(truth.step.max()))
+            is_frame, deliver = self._schedule(int(step.max()))
         rho = float(sensor.correlation)
-        frames = np.empty(b, dtype=np.int64)  # the worlds that take a frame
-        measured = np.empty(b, dtype=np.int64)  # those of them that are measured
+        measured = np.empty(b, dtype=np.int64)  # the worlds whose frame is measured
         pos = np.empty(b, dtype=np.int64)  # each world's index in `measured`, or -1
         noise = np.empty((4, b, n))  # the measured worlds' noise states of this frame
         th_imu = np.empty((b, n))  # the frames' headings, by world
         th_pred = np.empty((b, n))
-        k, m = _take_frames(
-            active, need, fresh, self._direct, is_frame, truth.step, truth.rng_key,
-            truth.time_s, truth.poses, truth.predecessor_heading, self._noise, rho,
-            math.sqrt(1.0 - rho * rho), float(sensor.heading_noise_rad),
-            float(cfg.faults.imu_drift_radps), self._drift_sign, self._lost, frames,
-            measured, pos, noise, th_imu, th_pred,
+        m = _take_frames(
+            active, need, fresh, self._direct, is_frame, step, key, time_s, poses, heading,
+            self._noise, rho, math.sqrt(1.0 - rho * rho), float(sensor.heading_noise_rad),
+            float(faults.imu_drift_radps), self._drift_sign, self._lost, measured, pos, noise,
+            th_imu, th_pred,
         )  # fmt: skip
         l_hat = phi_hat = _NO_MEASUREMENT
         det = _NO_DETECTION
@@ -184,13 +183,12 @@ class FrameEstimator:
         else:
             ring = (self._ring_x, self._ring_det, self._ring_imu, self._ring_pred)
         dropout = faults.dropout_rate > 0
+        dropout_end = 1.0 / faults.dropout_mean_frames if dropout else 0.0
         _deliver(
-            active, fresh, self._direct, is_frame, deliver, truth.step, truth.rng_key,
-            truth.setpoint, cfg.dt_s, pos, l_hat, phi_hat, det, th_imu, th_pred,
-            dropout, 1.0 / faults.dropout_mean_frames if dropout else 0.0,
-            faults.dropout_start_prob, faults.nan_rate, self._lost, *ring,
-            self._x_hat, self._valid, self._since, self._frame_time_s, self._th_imu,
-            self._th_pred, *new,
+            active, fresh, self._direct, is_frame, deliver, step, key, setpoint, cfg.dt_s, pos,
+            l_hat, phi_hat, det, th_imu, th_pred, dropout, dropout_end, faults.dropout_start_prob,
+            faults.nan_rate, self._lost, *ring, self._x_hat, self._valid, self._since,
+            self._frame_time_s, self._th_imu, self._th_pred, *new,
         )  # fmt: skip
         (self._x_hat, self._valid, self._since, self._frame_time_s, self._th_imu,
          self._th_pred) = new  # fmt: skip
@@ -261,7 +259,8 @@ class FrameEstimator:
 
 
 # Stand-ins of the arrays a kernel does not read on a path (no frame ring, no measurement).
-_NO_SCHEDULE = np.zeros(0, dtype=np.int64)
+_NO_FRAMES = np.zeros(0, dtype=bool)
+_NO_DELIVERY = np.zeros(0, dtype=np.int64)
 _NO_MEASUREMENT = np.zeros((0, 0))
 _NO_DETECTION = np.zeros((0, 0), dtype=bool)
 _NO_RING = (np.zeros((0, 0, 0, 3)), np.zeros((0, 0, 0), dtype=bool), np.zeros((0, 0, 0)),
@@ -276,6 +275,28 @@ def _world_mask(name: str, mask: np.ndarray | None, b: int) -> np.ndarray:
     if mask.shape != (b,):
         raise ValueError(f"{name} must be a bool array of shape ({b},), got shape {mask.shape}")
     return mask
+
+
+def _truth_arrays(truth: GroundTruth, b: int, n: int) -> tuple[np.ndarray, ...]:
+    """``(step, rng_key, time_s, poses, predecessor_heading, setpoint)`` of ``truth`` in the
+    kernels' dtypes, checked against B worlds and N followers."""
+    out = (
+        np.asarray(truth.step, dtype=np.int64),
+        np.asarray(truth.rng_key, dtype=np.uint64),
+        np.asarray(truth.time_s, dtype=np.float64),
+        np.asarray(truth.poses, dtype=np.float64),
+        np.asarray(truth.predecessor_heading, dtype=np.float64),
+        np.asarray(truth.setpoint, dtype=np.float64),
+    )
+    names = ("step", "rng_key", "time_s", "poses", "predecessor_heading", "setpoint")
+    shapes = ((b,), (b,), (b,), (b, n + 1, 3), (b, n), (b, 2))
+    for name, value, shape in zip(names, out, shapes, strict=True):
+        if value.shape != shape:
+            raise ValueError(
+                f"truth.{name} must have shape {shape} (B={b} worlds, N={n} followers), "
+                f"got {value.shape}"
+            )
+    return out
 
 
 def _checked_measurement(kind, l_hat, phi_hat, det, shape):
@@ -297,25 +318,22 @@ def _checked_measurement(kind, l_hat, phi_hat, det, shape):
 @jit
 def _take_frames(
     active, need, fresh, direct, is_frame, step, key, time_s, poses, pred_heading, noise,
-    rho, scale, sigma_heading, drift, drift_sign, lost, frames, measured, pos, noise_out,
-    th_imu, th_pred,
+    rho, scale, sigma_heading, drift, drift_sign, lost, measured, pos, noise_out, th_imu,
+    th_pred,
 ):  # fmt: skip
-    """The frames of one step: which worlds take one (``frames``) and which of them are
-    measured (``measured``, ``pos``); their noise states (advanced by one AR(1) step, or
-    fresh at an episode's start, in ``noise [4, B, N]`` in place; the measured ones copied
-    to ``noise_out``) and their IMU and broadcast headings (``th_imu``, ``th_pred`` by
-    world). At a start (``fresh``) also the episode's dropout state and IMU drift sign.
-    Returns ``(k frames, m measured)``."""
+    """The frames of one step: the worlds that take one, their noise states (advanced by
+    one AR(1) step, or fresh at an episode's start, in ``noise [4, B, N]`` in place) and
+    their IMU and broadcast headings (``th_imu``, ``th_pred`` by world); the worlds among
+    them whose frame is measured (``measured``, each world's index there in ``pos``, else
+    -1) and their noise states (``noise_out``). At a start (``fresh``) also the episode's
+    dropout state and IMU drift sign. Returns the number of measured worlds."""
     n = noise.shape[2]
     draws = np.empty(4 * n)
-    k = 0
     m = 0
     for r in range(active.shape[0]):
         pos[r] = -1
         if not active[r] or not (fresh or direct or is_frame[step[r]]):
             continue
-        frames[k] = r
-        k += 1
         if fresh:
             normal_row(key[r], np.uint64(0), _SENSOR_INIT, draws)
             for j in range(n):
@@ -344,7 +362,7 @@ def _take_frames(
                     noise_out[c, m, j] = noise[c, r, j]
             measured[m] = r
             m += 1
-    return k, m
+    return m
 
 
 @jit

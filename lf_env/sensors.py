@@ -23,6 +23,8 @@ __all__ = [
     "alpha_hat",
     "ar1_step",
     "bearing_bin_centers",
+    "camera",
+    "camera_params",
     "leader_bearing",
     "measure_camera",
     "measure_headings",
@@ -154,21 +156,62 @@ def measure_camera(
     """
     lead, (xr, misclass) = as_rows(np.asarray(x, dtype=float), np.asarray(misclass_uniform))
     out = np.empty((4, xr.shape[0]))
-    params = np.array(
-        [
+    _camera_rows(
+        xr, _flat(bearing_noise, lead), _flat(range_noise, lead), misclass,
+        camera_params(sensor, safe_set), out,
+    )  # fmt: skip
+    l_hat, phi_hat, detected, cut = (row.reshape(lead) for row in out)
+    return l_hat, phi_hat, detected > 0.5, cut
+
+
+def camera_params(sensor: SensorConfig, safe_set: SafeSetConfig) -> tuple[float, ...]:
+    """The surrogate camera's error model as :func:`camera` takes it: 13 floats."""
+    return tuple(
+        float(v)
+        for v in (
             safe_set.psi_max_rad, sensor.leader_half_width_m,
             max(sensor.detect_min_visible, 1e-9), sensor.bearing_noise_rad,
             sensor.bearing_noise_cut_rad, sensor.num_bearing_bins, sensor.misclass_prob,
             sensor.misclass_prob_cut, sensor.range_noise_m, sensor.range_noise_quad,
-            sensor.range_bias_cut, float(sensor.range_z_depth), sensor.range_bias_m,
-        ],
-        dtype=float,
+            sensor.range_bias_cut, sensor.range_z_depth, sensor.range_bias_m,
+        )
     )  # fmt: skip
-    _camera_rows(
-        xr, _flat(bearing_noise, lead), _flat(range_noise, lead), misclass, params, out
-    )  # fmt: skip
-    l_hat, phi_hat, detected, cut = (row.reshape(lead) for row in out)
-    return l_hat, phi_hat, detected > 0.5, cut
+
+
+@jit
+def camera(
+    dist: float,
+    phi: float,
+    bearing_noise: float,
+    range_noise: float,
+    u_slip: float,
+    u_side: float,
+    params: tuple[float, ...],
+):
+    """``(l_hat, phi_hat, detected, cut_fraction)`` of one leader at range ``dist`` and
+    bearing ``phi`` (the formula of :func:`measure_camera`; ``u_slip``, ``u_side`` its two
+    misclassification uniforms, ``params`` from :func:`camera_params`)."""
+    psi, half_width, min_visible, sigma_b0, sigma_b_cut = params[0:5]
+    k, p_slip0, p_slip_cut, sigma_l0, sigma_l_quad = params[5:10]
+    bias_cut, z_depth, bias_m = params[10], params[11] > 0.5, params[12]
+    width = 2.0 * psi / k
+    center, frac = visible_part(dist, phi, psi, half_width)
+    cut = 1.0 - frac
+    # Bearing: visible-box centre + noise, quantised into classes, occasional bin slips.
+    raw = center + (sigma_b0 + sigma_b_cut * cut) * bearing_noise
+    idx = minimum(maximum(np.floor((raw + psi) / width), 0.0), k - 1)
+    slip = 0.0
+    if u_slip < p_slip0 + (p_slip_cut - p_slip0) * cut:
+        slip = -1.0 if u_side < 0.5 else 1.0
+    idx = minimum(maximum(idx + slip, 0.0), k - 1)
+    # Range: mean depth in the box; noise ~ L^2; background mixes in when the box is cut.
+    sigma_l = sigma_l0 + sigma_l_quad * dist * dist
+    l_hat = dist * (1.0 + bias_cut * cut) + sigma_l * range_noise
+    if z_depth:  # a z-depth, not converted to a distance: short by cos(phi)
+        l_hat = l_hat * math.cos(phi)
+    if bias_m:
+        l_hat = l_hat + bias_m
+    return maximum(l_hat, 0.05), -psi + width * (idx + 0.5), frac >= min_visible, cut
 
 
 def _flat(a: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
@@ -181,31 +224,14 @@ def _flat(a: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
 
 @jit
 def _camera_rows(x, bearing_noise, range_noise, misclass, params, out) -> None:
-    psi, half_width, min_visible, sigma_b0, sigma_b_cut = params[0:5]
-    k, p_slip0, p_slip_cut, sigma_l0, sigma_l_quad = params[5:10]
-    bias_cut, z_depth, bias_m = params[10], params[11] > 0.5, params[12]
-    width = 2.0 * psi / k
     for i in range(x.shape[0]):
-        dist, phi = x[i, 0], x[i, 2]
-        center, frac = visible_part(dist, phi, psi, half_width)
-        cut = 1.0 - frac
-        # Bearing: visible-box centre + noise, quantised into classes, occasional bin slips.
-        raw = center + (sigma_b0 + sigma_b_cut * cut) * bearing_noise[i]
-        idx = minimum(maximum(np.floor((raw + psi) / width), 0.0), k - 1)
-        slip = 0.0
-        if misclass[i, 0] < p_slip0 + (p_slip_cut - p_slip0) * cut:
-            slip = -1.0 if misclass[i, 1] < 0.5 else 1.0
-        idx = minimum(maximum(idx + slip, 0.0), k - 1)
-        # Range: mean depth in the box; noise ~ L^2; background mixes in when the box is cut.
-        sigma_l = sigma_l0 + sigma_l_quad * dist * dist
-        l_hat = dist * (1.0 + bias_cut * cut) + sigma_l * range_noise[i]
-        if z_depth:  # a z-depth, not converted to a distance: short by cos(phi)
-            l_hat = l_hat * math.cos(phi)
-        if bias_m:
-            l_hat = l_hat + bias_m
-        out[0, i] = maximum(l_hat, 0.05)
-        out[1, i] = -psi + width * (idx + 0.5)
-        out[2, i] = 1.0 if frac >= min_visible else 0.0
+        l_hat, phi_hat, detected, cut = camera(
+            x[i, 0], x[i, 2], bearing_noise[i], range_noise[i], misclass[i, 0], misclass[i, 1],
+            params,
+        )  # fmt: skip
+        out[0, i] = l_hat
+        out[1, i] = phi_hat
+        out[2, i] = 1.0 if detected else 0.0
         out[3, i] = cut
 
 

@@ -5,8 +5,13 @@ from __future__ import annotations
 import numpy as np
 
 from lf_env import rng
+from lf_env.config import WorldConfig
 from lf_env.estimation.frame import IMU_FIELDS, FrameEstimator
-from lf_env.sensors import measure_camera
+from lf_env.jit import jit
+from lf_env.rng import row_base, unit
+from lf_env.sensors import camera, camera_params
+
+_MISCLASS = rng.STREAM_MISCLASS
 
 __all__ = ["NullEstimator", "SurrogateEstimator"]
 
@@ -24,13 +29,17 @@ class SurrogateEstimator(FrameEstimator):
 
     name = "surrogate"
 
+    def __init__(self, config: WorldConfig, num_worlds: int) -> None:
+        super().__init__(config, num_worlds)
+        self._camera = camera_params(config.sensor, config.safe_set)
+
     def _measure(self, truth, rows, noise):
-        cfg = self.config
-        n = cfg.num_followers
-        slip = rng.uniform(truth.rng_key, truth.step, rng.STREAM_MISCLASS, 2 * n)
-        l_hat, phi_hat, det, _ = measure_camera(
-            truth.x_true, noise.bearing, noise.range, slip.reshape(-1, n, 2), cfg.sensor,
-            cfg.safe_set,
+        shape = truth.x_true.shape[:2]
+        l_hat, phi_hat = np.empty(shape), np.empty(shape)
+        det = np.empty(shape, dtype=bool)
+        _measure_rows(
+            truth.x_true, noise.bearing, noise.range, truth.rng_key, truth.step, self._camera,
+            l_hat, phi_hat, det,
         )  # fmt: skip
         return l_hat, phi_hat, det
 
@@ -48,3 +57,16 @@ class NullEstimator(FrameEstimator):
     def _measure(self, truth, rows, noise):
         shape = (truth.poses.shape[0], self.config.num_followers)
         return np.full(shape, np.nan), np.full(shape, np.nan), np.zeros(shape, dtype=bool)
+
+
+@jit
+def _measure_rows(x, bearing_noise, range_noise, key, step, params, l_hat, phi_hat, det):
+    """:func:`lf_env.sensors.camera` of every follower of every world, its misclassification
+    uniforms drawn from the world's stream (:func:`lf_env.rng.uniform`'s row, in pairs)."""
+    for r in range(x.shape[0]):
+        base = row_base(key[r], np.uint64(step[r]), _MISCLASS)
+        for j in range(x.shape[1]):
+            l_hat[r, j], phi_hat[r, j], det[r, j], _ = camera(
+                x[r, j, 0], x[r, j, 2], bearing_noise[r, j], range_noise[r, j],
+                unit(base, 2 * j + 1), unit(base, 2 * j + 2), params,
+            )  # fmt: skip

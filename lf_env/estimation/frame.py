@@ -279,7 +279,12 @@ def _world_mask(name: str, mask: np.ndarray | None, b: int) -> np.ndarray:
 
 def _truth_arrays(truth: GroundTruth, b: int, n: int) -> tuple[np.ndarray, ...]:
     """``(step, rng_key, time_s, poses, predecessor_heading, setpoint)`` of ``truth`` in the
-    kernels' dtypes, checked against B worlds and N followers."""
+    kernels' dtypes, checked against B worlds and N followers (``x_true`` too)."""
+    if np.shape(truth.x_true) != (b, n, 3):
+        raise ValueError(
+            f"truth.x_true must have shape {(b, n, 3)} (B={b} worlds, N={n} followers), "
+            f"got {np.shape(truth.x_true)}"
+        )
     out = (
         np.asarray(truth.step, dtype=np.int64),
         np.asarray(truth.rng_key, dtype=np.uint64),

@@ -252,3 +252,22 @@ def test_bad_truth_need_and_measurement_shapes_are_named():
 
     with pytest.raises(ValueError, match=r"Wrong._measure returned l_hat of shape \(3, 0\)"):
         Wrong(config, 3).reset(truth)
+
+
+@pytest.mark.parametrize("n", [1, 3])
+def test_the_surrogates_pass_is_measure_camera_with_the_misclass_stream(n):
+    from lf_env.config import SensorConfig
+    from lf_env.sensors import NoiseState, measure_camera
+
+    sensor = SensorConfig(misclass_prob=0.3, misclass_prob_cut=0.6, range_z_depth=True)
+    config = WorldConfig(num_followers=n, sensor=sensor)
+    b = 50
+    gen = np.random.default_rng(n)
+    truth = _truth(gen, b, n, gen.integers(0, 500, b), rng.seed_key(np.arange(b)), 0.05, False)
+    noise = NoiseState(*gen.standard_normal((4, b, n)))
+    got = SurrogateEstimator(config, b)._measure(truth, None, noise)
+    slip = rng.uniform(truth.rng_key, truth.step, rng.STREAM_MISCLASS, 2 * n).reshape(b, n, 2)
+    want = measure_camera(truth.x_true, noise.bearing, noise.range, slip, sensor, config.safe_set)
+    for a, w in zip(got, want[:3], strict=True):
+        np.testing.assert_array_equal(a, w)
+    assert 0 < want[2].mean() < 1  # both detections and misses

@@ -87,8 +87,8 @@ def row_base(key: np.uint64, counter: np.uint64, stream: int) -> np.uint64:
 @jit
 def unit(base: np.uint64, element: int) -> float:
     """The uniform in (0, 1) of element ``element`` (from 1) of a row (:func:`row_base`):
-    the top 53 bits of its hash, centred in their interval. Element j - 1 of
-    :func:`uniform`'s row."""
+    the top 53 bits of its hash, centred in their interval (``unit(base, j + 1)`` is
+    element j of :func:`uniform`'s row)."""
     bits = mix(base + np.uint64(element) * _ELEMENT) >> _S11
     return (float(bits) + 0.5) * (1.0 / 9007199254740992.0)
 

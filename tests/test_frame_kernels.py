@@ -271,3 +271,21 @@ def test_the_surrogates_pass_is_measure_camera_with_the_misclass_stream(n):
     for a, w in zip(got, want[:3], strict=True):
         np.testing.assert_array_equal(a, w)
     assert 0 < want[2].mean() < 1  # both detections and misses
+
+
+def test_heading_functions_compute_their_formulas_on_any_broadcast_shape():
+    from lf_env.config import SensorConfig
+    from lf_env.sensors import leader_bearing, measure_headings
+
+    gen = np.random.default_rng(5)
+    sensor = SensorConfig(heading_noise_rad=0.3)
+    own, noise = gen.uniform(-9, 9, (4, 1)), gen.standard_normal(3)
+    th_own, th_pred = measure_headings(own, [1.0, 4.0, -7.0], noise, 0.5, sensor)
+    np.testing.assert_array_equal(th_own, wrap_angle(own + 0.3 * noise))
+    np.testing.assert_array_equal(th_pred, wrap_angle(np.array([1.0, 4.0, -7.0]) + 0.3 * 0.5))
+    scalar = measure_headings(3.0, 1.0, 0.5, -0.5, sensor)
+    assert all(np.ndim(v) == 0 for v in scalar)
+    got = leader_bearing(own, noise, [[0.1], [0.2], [np.nan], [9.0]])
+    want = wrap_angle(own - noise - np.array([[0.1], [0.2], [np.nan], [9.0]]))
+    assert got.shape == (4, 3) and np.isnan(got[2]).all()
+    np.testing.assert_array_equal(got, want)

@@ -72,6 +72,7 @@ class FrameEstimator:
         self._th_pred = np.zeros((b, n))
         self._lost = np.zeros((b, n), dtype=bool)  # detection-dropout state, in place
         self._drift_sign = np.ones((b, n))  # the IMU drift's sign, per episode, in place
+        self._all_worlds = np.ones(b, dtype=bool)  # the kernels' mask of every world (read only)
         self._is_frame = np.zeros(0, dtype=bool)
         self._deliver = np.zeros(0, dtype=np.int64)
         if not self._direct:
@@ -212,7 +213,7 @@ class FrameEstimator:
     ) -> Estimate:
         """Start new episodes in the worlds of ``mask`` (see :class:`Estimator`)."""
         b = self.num_worlds
-        active = _world_mask("mask", mask, b)
+        active = _world_mask("mask", mask, self._all_worlds)
         rows = np.flatnonzero(active)
         if rows.size == 0:
             return self._estimate()
@@ -221,18 +222,17 @@ class FrameEstimator:
             raise ValueError(f"seeds must have length {b}, got {len(seeds)}")
         self._start(rows, [seeds[r] for r in rows], truth)
         # Frame 0: fresh stationary noise states, taken whatever it shows.
-        self._step(truth, active, np.ones(b, dtype=bool), fresh=True)
+        self._step(truth, active, self._all_worlds, fresh=True)
         return self._estimate()
 
     def estimate(
         self, truth: GroundTruth, mask: np.ndarray | None = None, need: np.ndarray | None = None
     ) -> Estimate:
         """The estimate after one step of the worlds in ``mask`` (see :class:`Estimator`)."""
-        b = self.num_worlds
-        active = _world_mask("mask", mask, b)
+        active = _world_mask("mask", mask, self._all_worlds)
         if mask is not None and not active.any():
             return self._estimate()
-        self._step(truth, active, _world_mask("need", need, b), fresh=False)
+        self._step(truth, active, _world_mask("need", need, self._all_worlds), fresh=False)
         return self._estimate()
 
     def keep(self, rows: np.ndarray | list[int]) -> None:
@@ -255,6 +255,7 @@ class FrameEstimator:
         if not self._direct:
             for name in _RING_STATE:  # [slots, B, ...]
                 setattr(self, name, getattr(self, name)[:, rows])
+        self._all_worlds = np.ones(rows.size, dtype=bool)
         self.num_worlds = int(rows.size)
 
 
@@ -267,10 +268,11 @@ _NO_RING = (np.zeros((0, 0, 0, 3)), np.zeros((0, 0, 0), dtype=bool), np.zeros((0
             np.zeros((0, 0, 0)))  # fmt: skip
 
 
-def _world_mask(name: str, mask: np.ndarray | None, b: int) -> np.ndarray:
-    """``mask`` as a [B] bool array (None: all True)."""
+def _world_mask(name: str, mask: np.ndarray | None, every: np.ndarray) -> np.ndarray:
+    """``mask`` as a [B] bool array (None: ``every``, all True)."""
     if mask is None:
-        return np.ones(b, dtype=bool)
+        return every
+    b = every.shape[0]
     mask = np.asarray(mask, dtype=bool)
     if mask.shape != (b,):
         raise ValueError(f"{name} must be a bool array of shape ({b},), got shape {mask.shape}")
@@ -280,11 +282,6 @@ def _world_mask(name: str, mask: np.ndarray | None, b: int) -> np.ndarray:
 def _truth_arrays(truth: GroundTruth, b: int, n: int) -> tuple[np.ndarray, ...]:
     """``(step, rng_key, time_s, poses, predecessor_heading, setpoint)`` of ``truth`` in the
     kernels' dtypes, checked against B worlds and N followers (``x_true`` too)."""
-    if np.shape(truth.x_true) != (b, n, 3):
-        raise ValueError(
-            f"truth.x_true must have shape {(b, n, 3)} (B={b} worlds, N={n} followers), "
-            f"got {np.shape(truth.x_true)}"
-        )
     out = (
         np.asarray(truth.step, dtype=np.int64),
         np.asarray(truth.rng_key, dtype=np.uint64),
@@ -292,16 +289,18 @@ def _truth_arrays(truth: GroundTruth, b: int, n: int) -> tuple[np.ndarray, ...]:
         np.asarray(truth.poses, dtype=np.float64),
         np.asarray(truth.predecessor_heading, dtype=np.float64),
         np.asarray(truth.setpoint, dtype=np.float64),
+        np.asarray(truth.x_true),
     )
-    names = ("step", "rng_key", "time_s", "poses", "predecessor_heading", "setpoint")
-    shapes = ((b,), (b,), (b,), (b, n + 1, 3), (b, n), (b, 2))
-    for name, value, shape in zip(names, out, shapes, strict=True):
-        if value.shape != shape:
-            raise ValueError(
-                f"truth.{name} must have shape {shape} (B={b} worlds, N={n} followers), "
-                f"got {value.shape}"
-            )
-    return out
+    shapes = ((b,), (b,), (b,), (b, n + 1, 3), (b, n), (b, 2), (b, n, 3))
+    if tuple(a.shape for a in out) != shapes:
+        names = ("step", "rng_key", "time_s", "poses", "predecessor_heading", "setpoint", "x_true")
+        for name, value, shape in zip(names, out, shapes, strict=True):
+            if value.shape != shape:
+                raise ValueError(
+                    f"truth.{name} must have shape {shape} (B={b} worlds, N={n} followers), "
+                    f"got {value.shape}"
+                )
+    return out[:-1]
 
 
 def _checked_measurement(kind, l_hat, phi_hat, det, shape):

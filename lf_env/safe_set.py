@@ -44,11 +44,18 @@ def barrier_values(dist: float, phi: float, d_min: float, d_max: float, psi: flo
 
 
 @jit
+def barriers_into(dist: float, phi: float, d_min: float, d_max: float, psi: float, hb) -> float:
+    """Writes the barriers of one state into ``hb [4]`` and returns their minimum h (the
+    formula of :func:`barriers_and_min`)."""
+    h1, h2, h3, h4 = barrier_values(dist, phi, d_min, d_max, psi)
+    hb[0], hb[1], hb[2], hb[3] = h1, h2, h3, h4
+    return minimum(minimum(minimum(h1, h2), h3), h4)
+
+
+@jit
 def _barrier_rows(x, d_min, d_max, psi, hb, h) -> None:
     for i in range(h.shape[0]):
-        h1, h2, h3, h4 = barrier_values(x[i, 0], x[i, 2], d_min, d_max, psi)
-        hb[i, 0], hb[i, 1], hb[i, 2], hb[i, 3] = h1, h2, h3, h4
-        h[i] = minimum(minimum(minimum(h1, h2), h3), h4)
+        h[i] = barriers_into(x[i, 0], x[i, 2], d_min, d_max, psi, hb[i])
 
 
 def barriers(x: np.ndarray, safe_set: SafeSetConfig, *, check_values: bool = True) -> np.ndarray:
@@ -180,10 +187,16 @@ def _groups(h: np.ndarray, tau: np.ndarray) -> np.ndarray:
 
 
 @jit
+def group_of(h: float, tau: np.ndarray) -> int:
+    """The risk group of one h (the formula of :func:`risk_group`): the number of thresholds
+    at or below it (a value at a threshold is in the upper group)."""
+    g = 0
+    while g < tau.shape[0] and tau[g] <= h:
+        g += 1
+    return g
+
+
+@jit
 def _group_rows(h: np.ndarray, tau: np.ndarray, out: np.ndarray) -> None:
-    # The thresholds at or below h: a value at a threshold is in the upper group.
     for i in range(h.shape[0]):
-        g = 0
-        while g < tau.shape[0] and tau[g] <= h[i]:
-            g += 1
-        out[i] = g
+        out[i] = group_of(h[i], tau)

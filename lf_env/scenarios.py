@@ -52,11 +52,15 @@ class Script:
         durations = np.array([s.duration_s for s in self.segments])
         self.ends_s = np.cumsum(durations)
         self.duration_s = float(self.ends_s[-1])
-        self._v = np.array([s.v_mps for s in self.segments])
-        self._w = np.array([s.omega_radps for s in self.segments])
-        self._l_d = np.array([s.l_d_m for s in self.segments])
-        self._a_d = np.array([s.alpha_d_rad for s in self.segments])
-        self._regime = np.array([REGIMES.index(s.regime) for s in self.segments])
+        #: ``[S, 4]`` each segment's leader command at unit speed and setpoint:
+        #: [v (m/s), omega (rad/s), L_d (m), alpha_d (rad)].
+        self.table = np.array(
+            [[s.v_mps, s.omega_radps, s.l_d_m, s.alpha_d_rad] for s in self.segments], dtype=float
+        )
+        #: ``[S]`` each segment's intended regime (index into :data:`REGIMES`).
+        self.regimes = np.array([REGIMES.index(s.regime) for s in self.segments], dtype=np.intp)
+        for arr in (self.ends_s, self.table, self.regimes):
+            arr.setflags(write=False)
 
     def segment_index(self, t_s: np.ndarray, speed_scale: np.ndarray) -> np.ndarray:
         """Index of the active segment at times ``t_s [B]`` for speed factors ``[B]``.
@@ -70,39 +74,79 @@ class Script:
 
     def leader_command(self, t_s: np.ndarray, speed_scale: np.ndarray) -> np.ndarray:
         """Leader control ``[B, 2]`` = [v, omega] at times ``t_s [B]``."""
-        idx = self.segment_index(t_s, speed_scale)
-        return np.stack([self._v[idx] * speed_scale, self._w[idx] * speed_scale], axis=-1)
+        return self.lookup(t_s, speed_scale)[0]
 
     def setpoint(self, t_s: np.ndarray, speed_scale: np.ndarray) -> np.ndarray:
         """Formation setpoint ``[B, 2]`` = [L_d, alpha_d] at times ``t_s [B]``."""
-        idx = self.segment_index(t_s, speed_scale)
-        return np.stack([self._l_d[idx], self._a_d[idx]], axis=-1)
+        return self.lookup(t_s, speed_scale)[1]
 
     def lookup(
         self, t_s: np.ndarray, speed_scale: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """``(leader_command [B, 2], setpoint [B, 2], regime [B])`` with one segment search."""
-        idx = self.segment_index(t_s, speed_scale)
-        cmd = np.stack([self._v[idx] * speed_scale, self._w[idx] * speed_scale], axis=-1)
-        return cmd, np.stack([self._l_d[idx], self._a_d[idx]], axis=-1), self._regime[idx]
+        """``(leader_command [B, 2], setpoint [B, 2], regime [B])`` with one segment search.
+
+        ``t_s`` and ``speed_scale`` broadcast against each other (``[B]`` each, or any
+        shapes that broadcast); the results have their broadcast shape in place of ``B``.
+        """
+        t_s, speed = np.broadcast_arrays(
+            np.asarray(t_s, dtype=float), np.asarray(speed_scale, dtype=float)
+        )
+        shape = t_s.shape
+        cmd, setpoint = np.empty(shape + (2,)), np.empty(shape + (2,))
+        regime = np.empty(shape, dtype=np.intp)
+        _lookup_rows(
+            np.ascontiguousarray(t_s).reshape(-1),
+            np.ascontiguousarray(speed).reshape(-1),
+            self.ends_s,
+            self.table,
+            self.regimes,
+            cmd.reshape(-1, 2),
+            setpoint.reshape(-1, 2),
+            regime.reshape(-1),
+        )
+        return cmd, setpoint, regime
 
     def regime(self, t_s: np.ndarray, speed_scale: np.ndarray) -> np.ndarray:
         """Intended regime index ``[B]`` (0 low, 1 medium, 2 high) at times ``t_s``."""
-        return self._regime[self.segment_index(t_s, speed_scale)]
+        return self.regimes[self.segment_index(t_s, speed_scale)]
+
+
+@jit
+def segment_at(t_path: float, ends_s: np.ndarray) -> int:
+    """The segment active at path time ``t_path``: the first whose end is after it (the last
+    segment after the end, and for NaN)."""
+    last = ends_s.shape[0] - 1
+    if np.isnan(t_path):
+        return last
+    k = 0
+    while k < last and ends_s[k] <= t_path:
+        k += 1
+    return k
+
+
+@jit
+def script_at(t_s, speed, ends_s, table, regimes, cmd, setpoint):
+    """The script at time ``t_s`` of a world with speed factor ``speed`` (the formula of
+    :meth:`Script.lookup`): writes the leader command ``cmd [2]`` and the setpoint
+    ``setpoint [2]`` and returns the regime."""
+    k = segment_at(t_s * speed, ends_s)
+    cmd[0] = table[k, 0] * speed
+    cmd[1] = table[k, 1] * speed
+    setpoint[0] = table[k, 2]
+    setpoint[1] = table[k, 3]
+    return regimes[k]
+
+
+@jit
+def _lookup_rows(t_s, speed, ends_s, table, regimes, cmd, setpoint, regime) -> None:
+    for i in range(t_s.shape[0]):
+        regime[i] = script_at(t_s[i], speed[i], ends_s, table, regimes, cmd[i], setpoint[i])
 
 
 @jit
 def _segment_rows(t_path: np.ndarray, ends_s: np.ndarray, out: np.ndarray) -> None:
-    """The segment active at each path time: the segment ends at or before it (the last
-    segment after the end, and for NaN)."""
-    last = ends_s.shape[0] - 1
     for i in range(t_path.shape[0]):
-        k = last
-        if not np.isnan(t_path[i]):
-            k = 0
-            while k < last and ends_s[k] <= t_path[i]:
-                k += 1
-        out[i] = k
+        out[i] = segment_at(t_path[i], ends_s)
 
 
 def track_centerline(cfg: ScenarioConfig, num: int = 400) -> np.ndarray:

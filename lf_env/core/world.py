@@ -8,17 +8,19 @@ import numpy as np
 
 from lf_env import checks as check
 from lf_env import rng
-from lf_env.config import RobotLimits, WorldConfig, world_fingerprint
+from lf_env.config import WorldConfig, world_fingerprint
 from lf_env.core.actions import check_action, follower_name
 from lf_env.core.observation import OBS_DIM, OBS_INDEX, Snapshot
-from lf_env.dynamics import integrate_unicycle
+from lf_env.dynamics import arc
 from lf_env.estimation import Estimate, Estimator, GroundTruth, make_estimator
-from lf_env.geometry import follower_pose_from_relative, relative_state, wrap_angle
-from lf_env.safe_set import barriers_and_min, risk_group
-from lf_env.scenarios import Script
+from lf_env.geometry import follower_pose_from_relative, relative, wrap
+from lf_env.jit import jit, maximum, minimum
+from lf_env.safe_set import barriers_into, group_of
+from lf_env.scenarios import Script, script_at
 
-# The world's own states are finite by construction (validated actions, exact arcs), so the
-# hot path skips the math functions' value checks (check_values=False).
+# The world's own states are finite by construction (validated actions, exact arcs), so its
+# step runs the math core's formulas in three compiled passes over the worlds (_advance,
+# _truth_pass, _observe_pass) without the public functions' value checks.
 
 __all__ = ["World"]
 
@@ -29,6 +31,11 @@ _ROW_STATE = (
     "_setpoint", "_regime", "_x", "_u_pred", "_bc_h", "_bc_age", "_bc_lost",
 )  # fmt: skip
 _RING_STATE = ("_bc_ring_u", "_bc_ring_h")
+
+# Where each field of the observation vector starts (lf_env.core.observation.OBS_FIELDS).
+_OBS_FIELDS = ("x_hat", "valid", "heading_imu", "heading_pred", "u_pred", "setpoint")
+_OBS_START = np.array([OBS_INDEX[name].start for name in _OBS_FIELDS])
+_NO_DRAWS = np.zeros((0, 0))
 
 
 class World:
@@ -65,12 +72,14 @@ class World:
         horizon_s = cfg.horizon_s if cfg.horizon_s is not None else self.script.duration_s
         self.horizon_steps = max(1, int(round(horizon_s / cfg.dt_s)))
         self._thresholds = np.asarray(cfg.risk_thresholds, dtype=float)
-        self._f_lo = np.asarray(cfg.follower_limits.lower)
-        self._f_hi = np.asarray(cfg.follower_limits.upper)
-        self._l_lo = np.asarray(cfg.leader_limits.lower)
-        self._l_hi = np.asarray(cfg.leader_limits.upper)
-        self._f_rate = _rate_limit(cfg.follower_limits, cfg.dt_s)
-        self._l_rate = _rate_limit(cfg.leader_limits, cfg.dt_s)
+        self._f_lo = np.asarray(cfg.follower_limits.lower, dtype=float)
+        self._f_hi = np.asarray(cfg.follower_limits.upper, dtype=float)
+        self._l_lo = np.asarray(cfg.leader_limits.lower, dtype=float)
+        self._l_hi = np.asarray(cfg.leader_limits.upper, dtype=float)
+        self._f_rated = cfg.follower_limits.rate_limited
+        self._l_rated = cfg.leader_limits.rate_limited
+        self._f_rate = np.asarray(cfg.follower_limits.max_change(cfg.dt_s), dtype=float)
+        self._l_rate = np.asarray(cfg.leader_limits.max_change(cfg.dt_s), dtype=float)
 
         b, n = self.num_worlds, cfg.num_followers
         self._world_key = rng.seed_key(np.arange(b, dtype=np.int64))
@@ -89,6 +98,9 @@ class World:
         # The predecessor's broadcast (lf_env.config.FaultConfig: delay and loss).
         self._bc_delay = cfg.faults.broadcast_delay_steps(cfg.dt_s)
         self._bc_loss = cfg.faults.broadcast_loss_rate > 0
+        self._bc_faulty = self._bc_delay > 0 or self._bc_loss
+        self._bc_start = float(cfg.faults.broadcast_start_prob)
+        self._bc_stop = 1.0 / cfg.faults.broadcast_loss_mean_steps
         self._bc_ring_u = np.zeros((self._bc_delay + 1, b, n, 2))
         self._bc_ring_h = np.zeros((self._bc_delay + 1, b, n))
         self._u_pred = np.zeros((b, n, 2))
@@ -152,9 +164,9 @@ class World:
             raise ValueError(f"mask must have shape ({b},), got {mask.shape}")
         new_seeds = self._init_episodes(mask, seeds)
         none = np.zeros(b, dtype=bool)
-        truth = self._truth(reset_mask=mask, advance=np.zeros(b, dtype=bool))
+        truth = self._truth(mask, none)
         est = self.estimator.reset(truth, new_seeds, mask)
-        return self._observe(truth, est, np.zeros((b, self.num_followers), dtype=bool), none, mask)
+        return self._observe(truth, est, np.zeros((b, self.num_followers), dtype=bool), none)
 
     def _init_episodes(self, mask: np.ndarray, seeds) -> list[int | None]:
         """New episodes in the worlds of ``mask``; returns each world's new seed or None."""
@@ -271,143 +283,107 @@ class World:
             ValueError: on actions that are not real numbers of these shapes, or NaN/inf in a
                 world that steps, naming the agent and the world.
         """
-        b, n, cfg = self.num_worlds, self.num_followers, self.config
+        b, n = self.num_worlds, self.num_followers
         reset = np.zeros(b, dtype=bool) if reset_mask is None else np.asarray(reset_mask, bool)
         act = check_action(
             follower_actions, (b, n, 2), "follower_actions", follower_name, ignore=reset
         )
-        any_reset = bool(reset.any())
-        if any_reset:
-            act = np.where(reset[:, None, None], 0.0, act)
-        clipped = np.minimum(np.maximum(act, self._f_lo), self._f_hi)  # np.clip's arithmetic
-        changed = clipped != act
-        f_flag = changed[..., 0] | changed[..., 1]  # any over [v, omega]
-        if self._f_rate is not None:
-            clipped = _ramp(self._applied[:, 1:], clipped, self._f_rate, self._f_lo, self._f_hi)
-        if self.leader_mode == "scripted":
+        controlled = self.leader_mode == "controlled"
+        if not controlled:
             if leader_action is not None:
                 raise ValueError(
                     "leader_action was given but leader_mode is 'scripted'; "
                     "use leader_mode='controlled' to drive the leader"
                 )
-            u_lead = self._plan  # the script's (rate-limited) command, computed at observe
-            l_flag = np.zeros(b, dtype=bool)
+            lead = self._plan  # the script's (rate-limited) command, computed at observe
         else:
             if leader_action is None:
                 raise ValueError("leader_mode is 'controlled': step() needs leader_action [B, 2]")
-            la = check_action(
+            lead = check_action(
                 leader_action, (b, 2), "leader_action", lambda i: f"leader_0 in world {i[0]}", reset
             )
-            la = np.where(reset[:, None], 0.0, la)
-            u_lead = np.clip(la, self._l_lo, self._l_hi)
-            l_flag = np.any(u_lead != la, axis=-1)
-            if self._l_rate is not None:
-                u_lead = _ramp(self._applied[:, 0], u_lead, self._l_rate, self._l_lo, self._l_hi)
-        u_all = np.concatenate([u_lead[:, None, :], clipped], axis=1)
-        self._poses = integrate_unicycle(self._poses, u_all, cfg.dt_s, check_values=False)
-        self._applied = u_all
+        poses, applied = np.empty_like(self._poses), np.empty_like(self._applied)
+        f_flag, l_flag = np.empty((b, n), dtype=bool), np.empty(b, dtype=bool)
+        _advance(
+            act, lead, reset, controlled, self._f_lo, self._f_hi, self._f_rated, self._f_rate,
+            self._l_lo, self._l_hi, self._l_rated, self._l_rate, self._applied, self._poses,
+            self.config.dt_s, applied, poses, f_flag, l_flag,
+        )  # fmt: skip
+        self._poses, self._applied = poses, applied
         self._step = self._step + 1
+        any_reset = bool(reset.any())
         if any_reset:
             new_seeds = self._init_episodes(reset, None)
-        truth = self._truth(reset_mask=reset if any_reset else None, advance=~reset)
+        truth = self._truth(reset, ~reset)
         if any_reset:
             self.estimator.reset(truth, new_seeds, reset)
         est = self.estimator.estimate(truth, None if not any_reset else ~reset, need)
-        return self._observe(truth, est, f_flag & ~reset[:, None], l_flag & ~reset, reset)
+        return self._observe(truth, est, f_flag, l_flag)
 
     # ---------------------------------------------------------------- helpers
-    def _truth(self, reset_mask: np.ndarray | None, advance: np.ndarray) -> GroundTruth:
+    def _truth(self, reset: np.ndarray, advance: np.ndarray) -> GroundTruth:
         """The ground truth the estimator measures (the setpoint of the current time), and
-        the broadcast each follower receives (``advance``: worlds that stepped)."""
-        t_s = self._step * self.config.dt_s
-        plan, setpoint, regime = self.script.lookup(t_s, self._speed)
-        if self._l_rate is not None and self.leader_mode == "scripted":
-            plan = _ramp(self._applied[:, 0], plan, self._l_rate, self._l_lo, self._l_hi)
-        self._plan, self._setpoint, self._regime = plan, setpoint, regime
-        poses = self._poses
-        self._x = relative_state(
-            poses[:, :-1], poses[:, 1:], self.config.camera.offset_m, check_values=False
-        )
-        heading = self._broadcast(reset_mask, advance)
-        return GroundTruth(
-            poses, self._x, self._step, t_s, setpoint, self._ep_key, self.config.dt_s, heading
-        )
+        the broadcast each follower receives (``reset``, ``advance`` [B]: worlds that start
+        a new episode and worlds that stepped).
 
-    def _broadcast(self, reset_mask: np.ndarray | None, advance: np.ndarray) -> np.ndarray | None:
-        """What each follower's predecessor broadcast delivers: ``self._u_pred`` [B, N, 2],
-        ``self._bc_age`` [B, N]; returns the delivered true heading (None: the current one).
-
-        The message sent at step t is the predecessor's command for the coming step (the
-        scripted leader's plan) or its last applied control, and its heading. A delay
-        delivers the message of step ``max(t - delay, 0)`` (before the episode the robots
-        stood still at their initial poses, so step 0's message stands for earlier ones); a
-        loss keeps the last delivered message and counts its age.
+        The broadcast: ``self._u_pred`` [B, N, 2] and ``self._bc_age`` [B, N]. The message
+        sent at step t is the predecessor's command for the coming step (the scripted
+        leader's plan) or its last applied control, and its heading. A delay delivers the
+        message of step ``max(t - delay, 0)`` (before the episode the robots stood still at
+        their initial poses, so step 0's message stands for earlier ones); a loss keeps the
+        last delivered message and counts its age. Under broadcast faults the truth carries
+        the delivered true heading (else None: the current one).
         """
-        sent_u = self._applied[:, :-1].copy()
-        sent_u[:, 0] = self._plan if self.leader_mode == "scripted" else self._applied[:, 0]
-        if self._bc_delay == 0 and not self._bc_loss:
-            self._u_pred = sent_u
-            return None
-        b, n = self.num_worlds, self.num_followers
-        sent_h = self._poses[:, :-1, 2].copy()
-        if reset_mask is not None and reset_mask.any():
-            self._bc_ring_u[:, reset_mask] = sent_u[reset_mask]
-            self._bc_ring_h[:, reset_mask] = sent_h[reset_mask]
-        slots = self._bc_delay + 1
-        rows = np.arange(b)
-        self._bc_ring_u[self._step % slots, rows] = sent_u  # step t's message, slot t % (d+1)
-        self._bc_ring_h[self._step % slots, rows] = sent_h
-        src = np.maximum(self._step - self._bc_delay, 0) % slots
-        due_u, due_h = self._bc_ring_u[src, rows], self._bc_ring_h[src, rows]
-        fresh = np.ones((b, n), dtype=bool)
-        faults = self.config.faults
+        b, n, cfg = self.num_worlds, self.num_followers, self.config
+        t_s, regime = np.empty(b), np.empty(b, dtype=np.intp)
+        plan, setpoint = np.empty((b, 2)), np.empty((b, 2))
+        x, u_pred = np.empty((b, n, 3)), np.empty((b, n, 2))
+        faulty = self._bc_faulty
+        if faulty:
+            bc_h, bc_age = np.empty((b, n)), np.empty((b, n), dtype=np.int64)
+            bc_lost = np.empty((b, n), dtype=bool)
+        else:  # unused
+            bc_h, bc_age, bc_lost = self._bc_h, self._bc_age, self._bc_lost
+        draws = _NO_DRAWS
         if self._bc_loss:
-            u = rng.uniform(self._ep_key, self._step, rng.STREAM_BROADCAST, n)
-            lost = np.where(self._bc_lost, u >= 1.0 / faults.broadcast_loss_mean_steps,
-                            u < faults.broadcast_start_prob)  # fmt: skip
-            lost &= advance[:, None]  # a reset delivers its first message
-            if reset_mask is not None:
-                lost &= ~reset_mask[:, None]
-            self._bc_lost = np.where(advance[:, None], lost, self._bc_lost)
-            fresh = ~lost
-        keep = ~fresh | ~(advance | (reset_mask if reset_mask is not None else False))[:, None]
-        self._u_pred = np.where(keep[..., None], self._u_pred, due_u)
-        self._bc_h = np.where(keep, self._bc_h, due_h)
-        age = np.where(fresh, 0, self._bc_age + 1)
-        self._bc_age = np.where(advance[:, None], age, self._bc_age)
-        if reset_mask is not None:
-            self._bc_age = np.where(reset_mask[:, None], 0, self._bc_age)
-        return self._bc_h
+            draws = rng.uniform(self._ep_key, self._step, rng.STREAM_BROADCAST, n)
+        script = self.script
+        _truth_pass(
+            self._step, self._speed, cfg.dt_s, script.ends_s, script.table, script.regimes,
+            self.leader_mode == "scripted", self._l_rated, self._l_rate, self._l_lo, self._l_hi,
+            self._poses, self._applied, cfg.camera.offset_m, reset, advance, faulty,
+            self._bc_delay, self._bc_ring_u, self._bc_ring_h, self._u_pred, self._bc_h,
+            self._bc_age, self._bc_lost, self._bc_loss, draws, self._bc_start, self._bc_stop,
+            t_s, plan, setpoint, regime, x, u_pred, bc_h, bc_age, bc_lost,
+        )  # fmt: skip
+        self._plan, self._setpoint, self._regime, self._x = plan, setpoint, regime, x
+        self._u_pred = u_pred
+        if faulty:
+            self._bc_h, self._bc_age, self._bc_lost = bc_h, bc_age, bc_lost
+        return GroundTruth(
+            self._poses, x, self._step, t_s, setpoint, self._ep_key, cfg.dt_s,
+            bc_h if faulty else None,
+        )  # fmt: skip
 
     def _observe(
-        self,
-        truth: GroundTruth,
-        est: Estimate,
-        f_flag: np.ndarray,
-        l_flag: np.ndarray,
-        reset_mask: np.ndarray,
+        self, truth: GroundTruth, est: Estimate, f_flag: np.ndarray, l_flag: np.ndarray
     ) -> Snapshot:
         cfg = self.config
         b, n = self.num_worlds, self.num_followers
-        x, setpoint = truth.x_true, truth.setpoint
+        x, setpoint, t_s = truth.x_true, truth.setpoint, truth.time_s
         leader_cmd = self._plan if self.leader_mode == "scripted" else self._applied[:, 0].copy()
-        u_pred = self._u_pred
-        hb, h = barriers_and_min(x, cfg.safe_set, check_values=False)
-        safe = h >= 0.0
-        e_l = x[..., 0] - setpoint[:, None, 0]
-        e_a = wrap_angle(x[..., 1] - setpoint[:, None, 1])
-
-        obs = np.empty((b, n, OBS_DIM))
-        obs[..., OBS_INDEX["x_hat"]] = est.x_hat
-        obs[..., OBS_INDEX["valid"]] = est.valid[..., None]
-        obs[..., OBS_INDEX["heading_imu"]] = est.heading_imu[..., None]
-        obs[..., OBS_INDEX["heading_pred"]] = est.heading_pred[..., None]
-        obs[..., OBS_INDEX["u_pred"]] = u_pred
-        obs[..., OBS_INDEX["setpoint"]] = setpoint[:, None, :]
-
-        unsafe_any = ~np.all(safe, axis=-1)
-        terminated = unsafe_any if cfg.terminate_on_violation else np.zeros(b, dtype=bool)
-        truncated = (self._step >= self.horizon_steps) & ~terminated
+        obs, hb = np.empty((b, n, OBS_DIM)), np.empty((b, n, 4))
+        h, reward, age = np.empty((b, n)), np.empty((b, n)), np.empty((b, n))
+        safe, group = np.empty((b, n), dtype=bool), np.empty((b, n), dtype=np.intp)
+        terminated, truncated = np.empty(b, dtype=bool), np.empty(b, dtype=bool)
+        safe_set = cfg.safe_set
+        _observe_pass(
+            x, setpoint, t_s, self._step, est.x_hat, est.valid, est.heading_imu,
+            est.heading_pred, est.frame_time_s, self._u_pred, float(safe_set.d_min_m),
+            float(safe_set.d_max_m), float(safe_set.psi_max_rad), self._thresholds,
+            self.horizon_steps, cfg.terminate_on_violation, _OBS_START,
+            obs, hb, h, safe, group, reward, age, terminated, truncated,
+        )  # fmt: skip
         # The estimator never changes the arrays of an estimate it returned, so the
         # snapshot can hold them without copies.
         return Snapshot(
@@ -419,35 +395,255 @@ class World:
             heading_imu=est.heading_imu,
             heading_pred=est.heading_pred,
             frame_time_s=est.frame_time_s,
-            estimate_age_s=truth.time_s[:, None] - est.frame_time_s,
+            estimate_age_s=age,
             broadcast_age_steps=self._bc_age,
             poses=self._poses.copy(),
             applied=self._applied.copy(),
-            u_pred=u_pred,
+            u_pred=self._u_pred,
             leader_command=leader_cmd,
             barriers=hb,
             h=h,
             safe=safe,
-            risk_group=risk_group(h, self._thresholds, check_values=False),
+            risk_group=group,
             cost=(~safe).astype(float),
-            reward=-(e_l * e_l + e_a * e_a),
+            reward=reward,
             action_clipped=f_flag,
             leader_action_clipped=l_flag,
             setpoint=setpoint,
             regime=self._regime,
             step=self._step.copy(),
-            time_s=truth.time_s,
+            time_s=t_s,
             terminated=terminated,
             truncated=truncated,
         )
 
 
-def _rate_limit(limits: RobotLimits, dt_s: float) -> np.ndarray | None:
-    """``[2]`` largest change of (v, omega) per step, or None without limits."""
-    return np.asarray(limits.max_change(dt_s)) if limits.rate_limited else None
+# ------------------------------------------------------------------ kernels
+# One pass over the worlds each; their formulas are the math core's (arc, relative,
+# script_at, barriers_into, group_of, wrap), called here as in the public functions.
 
 
-def _ramp(prev: np.ndarray, command: np.ndarray, step_max: np.ndarray, lo, hi) -> np.ndarray:
-    """The applied control: ``prev`` moved toward ``command`` by at most ``step_max``."""
-    out = prev + np.clip(command - prev, -step_max, step_max)
-    return np.minimum(np.maximum(out, lo), hi)
+@jit
+def _clip(value: float, lo: float, hi: float) -> float:
+    """``value`` in ``[lo, hi]`` (np.clip's arithmetic: the max, then the min)."""
+    return minimum(maximum(value, lo), hi)
+
+
+@jit
+def _ramp(prev: float, command: float, step_max: float, lo: float, hi: float) -> float:
+    """The applied control: ``prev`` moved toward ``command`` by at most ``step_max``, in
+    ``[lo, hi]``."""
+    return _clip(prev + _clip(command - prev, -step_max, step_max), lo, hi)
+
+
+@jit
+def _apply(command, reset, lo, hi, rated, rate, prev, out) -> bool:
+    """Writes the control ``out [2]`` a robot applies for ``command [2]`` (zero in a world
+    that resets): clipped to its box, then rate-limited from ``prev [2]``; returns whether
+    the clip changed it."""
+    changed = False
+    for k in range(2):
+        value = 0.0 if reset else command[k]
+        clipped = _clip(value, lo[k], hi[k])
+        changed = changed or clipped != value
+        out[k] = _ramp(prev[k], clipped, rate[k], lo[k], hi[k]) if rated else clipped
+    return changed
+
+
+@jit
+def _advance(
+    act,
+    lead,
+    reset,
+    controlled,
+    f_lo,
+    f_hi,
+    f_rated,
+    f_rate,
+    l_lo,
+    l_hi,
+    l_rated,
+    l_rate,
+    applied,
+    poses,
+    dt,
+    new_applied,
+    new_poses,
+    f_flag,
+    l_flag,
+) -> None:
+    """The applied controls ``new_applied [B, N+1, 2]`` of the followers' actions ``act
+    [B, N, 2]`` and the leader's ``lead [B, 2]`` (its action if ``controlled``, else the
+    script's plan, applied as it is), the clip flags, and the poses after the step."""
+    n = act.shape[1]
+    for b in range(act.shape[0]):
+        if controlled:
+            changed = _apply(lead[b], reset[b], l_lo, l_hi, l_rated, l_rate, applied[b, 0],
+                             new_applied[b, 0])  # fmt: skip
+            l_flag[b] = changed and not reset[b]
+        else:
+            new_applied[b, 0, 0], new_applied[b, 0, 1] = lead[b, 0], lead[b, 1]
+            l_flag[b] = False
+        for i in range(n):
+            changed = _apply(act[b, i], reset[b], f_lo, f_hi, f_rated, f_rate,
+                             applied[b, i + 1], new_applied[b, i + 1])  # fmt: skip
+            f_flag[b, i] = changed and not reset[b]
+        for j in range(n + 1):
+            p, u = poses[b, j], new_applied[b, j]
+            new_poses[b, j, 0], new_poses[b, j, 1], new_poses[b, j, 2] = arc(
+                p[0], p[1], p[2], u[0], u[1], dt
+            )
+
+
+@jit
+def _truth_pass(
+    step,
+    speed,
+    dt,
+    ends_s,
+    table,
+    regimes,
+    scripted,
+    l_rated,
+    l_rate,
+    l_lo,
+    l_hi,
+    poses,
+    applied,
+    d,
+    reset,
+    advance,
+    faulty,
+    delay,
+    ring_u,
+    ring_h,
+    u_pred,
+    bc_h,
+    bc_age,
+    bc_lost,
+    loss,
+    draws,
+    start_prob,
+    stop_prob,
+    t_s,
+    plan,
+    setpoint,
+    regime,
+    x,
+    new_u_pred,
+    new_bc_h,
+    new_bc_age,
+    new_bc_lost,
+) -> None:
+    """Each world's time, script (the scripted leader's plan rate-limited from its applied
+    control), relative states and delivered broadcast (see :meth:`World._truth`); the
+    broadcast's ring ``ring_u``, ``ring_h`` is updated in place, the rest goes to the
+    ``new_`` outputs (written only if ``faulty``) and ``new_u_pred``."""
+    n = x.shape[1]
+    slots = delay + 1
+    for b in range(step.shape[0]):
+        t = step[b] * dt
+        t_s[b] = t
+        regime[b] = script_at(t, speed[b], ends_s, table, regimes, plan[b], setpoint[b])
+        if scripted and l_rated:
+            for k in range(2):
+                plan[b, k] = _ramp(applied[b, 0, k], plan[b, k], l_rate[k], l_lo[k], l_hi[k])
+        for i in range(n):
+            p, f = poses[b, i], poses[b, i + 1]
+            x[b, i, 0], x[b, i, 1], x[b, i, 2] = relative(p[0], p[1], p[2], f[0], f[1], f[2], d)
+        # The message sent this step: the predecessor's command or last applied control.
+        for i in range(n):
+            sent = plan[b] if (i == 0 and scripted) else applied[b, i]
+            if not faulty:
+                new_u_pred[b, i, 0], new_u_pred[b, i, 1] = sent[0], sent[1]
+                continue
+            if reset[b]:
+                for slot in range(slots):
+                    ring_u[slot, b, i, 0], ring_u[slot, b, i, 1] = sent[0], sent[1]
+                    ring_h[slot, b, i] = poses[b, i, 2]
+            w = step[b] % slots  # step t's message, slot t % (d+1)
+            ring_u[w, b, i, 0], ring_u[w, b, i, 1] = sent[0], sent[1]
+            ring_h[w, b, i] = poses[b, i, 2]
+            src = max(step[b] - delay, 0) % slots
+            fresh = True
+            new_bc_lost[b, i] = bc_lost[b, i]
+            if loss:
+                lost = draws[b, i] >= stop_prob if bc_lost[b, i] else draws[b, i] < start_prob
+                lost = lost and advance[b] and not reset[b]  # a reset delivers its first
+                if advance[b]:
+                    new_bc_lost[b, i] = lost
+                fresh = not lost
+            keep = not fresh or not (advance[b] or reset[b])
+            for k in range(2):
+                new_u_pred[b, i, k] = u_pred[b, i, k] if keep else ring_u[src, b, i, k]
+            new_bc_h[b, i] = bc_h[b, i] if keep else ring_h[src, b, i]
+            age = bc_age[b, i]
+            if advance[b]:
+                age = 0 if fresh else age + 1
+            new_bc_age[b, i] = 0 if reset[b] else age
+
+
+@jit
+def _observe_pass(
+    x,
+    setpoint,
+    t_s,
+    step,
+    x_hat,
+    valid,
+    heading_imu,
+    heading_pred,
+    frame_time_s,
+    u_pred,
+    d_min,
+    d_max,
+    psi,
+    tau,
+    horizon,
+    terminate,
+    start,
+    obs,
+    hb,
+    h,
+    safe,
+    group,
+    reward,
+    age,
+    terminated,
+    truncated,
+) -> None:
+    """The barriers, safety, risk groups, rewards and observations of every follower, and
+    each world's end flags (the observation's layout at the field offsets ``start``)."""
+    n = x.shape[1]
+    s_x, s_valid, s_imu, s_pred, s_u, s_set = (
+        start[0],
+        start[1],
+        start[2],
+        start[3],
+        start[4],
+        start[5],
+    )
+    for b in range(x.shape[0]):
+        all_safe = True
+        for i in range(n):
+            xi = x[b, i]
+            h_i = barriers_into(xi[0], xi[2], d_min, d_max, psi, hb[b, i])
+            h[b, i] = h_i
+            safe[b, i] = h_i >= 0.0
+            all_safe = all_safe and h_i >= 0.0
+            group[b, i] = group_of(h_i, tau)
+            e_l = xi[0] - setpoint[b, 0]
+            e_a = wrap(xi[1] - setpoint[b, 1])
+            reward[b, i] = -(e_l * e_l + e_a * e_a)
+            age[b, i] = t_s[b] - frame_time_s[b, i]
+            o = obs[b, i]
+            for k in range(3):
+                o[s_x + k] = x_hat[b, i, k]
+            o[s_valid] = valid[b, i]
+            o[s_imu] = heading_imu[b, i]
+            o[s_pred] = heading_pred[b, i]
+            o[s_u], o[s_u + 1] = u_pred[b, i, 0], u_pred[b, i, 1]
+            o[s_set], o[s_set + 1] = setpoint[b, 0], setpoint[b, 1]
+        ended = terminate and not all_safe
+        terminated[b] = ended
+        truncated[b] = step[b] >= horizon and not ended

@@ -31,15 +31,15 @@ def _setpoint(name: str, value: np.ndarray, values: bool = True) -> np.ndarray:
 
 
 @jit
-def formation_law(x, u_pred, setpoint, d, k_l, k_alpha):
-    """``(v, omega)`` of eq:controller for one state (the formula of
-    :func:`formation_control`; ``x``, ``u_pred``, ``setpoint`` are rows)."""
-    dist, alpha = x[0], x[1]
+def formation_law(dist, alpha, phi, v_pred, omega_pred, l_d, alpha_d, d, k_l, k_alpha):
+    """``(v, omega)`` of eq:controller for one state ``(dist, alpha, phi)``, predecessor
+    control ``(v_pred, omega_pred)`` and setpoint ``(l_d, alpha_d)`` (the formula of
+    :func:`formation_control`)."""
     # z = [L, alpha]: g_z and f_z are the first two rows of g and f.
-    a, b, c, e, _, _ = input_matrix(dist, x[2], d, 1.0)
-    f_l, f_a, _ = drift(dist, alpha, u_pred[0], u_pred[1])
-    rhs_l = k_l * (setpoint[0] - dist) - f_l
-    rhs_a = k_alpha * wrap(setpoint[1] - alpha) - f_a
+    a, b, c, e, _, _ = input_matrix(dist, phi, d, 1.0)
+    f_l, f_a, _ = drift(dist, alpha, v_pred, omega_pred)
+    rhs_l = k_l * (l_d - dist) - f_l
+    rhs_a = k_alpha * wrap(alpha_d - alpha) - f_a
     # Closed-form 2x2 inverse: [[a, b], [c, e]]^-1 = [[e, -b], [-c, a]] / det.
     det = a * e - b * c
     return (e * rhs_l - b * rhs_a) / det, (a * rhs_a - c * rhs_l) / det
@@ -48,7 +48,10 @@ def formation_law(x, u_pred, setpoint, d, k_l, k_alpha):
 @jit
 def _formation_rows(x, u_pred, setpoint, d, k_l, k_alpha, out) -> None:
     for i in range(out.shape[0]):
-        out[i, 0], out[i, 1] = formation_law(x[i], u_pred[i], setpoint[i], d, k_l, k_alpha)
+        out[i, 0], out[i, 1] = formation_law(
+            x[i, 0], x[i, 1], x[i, 2], u_pred[i, 0], u_pred[i, 1], setpoint[i, 0],
+            setpoint[i, 1], d, k_l, k_alpha,
+        )  # fmt: skip
 
 
 def formation_control(
@@ -90,6 +93,40 @@ def formation_control(
     return out.reshape(lead + (2,))
 
 
+_OBS_LAYOUT = "(layout lf_env.core.OBS_FIELDS)"
+
+
+@jit
+def _observed_control_rows(obs, i_x, i_u, i_set, d, k_l, k_alpha, out) -> int:
+    """:func:`formation_law` of each observation row ``obs [R, OBS_DIM]`` (its fields at
+    ``i_x``, ``i_u``, ``i_set``) into ``out [R, 2]``; returns -1, or the first row with a
+    non-finite entry or an L_hat or L_d that is not > 0 (rows from it on are not written)."""
+    for i in range(obs.shape[0]):
+        for k in range(obs.shape[1]):
+            if not np.isfinite(obs[i, k]):
+                return i
+        if not (obs[i, i_x] > 0.0 and obs[i, i_set] > 0.0):
+            return i
+        out[i, 0], out[i, 1] = formation_law(
+            obs[i, i_x], obs[i, i_x + 1], obs[i, i_x + 2], obs[i, i_u], obs[i, i_u + 1],
+            obs[i, i_set], obs[i, i_set + 1], d, k_l, k_alpha,
+        )  # fmt: skip
+    return -1
+
+
+def _raise_invalid(obs: np.ndarray, row: int) -> None:
+    """The ValueError of observations ``obs [..., OBS_DIM]`` whose row ``row`` (of their
+    flattened leading axes) is not finite or has L_hat or L_d <= 0: the checks' message,
+    which names the first offending entry."""
+    from lf_env.core import OBS_DIM, OBS_INDEX
+
+    obs = check.array("obs", obs, OBS_DIM, _OBS_LAYOUT)
+    for field, what in (("x_hat", "L_hat, the estimated distance (m)"),
+                        ("setpoint", "L_d, the formation distance (m)")):  # fmt: skip
+        check.positive_entries("obs", obs, OBS_INDEX[field].start, what)
+    raise ValueError(f"obs row {row} is not finite or has L_hat or L_d <= 0")
+
+
 class FormationController:
     """The formation controller as a policy on the package's observations.
 
@@ -110,9 +147,13 @@ class FormationController:
     def __init__(
         self, camera_offset_m: float = paper.CAMERA_OFFSET_M, gains: ControllerGains | None = None
     ):
+        from lf_env.core import OBS_INDEX
+
         self.camera_offset_m = check.positive_real("camera_offset_m", camera_offset_m)
         self.gains = ControllerGains() if gains is None else gains
         check.instance_of("gains", self.gains, ControllerGains)
+        # Where x_hat, u_pred and the setpoint start in an observation.
+        self._fields = tuple(OBS_INDEX[f].start for f in ("x_hat", "u_pred", "setpoint"))
 
     @classmethod
     def from_config(cls, config: WorldConfig) -> FormationController:
@@ -127,18 +168,18 @@ class FormationController:
             ValueError: an observation that is not real numbers with a last axis of
                 ``OBS_DIM``, a NaN or inf entry, or an estimate or setpoint with L <= 0.
         """
-        from lf_env.core import OBS_DIM, OBS_INDEX
+        from lf_env.core import OBS_DIM
 
-        obs = check.array("obs", obs, OBS_DIM, "(layout lf_env.core.OBS_FIELDS)")
-        for field, what in (("x_hat", "L_hat, the estimated distance (m)"),
-                            ("setpoint", "L_d, the formation distance (m)")):  # fmt: skip
-            check.positive_entries("obs", obs, OBS_INDEX[field].start, what)
-        x_hat = obs[..., OBS_INDEX["x_hat"]]
-        u_pred = obs[..., OBS_INDEX["u_pred"]]
-        setpoint = obs[..., OBS_INDEX["setpoint"]]
-        return formation_control(
-            x_hat, u_pred, setpoint, self.camera_offset_m, self.gains, check_values=False
+        obs = check.array("obs", obs, OBS_DIM, _OBS_LAYOUT, values=False)
+        lead, (rows,) = as_rows(obs)
+        out = np.empty((rows.shape[0], 2))
+        gains = self.gains
+        bad = _observed_control_rows(
+            rows, *self._fields, self.camera_offset_m, float(gains.k_l), float(gains.k_alpha), out
         )
+        if bad >= 0:
+            _raise_invalid(obs, bad)
+        return out.reshape(lead + (2,))
 
     def predict(self, obs, state=None, episode_start=None, deterministic=True):
         """stable-baselines3-style ``predict``: ``(action, state)``."""

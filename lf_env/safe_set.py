@@ -19,8 +19,10 @@ __all__ = [
     "BARRIER_NAMES",
     "barrier_gradients",
     "barrier_values",
+    "barrier_values_and_min",
     "barriers",
     "barriers_and_min",
+    "group_of",
     "is_safe",
     "lipschitz_constants",
     "min_barrier",
@@ -44,18 +46,19 @@ def barrier_values(dist: float, phi: float, d_min: float, d_max: float, psi: flo
 
 
 @jit
-def barriers_into(dist: float, phi: float, d_min: float, d_max: float, psi: float, hb) -> float:
-    """Writes the barriers of one state into ``hb [4]`` and returns their minimum h (the
-    formula of :func:`barriers_and_min`)."""
+def barrier_values_and_min(dist: float, phi: float, d_min: float, d_max: float, psi: float):
+    """``(h_1, h_2, h_3, h_4, h)``: :func:`barrier_values` and their minimum h (the formula
+    of :func:`barriers_and_min`)."""
     h1, h2, h3, h4 = barrier_values(dist, phi, d_min, d_max, psi)
-    hb[0], hb[1], hb[2], hb[3] = h1, h2, h3, h4
-    return minimum(minimum(minimum(h1, h2), h3), h4)
+    return h1, h2, h3, h4, minimum(minimum(minimum(h1, h2), h3), h4)
 
 
 @jit
 def _barrier_rows(x, d_min, d_max, psi, hb, h) -> None:
     for i in range(h.shape[0]):
-        h[i] = barriers_into(x[i, 0], x[i, 2], d_min, d_max, psi, hb[i])
+        hb[i, 0], hb[i, 1], hb[i, 2], hb[i, 3], h[i] = barrier_values_and_min(
+            x[i, 0], x[i, 2], d_min, d_max, psi
+        )
 
 
 def barriers(x: np.ndarray, safe_set: SafeSetConfig, *, check_values: bool = True) -> np.ndarray:

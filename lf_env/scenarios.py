@@ -17,6 +17,8 @@ from lf_env.jit import jit
 __all__ = [
     "REGIMES",
     "Script",
+    "script_at",
+    "segment_at",
     "oval_segments",
     "track_centerline",
 ]
@@ -125,22 +127,20 @@ def segment_at(t_path: float, ends_s: np.ndarray) -> int:
 
 
 @jit
-def script_at(t_s, speed, ends_s, table, regimes, cmd, setpoint):
-    """The script at time ``t_s`` of a world with speed factor ``speed`` (the formula of
-    :meth:`Script.lookup`): writes the leader command ``cmd [2]`` and the setpoint
-    ``setpoint [2]`` and returns the regime."""
+def script_at(t_s: float, speed: float, ends_s: np.ndarray, table: np.ndarray, regimes):
+    """``(v, omega, L_d, alpha_d, regime)``: the script at time ``t_s`` of a world with speed
+    factor ``speed`` (the formula of :meth:`Script.lookup`; ``table``, ``regimes`` as
+    :class:`Script` holds them)."""
     k = segment_at(t_s * speed, ends_s)
-    cmd[0] = table[k, 0] * speed
-    cmd[1] = table[k, 1] * speed
-    setpoint[0] = table[k, 2]
-    setpoint[1] = table[k, 3]
-    return regimes[k]
+    return table[k, 0] * speed, table[k, 1] * speed, table[k, 2], table[k, 3], regimes[k]
 
 
 @jit
 def _lookup_rows(t_s, speed, ends_s, table, regimes, cmd, setpoint, regime) -> None:
     for i in range(t_s.shape[0]):
-        regime[i] = script_at(t_s[i], speed[i], ends_s, table, regimes, cmd[i], setpoint[i])
+        cmd[i, 0], cmd[i, 1], setpoint[i, 0], setpoint[i, 1], regime[i] = script_at(
+            t_s[i], speed[i], ends_s, table, regimes
+        )
 
 
 @jit

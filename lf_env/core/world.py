@@ -15,7 +15,7 @@ from lf_env.dynamics import arc
 from lf_env.estimation import Estimate, Estimator, GroundTruth, make_estimator
 from lf_env.geometry import follower_pose_from_relative, relative, wrap
 from lf_env.jit import jit, maximum, minimum
-from lf_env.safe_set import barriers_into, group_of
+from lf_env.safe_set import barrier_values_and_min, group_of
 from lf_env.scenarios import Script, script_at
 
 # The world's own states are finite by construction (validated actions, exact arcs), so its
@@ -373,7 +373,7 @@ class World:
         x, setpoint, t_s = truth.x_true, truth.setpoint, truth.time_s
         leader_cmd = self._plan if self.leader_mode == "scripted" else self._applied[:, 0].copy()
         obs, hb = np.empty((b, n, OBS_DIM)), np.empty((b, n, 4))
-        h, reward, age = np.empty((b, n)), np.empty((b, n)), np.empty((b, n))
+        h, cost, reward, age = (np.empty((b, n)) for _ in range(4))
         safe, group = np.empty((b, n), dtype=bool), np.empty((b, n), dtype=np.intp)
         terminated, truncated = np.empty(b, dtype=bool), np.empty(b, dtype=bool)
         safe_set = cfg.safe_set
@@ -382,7 +382,7 @@ class World:
             est.heading_pred, est.frame_time_s, self._u_pred, float(safe_set.d_min_m),
             float(safe_set.d_max_m), float(safe_set.psi_max_rad), self._thresholds,
             self.horizon_steps, cfg.terminate_on_violation, _OBS_START,
-            obs, hb, h, safe, group, reward, age, terminated, truncated,
+            obs, hb, h, safe, group, cost, reward, age, terminated, truncated,
         )  # fmt: skip
         # The estimator never changes the arrays of an estimate it returned, so the
         # snapshot can hold them without copies.
@@ -405,7 +405,7 @@ class World:
             h=h,
             safe=safe,
             risk_group=group,
-            cost=(~safe).astype(float),
+            cost=cost,
             reward=reward,
             action_clipped=f_flag,
             leader_action_clipped=l_flag,
@@ -420,7 +420,7 @@ class World:
 
 # ------------------------------------------------------------------ kernels
 # One pass over the worlds each; their formulas are the math core's (arc, relative,
-# script_at, barriers_into, group_of, wrap), called here as in the public functions.
+# script_at, barrier_values_and_min, group_of, wrap), called here as in the public functions.
 
 
 @jit
@@ -437,17 +437,12 @@ def _ramp(prev: float, command: float, step_max: float, lo: float, hi: float) ->
 
 
 @jit
-def _apply(command, reset, lo, hi, rated, rate, prev, out) -> bool:
-    """Writes the control ``out [2]`` a robot applies for ``command [2]`` (zero in a world
-    that resets): clipped to its box, then rate-limited from ``prev [2]``; returns whether
-    the clip changed it."""
-    changed = False
-    for k in range(2):
-        value = 0.0 if reset else command[k]
-        clipped = _clip(value, lo[k], hi[k])
-        changed = changed or clipped != value
-        out[k] = _ramp(prev[k], clipped, rate[k], lo[k], hi[k]) if rated else clipped
-    return changed
+def _control(command: float, lo: float, hi: float, rated: bool, rate: float, prev: float):
+    """``(applied, clipped)``: one component of the control a robot applies for
+    ``command``, clipped to ``[lo, hi]`` (``clipped``: the clip changed it), then
+    rate-limited from ``prev``."""
+    value = _clip(command, lo, hi)
+    return (_ramp(prev, value, rate, lo, hi) if rated else value), value != command
 
 
 @jit
@@ -474,25 +469,32 @@ def _advance(
 ) -> None:
     """The applied controls ``new_applied [B, N+1, 2]`` of the followers' actions ``act
     [B, N, 2]`` and the leader's ``lead [B, 2]`` (its action if ``controlled``, else the
-    script's plan, applied as it is), the clip flags, and the poses after the step."""
+    script's plan, applied as it is), the clip flags, and the poses after the step. A
+    world that resets applies zeros (its actions are not read)."""
     n = act.shape[1]
     for b in range(act.shape[0]):
-        if controlled:
-            changed = _apply(lead[b], reset[b], l_lo, l_hi, l_rated, l_rate, applied[b, 0],
-                             new_applied[b, 0])  # fmt: skip
-            l_flag[b] = changed and not reset[b]
-        else:
-            new_applied[b, 0, 0], new_applied[b, 0, 1] = lead[b, 0], lead[b, 1]
-            l_flag[b] = False
+        r = reset[b]
+        l_flag[b] = False
+        for k in range(2):
+            if controlled:
+                u, clipped = _control(0.0 if r else lead[b, k], l_lo[k], l_hi[k], l_rated,
+                                      l_rate[k], applied[b, 0, k])  # fmt: skip
+                new_applied[b, 0, k] = u
+                l_flag[b] = l_flag[b] or (clipped and not r)
+            else:
+                new_applied[b, 0, k] = lead[b, k]
         for i in range(n):
-            changed = _apply(act[b, i], reset[b], f_lo, f_hi, f_rated, f_rate,
-                             applied[b, i + 1], new_applied[b, i + 1])  # fmt: skip
-            f_flag[b, i] = changed and not reset[b]
+            f_flag[b, i] = False
+            for k in range(2):
+                u, clipped = _control(0.0 if r else act[b, i, k], f_lo[k], f_hi[k], f_rated,
+                                      f_rate[k], applied[b, i + 1, k])  # fmt: skip
+                new_applied[b, i + 1, k] = u
+                f_flag[b, i] = f_flag[b, i] or (clipped and not r)
         for j in range(n + 1):
-            p, u = poses[b, j], new_applied[b, j]
             new_poses[b, j, 0], new_poses[b, j, 1], new_poses[b, j, 2] = arc(
-                p[0], p[1], p[2], u[0], u[1], dt
-            )
+                poses[b, j, 0], poses[b, j, 1], poses[b, j, 2], new_applied[b, j, 0],
+                new_applied[b, j, 1], dt,
+            )  # fmt: skip
 
 
 @jit
@@ -544,26 +546,34 @@ def _truth_pass(
     for b in range(step.shape[0]):
         t = step[b] * dt
         t_s[b] = t
-        regime[b] = script_at(t, speed[b], ends_s, table, regimes, plan[b], setpoint[b])
+        plan[b, 0], plan[b, 1], setpoint[b, 0], setpoint[b, 1], regime[b] = script_at(
+            t, speed[b], ends_s, table, regimes
+        )
         if scripted and l_rated:
             for k in range(2):
                 plan[b, k] = _ramp(applied[b, 0, k], plan[b, k], l_rate[k], l_lo[k], l_hi[k])
         for i in range(n):
-            p, f = poses[b, i], poses[b, i + 1]
-            x[b, i, 0], x[b, i, 1], x[b, i, 2] = relative(p[0], p[1], p[2], f[0], f[1], f[2], d)
+            x[b, i, 0], x[b, i, 1], x[b, i, 2] = relative(
+                poses[b, i, 0], poses[b, i, 1], poses[b, i, 2], poses[b, i + 1, 0],
+                poses[b, i + 1, 1], poses[b, i + 1, 2], d,
+            )  # fmt: skip
         # The message sent this step: the predecessor's command or last applied control.
         for i in range(n):
-            sent = plan[b] if (i == 0 and scripted) else applied[b, i]
+            if i == 0 and scripted:
+                sent_v, sent_w = plan[b, 0], plan[b, 1]
+            else:
+                sent_v, sent_w = applied[b, i, 0], applied[b, i, 1]
             if not faulty:
-                new_u_pred[b, i, 0], new_u_pred[b, i, 1] = sent[0], sent[1]
+                new_u_pred[b, i, 0], new_u_pred[b, i, 1] = sent_v, sent_w
                 continue
+            sent_h = poses[b, i, 2]
             if reset[b]:
                 for slot in range(slots):
-                    ring_u[slot, b, i, 0], ring_u[slot, b, i, 1] = sent[0], sent[1]
-                    ring_h[slot, b, i] = poses[b, i, 2]
+                    ring_u[slot, b, i, 0], ring_u[slot, b, i, 1] = sent_v, sent_w
+                    ring_h[slot, b, i] = sent_h
             w = step[b] % slots  # step t's message, slot t % (d+1)
-            ring_u[w, b, i, 0], ring_u[w, b, i, 1] = sent[0], sent[1]
-            ring_h[w, b, i] = poses[b, i, 2]
+            ring_u[w, b, i, 0], ring_u[w, b, i, 1] = sent_v, sent_w
+            ring_h[w, b, i] = sent_h
             src = max(step[b] - delay, 0) % slots
             fresh = True
             new_bc_lost[b, i] = bc_lost[b, i]
@@ -573,10 +583,15 @@ def _truth_pass(
                 if advance[b]:
                     new_bc_lost[b, i] = lost
                 fresh = not lost
-            keep = not fresh or not (advance[b] or reset[b])
-            for k in range(2):
-                new_u_pred[b, i, k] = u_pred[b, i, k] if keep else ring_u[src, b, i, k]
-            new_bc_h[b, i] = bc_h[b, i] if keep else ring_h[src, b, i]
+            if fresh and (advance[b] or reset[b]):
+                new_u_pred[b, i, 0], new_u_pred[b, i, 1] = (
+                    ring_u[src, b, i, 0],
+                    ring_u[src, b, i, 1],
+                )
+                new_bc_h[b, i] = ring_h[src, b, i]
+            else:
+                new_u_pred[b, i, 0], new_u_pred[b, i, 1] = u_pred[b, i, 0], u_pred[b, i, 1]
+                new_bc_h[b, i] = bc_h[b, i]
             age = bc_age[b, i]
             if advance[b]:
                 age = 0 if fresh else age + 1
@@ -607,43 +622,41 @@ def _observe_pass(
     h,
     safe,
     group,
+    cost,
     reward,
     age,
     terminated,
     truncated,
 ) -> None:
-    """The barriers, safety, risk groups, rewards and observations of every follower, and
-    each world's end flags (the observation's layout at the field offsets ``start``)."""
+    """The barriers, safety, risk groups, costs, rewards and observations of every follower,
+    and each world's end flags (the observation's layout at the field offsets ``start``)."""
     n = x.shape[1]
     s_x, s_valid, s_imu, s_pred, s_u, s_set = (
-        start[0],
-        start[1],
-        start[2],
-        start[3],
-        start[4],
-        start[5],
-    )
+        start[0], start[1], start[2], start[3], start[4], start[5]
+    )  # fmt: skip
     for b in range(x.shape[0]):
         all_safe = True
         for i in range(n):
-            xi = x[b, i]
-            h_i = barriers_into(xi[0], xi[2], d_min, d_max, psi, hb[b, i])
+            hb[b, i, 0], hb[b, i, 1], hb[b, i, 2], hb[b, i, 3], h_i = barrier_values_and_min(
+                x[b, i, 0], x[b, i, 2], d_min, d_max, psi
+            )
             h[b, i] = h_i
-            safe[b, i] = h_i >= 0.0
-            all_safe = all_safe and h_i >= 0.0
+            safe_i = h_i >= 0.0
+            safe[b, i] = safe_i
+            all_safe = all_safe and safe_i
             group[b, i] = group_of(h_i, tau)
-            e_l = xi[0] - setpoint[b, 0]
-            e_a = wrap(xi[1] - setpoint[b, 1])
+            cost[b, i] = 0.0 if safe_i else 1.0
+            e_l = x[b, i, 0] - setpoint[b, 0]
+            e_a = wrap(x[b, i, 1] - setpoint[b, 1])
             reward[b, i] = -(e_l * e_l + e_a * e_a)
             age[b, i] = t_s[b] - frame_time_s[b, i]
-            o = obs[b, i]
             for k in range(3):
-                o[s_x + k] = x_hat[b, i, k]
-            o[s_valid] = valid[b, i]
-            o[s_imu] = heading_imu[b, i]
-            o[s_pred] = heading_pred[b, i]
-            o[s_u], o[s_u + 1] = u_pred[b, i, 0], u_pred[b, i, 1]
-            o[s_set], o[s_set + 1] = setpoint[b, 0], setpoint[b, 1]
+                obs[b, i, s_x + k] = x_hat[b, i, k]
+            obs[b, i, s_valid] = valid[b, i]
+            obs[b, i, s_imu] = heading_imu[b, i]
+            obs[b, i, s_pred] = heading_pred[b, i]
+            obs[b, i, s_u], obs[b, i, s_u + 1] = u_pred[b, i, 0], u_pred[b, i, 1]
+            obs[b, i, s_set], obs[b, i, s_set + 1] = setpoint[b, 0], setpoint[b, 1]
         ended = terminate and not all_safe
         terminated[b] = ended
         truncated[b] = step[b] >= horizon and not ended

@@ -21,7 +21,7 @@ from lf_env.config import FaultConfig, RobotLimits, ScenarioConfig, WorldConfig
 from lf_env.controllers import FormationController, formation_control
 from lf_env.core import OBS_DIM, OBS_INDEX, Snapshot, World
 from lf_env.dynamics import integrate_unicycle
-from lf_env.estimation import GroundTruth
+from lf_env.estimation import Estimate, GroundTruth
 from lf_env.geometry import relative_state, wrap_angle
 from lf_env.safe_set import barriers_and_min, risk_group
 
@@ -284,3 +284,35 @@ def test_controller_names_the_first_bad_observation(field, value, match):
     obs[4, 0, OBS_INDEX[field].start] = value  # a later one is not the one named
     with pytest.raises(ValueError, match=match):
         FormationController.from_config(cfg)(obs)
+
+
+def test_a_reset_mask_of_another_shape_is_an_error():
+    world = World(WorldConfig(), 3)
+    world.reset(seeds=[0, 1, 2])
+    with pytest.raises(ValueError, match=r"reset_mask must have shape \(3,\), got \(2,\)"):
+        world.step(np.zeros((3, 1, 2)), reset_mask=[True, False])
+
+
+class _ShortEstimator:
+    """An estimator whose estimates lack the last world."""
+
+    def _estimate(self, truth):
+        b, n = truth.x_true.shape[:2]
+        full = np.zeros((b, n))
+        return Estimate(truth.x_true[:-1], full.astype(bool), full, full, full, full)
+
+    def reset(self, truth, seeds, mask):
+        return self._estimate(truth)
+
+    def estimate(self, truth, mask, need):
+        return self._estimate(truth)
+
+    def close(self):
+        pass
+
+
+def test_an_estimate_of_another_shape_is_an_error():
+    world = World(WorldConfig(), 3, estimator=_ShortEstimator())
+    with pytest.raises(ValueError, match=r"_ShortEstimator returned x_hat of shape \(2, 1, 3\), "
+                                         r"expected an array of shape \(3, 1, 3\)"):  # fmt: skip
+        world.reset(seeds=[0, 1, 2])

@@ -285,6 +285,8 @@ class World:
         """
         b, n = self.num_worlds, self.num_followers
         reset = np.zeros(b, dtype=bool) if reset_mask is None else np.asarray(reset_mask, bool)
+        if reset.shape != (b,):
+            raise ValueError(f"reset_mask must have shape ({b},), got {reset.shape}")
         act = check_action(
             follower_actions, (b, n, 2), "follower_actions", follower_name, ignore=reset
         )
@@ -376,6 +378,7 @@ class World:
         h, cost, reward, age = (np.empty((b, n)) for _ in range(4))
         safe, group = np.empty((b, n), dtype=bool), np.empty((b, n), dtype=np.intp)
         terminated, truncated = np.empty(b, dtype=bool), np.empty(b, dtype=bool)
+        _check_estimate(est, b, n, self.estimator)
         safe_set = cfg.safe_set
         _observe_pass(
             x, setpoint, t_s, self._step, est.x_hat, est.valid, est.heading_imu,
@@ -416,6 +419,19 @@ class World:
             terminated=terminated,
             truncated=truncated,
         )
+
+
+def _check_estimate(est: Estimate, b: int, n: int, estimator: object) -> None:
+    """The shapes of an estimator's estimate of B worlds x N followers (the compiled pass
+    reads them without bounds checks)."""
+    for field, shape in (("x_hat", (b, n, 3)), ("valid", (b, n)), ("heading_imu", (b, n)),
+                         ("heading_pred", (b, n)), ("frame_time_s", (b, n))):  # fmt: skip
+        got = getattr(getattr(est, field), "shape", None)
+        if got != shape:
+            raise ValueError(
+                f"the estimator {type(estimator).__name__} returned {field} of shape {got}, "
+                f"expected an array of shape {shape}"
+            )
 
 
 # ------------------------------------------------------------------ kernels

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from lf_env.jit import jit
+
 __all__ = ["check_action", "follower_name"]
 
 
@@ -39,11 +41,7 @@ def check_action(action, shape, what, name_of, ignore=None, values=True) -> np.n
     if arr is None or arr.shape != shape or arr.dtype.kind not in "iuf":
         raise ValueError(_action_error(action, arr, shape, what, name_of))
     arr = arr.astype(float, copy=False)
-    if not values:
-        return arr
-    with np.errstate(over="ignore", invalid="ignore"):
-        finite_sum = np.isfinite(arr.sum())
-    if finite_sum:  # a finite sum proves every entry finite (else the exact test below)
+    if not values or _all_finite(arr.reshape(-1)):  # (else find the first bad entry below)
         return arr
     bad = ~np.isfinite(arr)
     if ignore is not None:
@@ -55,6 +53,15 @@ def check_action(action, shape, what, name_of, ignore=None, values=True) -> np.n
             "(expected finite [v, omega])"
         )
     return arr
+
+
+@jit
+def _all_finite(values: np.ndarray) -> bool:
+    """Whether every entry of ``values [k]`` is finite (stops at the first that is not)."""
+    for value in values:
+        if not np.isfinite(value):
+            return False
+    return True
 
 
 def _action_error(action, arr, shape, what, name_of) -> str:

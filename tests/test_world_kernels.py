@@ -316,3 +316,15 @@ def test_an_estimate_of_another_shape_is_an_error():
     with pytest.raises(ValueError, match=r"_ShortEstimator returned x_hat of shape \(2, 1, 3\), "
                                          r"expected an array of shape \(3, 1, 3\)"):  # fmt: skip
         world.reset(seeds=[0, 1, 2])
+
+
+def test_a_batch_of_seeds_is_keyed_as_each_seed_alone():
+    seeds = [0, 2**63 - 1, 2**63, 2**64 - 1, 2**64, 10**30, np.int64(7), np.uint64(2**63 + 5)]
+    world = World(WorldConfig(), len(seeds))
+    world.reset(seeds=seeds)
+    for b, seed in enumerate(seeds):
+        assert world._world_key[b] == rng.seed_key(int(seed)), b
+    # A partial reseed keys only the worlds of the mask; None keeps a world's seed.
+    world.reset(seeds=[None, 5, 6, None, 8, 9, 10, 11], mask=[True, True] + [False] * 6)
+    assert world.seeds[:3] == [0, 5, 2**63]
+    assert world._world_key[1] == rng.seed_key(5) and world._world_key[2] == rng.seed_key(2**63)

@@ -181,14 +181,21 @@ class World:
             seeds = [seeds] if np.isscalar(seeds) else list(seeds)
             if len(seeds) != b:
                 raise ValueError(f"seeds must have length {b}, got {len(seeds)}")
+            words: list[int] = []  # the seeds below 2**64, keyed in one batch
             for i, s in enumerate(seeds):
                 if s is None or not mask[i]:
                     continue
                 if not isinstance(s, (int, np.integer)) or isinstance(s, bool) or s < 0:
                     raise ValueError(f"seeds must be non-negative ints, got {s!r} at world {i}")
-                self._world_key[i] = rng.seed_key(s)
                 self._seeds[i] = new_seeds[i] = int(s)
                 reseed[i] = True
+                if s < 1 << 64:
+                    words.append(i)
+                else:
+                    self._world_key[i] = rng.seed_key(int(s))
+            if words:
+                word = np.array([new_seeds[i] for i in words], dtype=np.uint64)
+                self._world_key[words] = rng.seed_key(word)
         self._seeded = True
         self._episode = np.where(reseed, 0, np.where(mask, self._episode + 1, self._episode))
         self._ep_key = np.where(mask, rng.episode_key(self._world_key, self._episode), self._ep_key)

@@ -10,10 +10,12 @@ expression computes.
 
 from __future__ import annotations
 
+import math
+
 import numba
 import numpy as np
 
-__all__ = ["as_rows", "jit", "maximum", "minimum"]
+__all__ = ["as_grid", "as_rows", "jit", "maximum", "minimum"]
 
 #: The decorator of every kernel of lf_env.
 jit = numba.njit(cache=True, error_model="numpy", nogil=True)
@@ -50,3 +52,19 @@ def as_rows(*arrays: np.ndarray) -> tuple[tuple[int, ...], list[np.ndarray]]:
             row = np.ascontiguousarray(row, dtype=np.float64)
         rows.append(row)
     return lead, rows
+
+
+def as_grid(array: np.ndarray) -> np.ndarray:
+    """A float array ``[..., k]`` as ``[A, B, k]`` float64: ``A * B`` its leading entries,
+    ``B`` its last leading axis (1 without one). A view where its layout allows: a strided
+    array (a fancy-indexed ``[T, k, 3]``, say) is read in place, where :func:`as_rows`
+    copies it to rows.
+    """
+    if array.dtype != np.float64:
+        array = array.astype(np.float64)
+    if array.ndim == 1:
+        return array.reshape(1, 1, array.shape[0])
+    if array.ndim == 2:
+        return array[None]
+    outer = math.prod(array.shape[:-2])  # (not -1: it is undefined for size 0)
+    return array.reshape(outer, array.shape[-2], array.shape[-1])

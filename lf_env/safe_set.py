@@ -13,7 +13,7 @@ import numpy as np
 from lf_env import checks as check
 from lf_env.config import SafeSetConfig
 from lf_env.geometry import wrap
-from lf_env.jit import as_rows, jit, minimum
+from lf_env.jit import as_grid, jit, minimum
 
 __all__ = [
     "BARRIER_NAMES",
@@ -54,11 +54,12 @@ def barrier_values_and_min(dist: float, phi: float, d_min: float, d_max: float, 
 
 
 @jit
-def _barrier_rows(x, d_min, d_max, psi, hb, h) -> None:
-    for i in range(h.shape[0]):
-        hb[i, 0], hb[i, 1], hb[i, 2], hb[i, 3], h[i] = barrier_values_and_min(
-            x[i, 0], x[i, 2], d_min, d_max, psi
-        )
+def _barrier_grid(x, d_min, d_max, psi, hb, h) -> None:
+    for a in range(x.shape[0]):
+        for i in range(x.shape[1]):
+            hb[a, i, 0], hb[a, i, 1], hb[a, i, 2], hb[a, i, 3], h[a, i] = barrier_values_and_min(
+                x[a, i, 0], x[a, i, 2], d_min, d_max, psi
+            )
 
 
 def barriers(x: np.ndarray, safe_set: SafeSetConfig, *, check_values: bool = True) -> np.ndarray:
@@ -91,12 +92,12 @@ def barriers_and_min(
     """
     x = check.state("x", x, check_values)
     check.instance_of("safe_set", safe_set, SafeSetConfig)
-    lead, (xr,) = as_rows(x)
-    hb = np.empty((xr.shape[0], 4))
-    h = np.empty(xr.shape[0])
+    grid = as_grid(x)  # [A, B, 3], read in place
+    hb = np.empty(grid.shape[:2] + (4,))
+    h = np.empty(grid.shape[:2])
     d_min, d_max, psi = safe_set.d_min_m, safe_set.d_max_m, safe_set.psi_max_rad
-    _barrier_rows(xr, float(d_min), float(d_max), float(psi), hb, h)
-    return hb.reshape(lead + (4,)), h.reshape(lead)
+    _barrier_grid(grid, float(d_min), float(d_max), float(psi), hb, h)
+    return hb.reshape(x.shape[:-1] + (4,)), h.reshape(x.shape[:-1])
 
 
 def barrier_gradients(x: np.ndarray, *, check_values: bool = True) -> np.ndarray:

@@ -328,3 +328,23 @@ def test_a_batch_of_seeds_is_keyed_as_each_seed_alone():
     world.reset(seeds=[None, 5, 6, None, 8, 9, 10, 11], mask=[True, True] + [False] * 6)
     assert world.seeds[:3] == [0, 5, 2**63]
     assert world._world_key[1] == rng.seed_key(5) and world._world_key[2] == rng.seed_key(2**63)
+
+
+@pytest.mark.parametrize("shape", [(3,), (7, 3), (5, 4, 3), (3, 2, 4, 3), (0, 3), (2, 0, 3)])
+def test_barriers_read_strided_states_in_place_and_agree_with_their_copy(shape):
+    from lf_env.jit import as_grid
+
+    x = np.abs(np.random.default_rng(2).normal(size=shape)) + [0.5, 0.0, 0.0]
+    strided = x
+    if x.ndim == 3:  # laid out as a fancy-indexed [T, k, 3]: its leading axes do not merge
+        strided = np.swapaxes(np.ascontiguousarray(np.swapaxes(x, 0, 1)), 0, 1)
+        assert x.size == 0 or not strided.flags.c_contiguous
+        assert x.size == 0 or np.shares_memory(as_grid(strided), strided)
+    safe = WorldConfig().safe_set
+    hb, h = barriers_and_min(np.ascontiguousarray(x), safe)
+    hb_s, h_s = barriers_and_min(strided, safe)
+    np.testing.assert_array_equal(hb_s, hb)
+    np.testing.assert_array_equal(h_s, h)
+    assert hb.shape == shape[:-1] + (4,) and h.shape == shape[:-1]
+    np.testing.assert_array_equal(h, np.min(hb, axis=-1))
+    np.testing.assert_array_equal(hb[..., 0], x[..., 0] - safe.d_min_m)

@@ -55,16 +55,15 @@ def as_rows(*arrays: np.ndarray) -> tuple[tuple[int, ...], list[np.ndarray]]:
 
 
 def as_grid(array: np.ndarray) -> np.ndarray:
-    """A float array ``[..., k]`` as ``[A, B, k]`` float64: ``A * B`` its leading entries,
-    ``B`` its last leading axis (1 without one). A view where its layout allows: a strided
-    array (a fancy-indexed ``[T, k, 3]``, say) is read in place, where :func:`as_rows`
-    copies it to rows.
+    """A float array ``[..., k]`` as ``[A, B, k]`` float64 with ``A * B`` its leading entries
+    (``B`` its last leading axis of size other than 1), a view where its layout allows:
+    a strided array (a fancy-indexed ``[T, k, 3]``, or ``[T, k, 1, 3]``, say) is read in
+    place, where :func:`as_rows` copies it to rows.
     """
     if array.dtype != np.float64:
         array = array.astype(np.float64)
-    if array.ndim == 1:
-        return array.reshape(1, 1, array.shape[0])
-    if array.ndim == 2:
-        return array[None]
-    outer = math.prod(array.shape[:-2])  # (not -1: it is undefined for size 0)
-    return array.reshape(outer, array.shape[-2], array.shape[-1])
+    # Dropping axes of size 1 is always a view; merging the others may copy.
+    lead = [size for size in array.shape[:-1] if size != 1]
+    if len(lead) < 2:
+        lead = [1] * (2 - len(lead)) + lead
+    return array.reshape(math.prod(lead[:-1]), lead[-1], array.shape[-1])

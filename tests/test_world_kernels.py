@@ -330,16 +330,20 @@ def test_a_batch_of_seeds_is_keyed_as_each_seed_alone():
     assert world._world_key[1] == rng.seed_key(5) and world._world_key[2] == rng.seed_key(2**63)
 
 
-@pytest.mark.parametrize("shape", [(3,), (7, 3), (5, 4, 3), (3, 2, 4, 3), (0, 3), (2, 0, 3)])
-def test_barriers_read_strided_states_in_place_and_agree_with_their_copy(shape):
+@pytest.mark.parametrize(
+    ("shape", "in_place"),
+    [((3,), True), ((7, 3), True), ((5, 4, 3), True), ((5, 4, 1, 3), True),
+     ((3, 2, 4, 3), False), ((0, 3), True), ((2, 0, 3), True)],
+)  # fmt: skip
+def test_barriers_read_strided_states_in_place_and_agree_with_their_copy(shape, in_place):
     from lf_env.jit import as_grid
 
     x = np.abs(np.random.default_rng(2).normal(size=shape)) + [0.5, 0.0, 0.0]
     strided = x
-    if x.ndim == 3:  # laid out as a fancy-indexed [T, k, 3]: its leading axes do not merge
+    if x.ndim >= 3:  # laid out as a fancy-indexed [T, k, ..., 3]: axes 0 and 1 do not merge
         strided = np.swapaxes(np.ascontiguousarray(np.swapaxes(x, 0, 1)), 0, 1)
         assert x.size == 0 or not strided.flags.c_contiguous
-        assert x.size == 0 or np.shares_memory(as_grid(strided), strided)
+    assert x.size == 0 or np.shares_memory(as_grid(strided), strided) == in_place
     safe = WorldConfig().safe_set
     hb, h = barriers_and_min(np.ascontiguousarray(x), safe)
     hb_s, h_s = barriers_and_min(strided, safe)

@@ -17,9 +17,9 @@ from lf_env.jit import jit
 __all__ = [
     "REGIMES",
     "Script",
+    "oval_segments",
     "script_at",
     "segment_at",
-    "oval_segments",
     "track_centerline",
 ]
 
@@ -106,7 +106,7 @@ class Script:
             setpoint.reshape(-1, 2),
             regime.reshape(-1),
         )
-        return cmd, setpoint, regime
+        return cmd, setpoint, (regime if regime.ndim else regime[()])
 
     def regime(self, t_s: np.ndarray, speed_scale: np.ndarray) -> np.ndarray:
         """Intended regime index ``[B]`` (0 low, 1 medium, 2 high) at times ``t_s``."""

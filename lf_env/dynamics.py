@@ -17,6 +17,7 @@ from lf_env.jit import as_rows, jit
 
 __all__ = [
     "arc",
+    "arc_from",
     "drift",
     "f",
     "g",
@@ -48,6 +49,13 @@ def input_matrix(dist: float, phi: float, d: float, omega_phi: float):
 def arc(px: float, py: float, theta: float, v: float, omega: float, dt: float):
     """One unicycle's pose after ``dt`` under a held ``(v, omega)`` (the formula of
     :func:`integrate_unicycle`)."""
+    return arc_from(px, py, theta, math.sin(theta), math.cos(theta), v, omega, dt)
+
+
+@jit
+def arc_from(px, py, theta, sin_t, cos_t, v, omega, dt):
+    """:func:`arc` of a heading ``theta`` whose sine and cosine ``sin_t``, ``cos_t`` are
+    known (the world keeps them from the relative states of the last step)."""
     dth = omega * dt
     # (sin(th + dth) - sin th) / dth = cos th S + sin th C and (cos th - cos(th + dth)) / dth
     # = sin th S - cos th C, with S = sin(dth) / dth and C = (cos(dth) - 1) / dth
@@ -59,7 +67,6 @@ def arc(px: float, py: float, theta: float, v: float, omega: float, dt: float):
         big_s = math.sin(dth) / dth
         half = math.sin(0.5 * dth)
         big_c = -2.0 * (half * half) / dth
-    sin_t, cos_t = math.sin(theta), math.cos(theta)
     step = v * dt
     return (
         px + step * (cos_t * big_s + sin_t * big_c),

@@ -20,7 +20,14 @@ import numpy as np
 from lf_env import checks as check
 from lf_env.jit import as_rows, jit
 
-__all__ = ["follower_pose_from_relative", "relative", "relative_state", "wrap", "wrap_angle"]
+__all__ = [
+    "follower_pose_from_relative",
+    "relative",
+    "relative_from",
+    "relative_state",
+    "wrap",
+    "wrap_angle",
+]
 
 _TWO_PI = 2.0 * np.pi
 
@@ -60,8 +67,15 @@ def wrap_angle(angle: np.ndarray | float) -> np.ndarray:
 def relative(lx: float, ly: float, lth: float, fx: float, fy: float, fth: float, d: float):
     """``(L, alpha, phi)`` of a follower at ``(fx, fy, fth)`` behind a predecessor at
     ``(lx, ly, lth)`` with camera offset ``d`` (the formula of :func:`relative_state`)."""
-    dx = lx - (fx + d * math.cos(fth))
-    dy = ly - (fy + d * math.sin(fth))
+    return relative_from(lx, ly, lth, fx, fy, fth, math.cos(fth), math.sin(fth), d)
+
+
+@jit
+def relative_from(lx, ly, lth, fx, fy, fth, cos_f, sin_f, d):
+    """:func:`relative` of a follower heading ``fth`` whose cosine and sine ``cos_f``,
+    ``sin_f`` are known."""
+    dx = lx - (fx + d * cos_f)
+    dy = ly - (fy + d * sin_f)
     beta = math.atan2(dy, dx)
     return math.hypot(dx, dy), wrap(lth - beta), wrap(beta - fth)
 

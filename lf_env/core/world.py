@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
@@ -11,9 +12,9 @@ from lf_env import rng
 from lf_env.config import WorldConfig, world_fingerprint
 from lf_env.core.actions import check_action, follower_name
 from lf_env.core.observation import OBS_DIM, OBS_INDEX, Snapshot
-from lf_env.dynamics import arc
+from lf_env.dynamics import arc_from
 from lf_env.estimation import Estimate, Estimator, GroundTruth, make_estimator
-from lf_env.geometry import follower_pose_from_relative, relative, wrap
+from lf_env.geometry import follower_pose_from_relative, relative_from, wrap
 from lf_env.jit import jit, maximum, minimum
 from lf_env.safe_set import barrier_values_and_min, group_of
 from lf_env.scenarios import Script, script_at
@@ -28,7 +29,7 @@ __all__ = ["World"]
 # broadcast rings, second axis the world.
 _ROW_STATE = (
     "_world_key", "_episode", "_ep_key", "_poses", "_applied", "_speed", "_step", "_plan",
-    "_setpoint", "_regime", "_x", "_u_pred", "_bc_h", "_bc_age", "_bc_lost",
+    "_setpoint", "_regime", "_x", "_u_pred", "_bc_h", "_bc_age", "_bc_lost", "_trig",
 )  # fmt: skip
 _RING_STATE = ("_bc_ring_u", "_bc_ring_h")
 
@@ -87,6 +88,10 @@ class World:
         self._episode = np.zeros(b, dtype=np.int64)
         self._ep_key = rng.episode_key(self._world_key, self._episode)
         self._poses = np.zeros((b, n + 1, 3))
+        # [B, N+1, 2] sin and cos of each robot's heading, of the poses at the last truth:
+        # the relative states compute them, the next step's arcs reuse them.
+        self._trig = np.zeros((b, n + 1, 2))
+        self._trig[..., 1] = 1.0
         self._applied = np.zeros((b, n + 1, 2))
         self._speed = np.ones(b)
         self._step = np.zeros(b, dtype=np.int64)
@@ -316,7 +321,7 @@ class World:
         _advance(
             act, lead, reset, controlled, self._f_lo, self._f_hi, self._f_rated, self._f_rate,
             self._l_lo, self._l_hi, self._l_rated, self._l_rate, self._applied, self._poses,
-            self.config.dt_s, applied, poses, f_flag, l_flag,
+            self._trig, self.config.dt_s, applied, poses, f_flag, l_flag,
         )  # fmt: skip
         self._poses, self._applied = poses, applied
         self._step = self._step + 1
@@ -360,7 +365,7 @@ class World:
         _truth_pass(
             self._step, self._speed, cfg.dt_s, script.ends_s, script.table, script.regimes,
             self.leader_mode == "scripted", self._l_rated, self._l_rate, self._l_lo, self._l_hi,
-            self._poses, self._applied, cfg.camera.offset_m, reset, advance, faulty,
+            self._poses, self._applied, cfg.camera.offset_m, self._trig, reset, advance, faulty,
             self._bc_delay, self._bc_ring_u, self._bc_ring_h, self._u_pred, self._bc_h,
             self._bc_age, self._bc_lost, self._bc_loss, draws, self._bc_start, self._bc_stop,
             t_s, plan, setpoint, regime, x, u_pred, bc_h, bc_age, bc_lost,
@@ -442,7 +447,7 @@ def _check_estimate(est: Estimate, b: int, n: int, estimator: object) -> None:
 
 
 # ------------------------------------------------------------------ kernels
-# One pass over the worlds each; their formulas are the math core's (arc, relative,
+# One pass over the worlds each; their formulas are the math core's (arc_from, relative_from,
 # script_at, barrier_values_and_min, group_of, wrap), called here as in the public functions.
 
 
@@ -484,6 +489,7 @@ def _advance(
     l_rate,
     applied,
     poses,
+    trig,
     dt,
     new_applied,
     new_poses,
@@ -492,8 +498,9 @@ def _advance(
 ) -> None:
     """The applied controls ``new_applied [B, N+1, 2]`` of the followers' actions ``act
     [B, N, 2]`` and the leader's ``lead [B, 2]`` (its action if ``controlled``, else the
-    script's plan, applied as it is), the clip flags, and the poses after the step. A
-    world that resets applies zeros (its actions are not read)."""
+    script's plan, applied as it is), the clip flags, and the poses after the step (from
+    ``poses`` and the sines and cosines ``trig`` of their headings). A world that resets
+    applies zeros (its actions are not read)."""
     n = act.shape[1]
     for b in range(act.shape[0]):
         r = reset[b]
@@ -514,9 +521,9 @@ def _advance(
                 new_applied[b, i + 1, k] = u
                 f_flag[b, i] = f_flag[b, i] or (clipped and not r)
         for j in range(n + 1):
-            new_poses[b, j, 0], new_poses[b, j, 1], new_poses[b, j, 2] = arc(
-                poses[b, j, 0], poses[b, j, 1], poses[b, j, 2], new_applied[b, j, 0],
-                new_applied[b, j, 1], dt,
+            new_poses[b, j, 0], new_poses[b, j, 1], new_poses[b, j, 2] = arc_from(
+                poses[b, j, 0], poses[b, j, 1], poses[b, j, 2], trig[b, j, 0], trig[b, j, 1],
+                new_applied[b, j, 0], new_applied[b, j, 1], dt,
             )  # fmt: skip
 
 
@@ -536,6 +543,7 @@ def _truth_pass(
     poses,
     applied,
     d,
+    trig,
     reset,
     advance,
     faulty,
@@ -562,8 +570,9 @@ def _truth_pass(
 ) -> None:
     """Each world's time, script (the scripted leader's plan rate-limited from its applied
     control), relative states and delivered broadcast (see :meth:`World._truth`); the
-    broadcast's ring ``ring_u``, ``ring_h`` is updated in place, the rest goes to the
-    ``new_`` outputs (written only if ``faulty``) and ``new_u_pred``."""
+    sines and cosines of the headings ``trig``, and the broadcast's ring ``ring_u``,
+    ``ring_h``, are updated in place, the rest goes to the ``new_`` outputs (written only
+    if ``faulty``) and ``new_u_pred``."""
     n = x.shape[1]
     slots = delay + 1
     for b in range(step.shape[0]):
@@ -575,10 +584,12 @@ def _truth_pass(
         if scripted and l_rated:
             for k in range(2):
                 plan[b, k] = _ramp(applied[b, 0, k], plan[b, k], l_rate[k], l_lo[k], l_hi[k])
+        for j in range(n + 1):
+            trig[b, j, 0], trig[b, j, 1] = math.sin(poses[b, j, 2]), math.cos(poses[b, j, 2])
         for i in range(n):
-            x[b, i, 0], x[b, i, 1], x[b, i, 2] = relative(
+            x[b, i, 0], x[b, i, 1], x[b, i, 2] = relative_from(
                 poses[b, i, 0], poses[b, i, 1], poses[b, i, 2], poses[b, i + 1, 0],
-                poses[b, i + 1, 1], poses[b, i + 1, 2], d,
+                poses[b, i + 1, 1], poses[b, i + 1, 2], trig[b, i + 1, 1], trig[b, i + 1, 0], d,
             )  # fmt: skip
         # The message sent this step: the predecessor's command or last applied control.
         for i in range(n):

@@ -10,10 +10,12 @@ expression computes.
 
 from __future__ import annotations
 
+import math
+
 import numba
 import numpy as np
 
-__all__ = ["as_rows", "jit", "maximum", "minimum"]
+__all__ = ["as_grid", "as_rows", "jit", "maximum", "minimum"]
 
 #: The decorator of every kernel of lf_env.
 jit = numba.njit(cache=True, error_model="numpy", nogil=True)
@@ -50,3 +52,18 @@ def as_rows(*arrays: np.ndarray) -> tuple[tuple[int, ...], list[np.ndarray]]:
             row = np.ascontiguousarray(row, dtype=np.float64)
         rows.append(row)
     return lead, rows
+
+
+def as_grid(array: np.ndarray) -> np.ndarray:
+    """A float array ``[..., k]`` as ``[A, B, k]`` float64 with ``A * B`` its leading entries
+    (``B`` its last leading axis of size other than 1), a view where its layout allows:
+    a strided array (a fancy-indexed ``[T, k, 3]``, or ``[T, k, 1, 3]``, say) is read in
+    place, where :func:`as_rows` copies it to rows.
+    """
+    if array.dtype != np.float64:
+        array = array.astype(np.float64)
+    # Dropping axes of size 1 is always a view; merging the others may copy.
+    lead = [size for size in array.shape[:-1] if size != 1]
+    if len(lead) < 2:
+        lead = [1] * (2 - len(lead)) + lead
+    return array.reshape(math.prod(lead[:-1]), lead[-1], array.shape[-1])

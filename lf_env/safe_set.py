@@ -13,14 +13,16 @@ import numpy as np
 from lf_env import checks as check
 from lf_env.config import SafeSetConfig
 from lf_env.geometry import wrap
-from lf_env.jit import as_rows, jit, minimum
+from lf_env.jit import as_grid, jit, minimum
 
 __all__ = [
     "BARRIER_NAMES",
     "barrier_gradients",
     "barrier_values",
+    "barrier_values_and_min",
     "barriers",
     "barriers_and_min",
+    "group_of",
     "is_safe",
     "lipschitz_constants",
     "min_barrier",
@@ -44,11 +46,20 @@ def barrier_values(dist: float, phi: float, d_min: float, d_max: float, psi: flo
 
 
 @jit
-def _barrier_rows(x, d_min, d_max, psi, hb, h) -> None:
-    for i in range(h.shape[0]):
-        h1, h2, h3, h4 = barrier_values(x[i, 0], x[i, 2], d_min, d_max, psi)
-        hb[i, 0], hb[i, 1], hb[i, 2], hb[i, 3] = h1, h2, h3, h4
-        h[i] = minimum(minimum(minimum(h1, h2), h3), h4)
+def barrier_values_and_min(dist: float, phi: float, d_min: float, d_max: float, psi: float):
+    """``(h_1, h_2, h_3, h_4, h)``: :func:`barrier_values` and their minimum h (the formula
+    of :func:`barriers_and_min`)."""
+    h1, h2, h3, h4 = barrier_values(dist, phi, d_min, d_max, psi)
+    return h1, h2, h3, h4, minimum(minimum(minimum(h1, h2), h3), h4)
+
+
+@jit
+def _barrier_grid(x, d_min, d_max, psi, hb, h) -> None:
+    for a in range(x.shape[0]):
+        for i in range(x.shape[1]):
+            hb[a, i, 0], hb[a, i, 1], hb[a, i, 2], hb[a, i, 3], h[a, i] = barrier_values_and_min(
+                x[a, i, 0], x[a, i, 2], d_min, d_max, psi
+            )
 
 
 def barriers(x: np.ndarray, safe_set: SafeSetConfig, *, check_values: bool = True) -> np.ndarray:
@@ -81,12 +92,12 @@ def barriers_and_min(
     """
     x = check.state("x", x, check_values)
     check.instance_of("safe_set", safe_set, SafeSetConfig)
-    lead, (xr,) = as_rows(x)
-    hb = np.empty((xr.shape[0], 4))
-    h = np.empty(xr.shape[0])
+    grid = as_grid(x)  # [A, B, 3], read in place
+    hb = np.empty(grid.shape[:2] + (4,))
+    h = np.empty(grid.shape[:2])
     d_min, d_max, psi = safe_set.d_min_m, safe_set.d_max_m, safe_set.psi_max_rad
-    _barrier_rows(xr, float(d_min), float(d_max), float(psi), hb, h)
-    return hb.reshape(lead + (4,)), h.reshape(lead)
+    _barrier_grid(grid, float(d_min), float(d_max), float(psi), hb, h)
+    return hb.reshape(x.shape[:-1] + (4,)), h.reshape(x.shape[:-1])
 
 
 def barrier_gradients(x: np.ndarray, *, check_values: bool = True) -> np.ndarray:
@@ -180,10 +191,16 @@ def _groups(h: np.ndarray, tau: np.ndarray) -> np.ndarray:
 
 
 @jit
+def group_of(h: float, tau: np.ndarray) -> int:
+    """The risk group of one h (the formula of :func:`risk_group`): the number of thresholds
+    at or below it (a value at a threshold is in the upper group)."""
+    g = 0
+    while g < tau.shape[0] and tau[g] <= h:
+        g += 1
+    return g
+
+
+@jit
 def _group_rows(h: np.ndarray, tau: np.ndarray, out: np.ndarray) -> None:
-    # The thresholds at or below h: a value at a threshold is in the upper group.
     for i in range(h.shape[0]):
-        g = 0
-        while g < tau.shape[0] and tau[g] <= h[i]:
-            g += 1
-        out[i] = g
+        out[i] = group_of(h[i], tau)

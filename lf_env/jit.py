@@ -2,7 +2,9 @@
 
 Each formula of the math core is one scalar function compiled with :data:`jit`; the public
 functions and the world's hot path loop over rows with the same function. Kernels are
-cached on disk (``cache=True``): the first run compiles them, later runs load them. Floats
+cached on disk (``cache=True``) in a folder keyed on the sources they may compile in
+(:func:`use_source_keyed_cache`): the first run of a version of them compiles, later runs
+load. Floats
 follow numpy's error model (a division by zero gives inf or NaN, never an exception) and
 numpy's arithmetic (no fast-math contraction), so a kernel computes what the same numpy
 expression computes.
@@ -10,12 +12,72 @@ expression computes.
 
 from __future__ import annotations
 
+import hashlib
 import math
+import os
+import shutil
+from pathlib import Path
 
 import numba
 import numpy as np
 
-__all__ = ["as_grid", "as_rows", "jit", "maximum", "minimum"]
+__all__ = [
+    "as_grid",
+    "as_rows",
+    "jit",
+    "maximum",
+    "minimum",
+    "source_key",
+    "use_source_keyed_cache",
+]
+
+#: Older source versions' kernel caches kept beside the current one (the rest are deleted).
+KEEP_CACHES = 4
+
+
+def source_key(*packages: Path) -> str:
+    """A hash of every ``.py`` file below the folders ``packages`` (their paths and
+    contents) and of numba's version."""
+    digest = hashlib.sha256(numba.__version__.encode())
+    for package in packages:
+        for path in sorted(Path(package).rglob("*.py")):
+            digest.update(str(path.relative_to(package.parent)).encode() + b"\0")
+            digest.update(path.read_bytes() + b"\0")
+    return digest.hexdigest()[:16]
+
+
+def use_source_keyed_cache(*packages: Path) -> Path:
+    """Cache the kernels decorated from now on in a folder of their own for this version of
+    the sources of ``packages`` (those of the kernels and of every formula they inline).
+
+    numba's own cache notices a change only in the file that defines a kernel, so a kernel
+    that inlines a formula of another file would load its old machine code after that file
+    changed. Keyed on the sources (:func:`source_key`), any change starts a fresh cache. The
+    folder is below ``NUMBA_CACHE_DIR`` when that is set, else below the user's cache folder
+    (``$XDG_CACHE_HOME`` or ``~/.cache``, then ``lf-env/numba``); the :data:`KEEP_CACHES`
+    most recent other versions stay, older ones are deleted.
+
+    Returns:
+        The folder.
+    """
+    root = os.environ.get("NUMBA_CACHE_DIR") or Path(
+        os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache", "lf-env", "numba"
+    )
+    folder = Path(root) / source_key(*packages)
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        os.utime(folder)  # most recently used
+        others = sorted((p for p in Path(root).iterdir() if p.is_dir() and p != folder),
+                        key=lambda p: p.stat().st_mtime, reverse=True)  # fmt: skip
+        for old in others[KEEP_CACHES:]:
+            shutil.rmtree(old, ignore_errors=True)
+    except OSError:  # a read-only home: numba falls back to its own locations
+        return folder
+    numba.config.CACHE_DIR = str(folder)
+    return folder
+
+
+use_source_keyed_cache(Path(__file__).parent)
 
 #: The decorator of every kernel of lf_env.
 jit = numba.njit(cache=True, error_model="numpy", nogil=True)

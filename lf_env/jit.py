@@ -31,13 +31,10 @@ __all__ = [
     "use_source_keyed_cache",
 ]
 
-#: Older source versions' kernel caches kept beside the current one (the rest are deleted).
-KEEP_CACHES = 4
-
 
 def source_key(*packages: Path) -> str:
-    """A hash of every ``.py`` file below the folders ``packages`` (their paths and
-    contents) and of numba's version."""
+    """A hash of every ``.py`` file below the folders ``packages`` (paths and contents) and
+    of numba's version."""
     digest = hashlib.sha256(numba.__version__.encode())
     for package in packages:
         for path in sorted(Path(package).rglob("*.py")):
@@ -46,32 +43,30 @@ def source_key(*packages: Path) -> str:
     return digest.hexdigest()[:16]
 
 
-def use_source_keyed_cache(*packages: Path) -> Path:
-    """Cache the kernels decorated from now on in a folder of their own for this version of
-    the sources of ``packages`` (those of the kernels and of every formula they inline).
+def use_source_keyed_cache(package: Path, keep: int = 4) -> Path:
+    """Cache the kernels decorated from now on in a folder of this version of the sources
+    below ``package`` (those of the kernels and of every formula they inline).
 
     numba's own cache notices a change only in the file that defines a kernel, so a kernel
     that inlines a formula of another file would load its old machine code after that file
-    changed. Keyed on the sources (:func:`source_key`), any change starts a fresh cache. The
-    folder is below ``NUMBA_CACHE_DIR`` when that is set, else below the user's cache folder
-    (``$XDG_CACHE_HOME`` or ``~/.cache``, then ``lf-env/numba``); the :data:`KEEP_CACHES`
-    most recent other versions stay, older ones are deleted.
+    changed; keyed on the sources (:func:`source_key`), any change starts a fresh cache.
+    The folder is ``<package name>-<key>`` below ``NUMBA_CACHE_DIR`` when that is set, else
+    below ``~/.cache/lf-env/numba``; the ``keep`` most recent other versions of the package
+    stay, older ones are deleted. (safety_filters keys its kernels the same way: the two
+    packages share no code.)
 
     Returns:
         The folder.
     """
-    root = os.environ.get("NUMBA_CACHE_DIR") or Path(
-        os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache", "lf-env", "numba"
-    )
-    folder = Path(root) / source_key(*packages)
+    root = Path(os.environ.get("NUMBA_CACHE_DIR") or Path.home() / ".cache/lf-env/numba")
+    folder = root / f"{package.name}-{source_key(package)}"
     try:
         folder.mkdir(parents=True, exist_ok=True)
-        os.utime(folder)  # most recently used
-        others = sorted((p for p in Path(root).iterdir() if p.is_dir() and p != folder),
-                        key=lambda p: p.stat().st_mtime, reverse=True)  # fmt: skip
-        for old in others[KEEP_CACHES:]:
+        os.utime(folder)  # the most recently used
+        mine = sorted(root.glob(f"{package.name}-*"), key=lambda p: p.stat().st_mtime)
+        for old in [p for p in mine if p != folder][:-keep]:
             shutil.rmtree(old, ignore_errors=True)
-    except OSError:  # a read-only home: numba falls back to its own locations
+    except OSError:  # a read-only home: numba's own locations
         return folder
     numba.config.CACHE_DIR = str(folder)
     return folder

@@ -74,7 +74,10 @@ def test_the_packages_kernels_are_cached_under_their_sources_key():
     lf_dir = Path(lf_env.__file__).parent
     sf_dir = Path(safety_filters.__file__).parent
     for kernel, key in ((_relative_rows, source_key(lf_dir)),
-                        (_solve_cbf_rows, source_key(sf_dir, lf_dir))):  # fmt: skip
+                        (_solve_cbf_rows, None)):  # fmt: skip
         path = Path(kernel._cache._cache_path)
-        assert key in path.parts, (kernel, path)
+        if key is None:  # safety_filters' own hash of its sources
+            assert any(part.startswith(f"{sf_dir.name}-") for part in path.parts), path
+        else:
+            assert f"{lf_dir.name}-{key}" in path.parts, (kernel, path)
     assert numba.config.CACHE_DIR

@@ -7,7 +7,10 @@ included), best of ``repeats`` by wall time, measured in the same run:
 
 * ``certified``: ``lf-bench reproduce --quiet --no-figures`` (the default protocol: every
   calibrated method certified on its own fresh runs, the certified methods' find and
-  certify iterations); the target is at most 5 s;
+  certify iterations; ``--jobs`` at its default, 2 processes on a machine of 2 cores or
+  more); the target is at most 5 s;
+* ``one_process``: the same with ``--jobs 1``, so ``jobs_ratio`` is what running the
+  offline methods' trials beside the in-loop calibration saves;
 * ``no_certify``: the same with ``--no-certify`` (the certified methods still find and
   certify their own calibrations), so ``certify_ratio`` is what the certification runs cost;
 * ``figures``: the default with its figures;
@@ -36,6 +39,7 @@ from pathlib import Path
 
 VARIANTS = {
     "certified": ["--no-figures"],
+    "one_process": ["--no-figures", "--jobs", "1"],
     "no_certify": ["--no-figures", "--no-certify"],
     "figures": [],
     "uncompacted": ["--no-figures"],
@@ -75,7 +79,8 @@ def run(quick: bool = False, repeats: int = 2) -> dict:
             times[name].append(_once(args + size, compact=name != "uncompacted"))
     out: dict = {name: min(runs, key=lambda r: r["wall_s"]) for name, runs in times.items()}
     for ratio, (a, b) in {"certify": ("certified", "no_certify"),
-                          "compact": ("certified", "uncompacted")}.items():  # fmt: skip
+                          "compact": ("certified", "uncompacted"),
+                          "jobs": ("certified", "one_process")}.items():  # fmt: skip
         out[f"{ratio}_ratio_wall"] = out[a]["wall_s"] / out[b]["wall_s"]
         out[f"{ratio}_ratio_cpu"] = out[a]["cpu_s"] / out[b]["cpu_s"]
     return out
@@ -91,7 +96,8 @@ def main() -> None:
         r = res[name]
         stages = ", ".join(f"{k} {v:.2f}" for k, v in r["stages_s"].items())
         print(f"{name:12s} wall {r['wall_s']:6.2f} s  cpu {r['cpu_s']:6.2f} s  ({stages})")
-    for ratio, what in (("certify", "certification"), ("compact", "compaction")):
+    for ratio, what in (("certify", "certification"), ("compact", "compaction"),
+                        ("jobs", "2 processes against 1")):  # fmt: skip
         print(f"{what} ratio: wall {res[f'{ratio}_ratio_wall']:.2f}, "
               f"cpu {res[f'{ratio}_ratio_cpu']:.2f}")  # fmt: skip
     verdict = "met" if res["certified"]["wall_s"] <= 5 else "NOT met"

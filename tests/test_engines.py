@@ -1,4 +1,5 @@
-"""The Ray engine gives the local engine's numbers (a local Ray on this machine)."""
+"""The Ray engine and reproduce's second process give the local engine's numbers (a local
+Ray on this machine)."""
 
 from __future__ import annotations
 
@@ -31,6 +32,61 @@ def test_per_method_pieces_give_the_whole_batchs_numbers():
         parts = [run_trials(config, cal, [m]) for m in config.methods]
     pieced = assemble(config, cal, parts)
     assert _same(pieced.summary, whole.summary)
+
+
+#: reproduce with one and two processes in a fresh interpreter (no torch loaded, so the
+#: second process is forked), counting the second processes started.
+_TWO_PROCESSES = """
+import json, sys, warnings
+from lf_bench import report
+from lf_bench.config import ProtocolConfig
+from lf_env.config import WorldConfig
+started = []
+class Spy(report._TrialsAside):
+    def __init__(self, *args):
+        started.append(args[2])
+        super().__init__(*args)
+report._TrialsAside = Spy
+if sys.argv[1] == "broken":
+    run_trials = report.run_trials
+    def broken(config, cal, methods, progress=None):
+        if "global_low" in methods:  # the forked process's group
+            raise RuntimeError("trials broke")
+        return run_trials(config, cal, methods, progress)
+    report.run_trials = broken
+methods = ("nominal", "global_low", "risk_aware_closed_loop", "risk_aware_certified")
+config = ProtocolConfig(trials=3, calibration_runs=10, methods=methods, seed=4, certify_runs=8,
+                        world=WorldConfig(horizon_s=6.0))
+warnings.simplefilter("ignore")
+jobs = (2,) if sys.argv[1] == "broken" else (1, 2)
+runs = [report.run_reproduction(config, progress=False, jobs=j) for j in jobs]
+print(json.dumps({"started": started, "summaries": [r.summary for r in runs],
+                  "tables": [r.table.rows() for r in runs]}, default=str))
+"""
+
+
+def _two_processes(case: str) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-c", _TWO_PROCESSES, case], capture_output=True, text=True, timeout=600
+    )
+
+
+def test_two_processes_give_the_numbers_of_one():
+    """reproduce --jobs 2 runs the trials of the methods calibrated offline in a forked
+    process beside the in-loop calibration (a certified and a closed-loop method here)."""
+    done = _two_processes("same")
+    assert done.returncode == 0, done.stderr
+    out = json.loads(done.stdout)
+    assert out["started"] == [["nominal", "global_low"]]  # jobs=2 only, the offline group
+    assert _same(out["summaries"][1], out["summaries"][0])
+    assert _same(out["tables"][1], out["tables"][0])
+
+
+def test_an_error_in_the_second_process_reaches_the_caller():
+    done = _two_processes("broken")
+    assert done.returncode != 0
+    assert "RuntimeError: trials broke" in done.stderr
+    assert "_trials_aside" not in done.stderr  # re-raised here, not a child's traceback
 
 
 def test_ray_suite_equals_the_local_suite(local_ray):

@@ -5,6 +5,8 @@ from __future__ import annotations
 import csv
 import json
 import os
+import shutil
+import tempfile
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -156,7 +158,11 @@ class _TrialsAside:
         self.methods = methods
         receive, send = ctx.Pipe(duplex=False)
         cal = Calibrations({m: margins[m] for m in methods if m in margins}, None, [])
-        self._proc = ctx.Process(target=_trials_aside, args=(send, config, cal, methods))
+        # The rollout comes back as files in memory (tmpfs), mapped here: no copies.
+        shm = Path("/dev/shm")
+        self._folder = Path(tempfile.mkdtemp(prefix="lf-bench-", dir=shm if shm.is_dir() else None))
+        args = (send, config, cal, methods, self._folder)
+        self._proc = ctx.Process(target=_trials_aside, args=args)
         self._proc.daemon = True
         self._proc.start()
         send.close()
@@ -189,6 +195,8 @@ class _TrialsAside:
         roll, caught = value
         for message, category in caught:
             warnings.warn(message, category, stacklevel=2)
+        roll = roll.mapped()
+        shutil.rmtree(self._folder, ignore_errors=True)  # the mappings stay
         return roll
 
     def close(self) -> None:
@@ -196,9 +204,10 @@ class _TrialsAside:
         if self._proc.is_alive():
             self._proc.terminate()
         self._proc.join(timeout=5)
+        shutil.rmtree(self._folder, ignore_errors=True)
 
 
-def _trials_aside(send, config, cal, methods) -> None:
+def _trials_aside(send, config, cal, methods, folder: Path) -> None:
     """The process of :class:`_TrialsAside`: Ctrl-C is the parent's to handle."""
     import pickle
     import signal
@@ -209,6 +218,7 @@ def _trials_aside(send, config, cal, methods) -> None:
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
             roll = run_trials(config, cal, methods, progress=lambda n: send.send(("steps", n)))
+        roll = roll.to_files(folder)
         send.send(("done", (roll, [(str(w.message), w.category) for w in caught])))
     except BaseException as exc:  # noqa: BLE001 - the parent re-raises it
         try:

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
+from pathlib import Path
 
 import numpy as np
 
@@ -237,6 +238,32 @@ class Rollout:
             self.safe_set, steps, self.num_followers, segments, tails,
         )  # fmt: skip
 
+    def to_files(self, folder: Path) -> Rollout:
+        """This rollout with its recorded arrays written to ``.npy`` files in ``folder`` and
+        replaced by their paths: a small object to send to another process, which reads
+        it back with :meth:`mapped`."""
+        segments = []
+        for i, seg in enumerate(self._segments):
+            paths = {name: str(Path(folder) / f"{i}-{name}.npy") for name in seg.arrays}
+            for name, arr in seg.arrays.items():
+                np.save(paths[name], arr)
+            segments.append(_Segment(seg.start, seg.rows, paths))
+        return self._with(segments)
+
+    def mapped(self) -> Rollout:
+        """The rollout of :meth:`to_files`, its arrays memory-mapped from their files
+        (read-only; the files may be deleted once this returns)."""
+        return self._with([
+            _Segment(s.start, s.rows, {k: _mapped(p) for k, p in s.arrays.items()})
+            for s in self._segments
+        ])  # fmt: skip
+
+    def _with(self, segments: list[_Segment]) -> Rollout:
+        return Rollout(
+            self.fail_step, self.violated, self.infeasible, self.dt_s, self.safe_set,
+            self.num_steps, self.num_followers, segments, self._tails,
+        )  # fmt: skip
+
     def cut_ends(self, rows: Sequence[int], follower: int) -> np.ndarray:
         """``[k]`` the length of each row's trajectory of one follower up to (excluding) its
         first true violation (h(x) < 0)."""
@@ -254,6 +281,13 @@ class Rollout:
         trues = [x[:end, j] for j, end in enumerate(ends)]
         ests = [x_hat[:end, j] for j, end in enumerate(ends)]
         return trues, ests
+
+
+def _mapped(path: str) -> np.ndarray:
+    try:
+        return np.load(path, mmap_mode="r")
+    except ValueError:  # an empty array cannot be mapped
+        return np.load(path)
 
 
 class _Recorder:

@@ -325,6 +325,21 @@ def test_a_compacted_rollout_records_only_the_rows_still_running(paper):
         compacted.take([1, 1])
 
 
+def test_a_rollout_through_files_reads_back_the_same(paper, tmp_path):
+    """What reproduce's second process sends: the arrays as files, memory-mapped back."""
+    from lf_bench.rollout import rollout
+
+    config, cal, row_methods, seeds = paper
+    roll = rollout(config, seeds, row_methods, cal.by_method)
+    back = roll.to_files(tmp_path).mapped()
+    for name in ARRAYS:
+        np.testing.assert_array_equal(getattr(back, name), getattr(roll, name), err_msg=name)
+    part = back.take(range(5, 30), stop=80)
+    np.testing.assert_array_equal(part.x_hat, roll.x_hat[:80, 5:30])
+    with pytest.raises(ValueError, match="read-only"):
+        back._segments[0].arrays["x_true"][0, 0] = 0.0
+
+
 def test_compacted_runs_until_cut_and_calibration_runs_are_those_of_the_whole_batch(paper):
     from lf_bench.rollout import rollout
 

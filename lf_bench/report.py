@@ -192,10 +192,11 @@ class _TrialsAside:
         kind, value = self._outcome
         if kind == "error":
             raise value
-        roll, caught = value
+        roll, mapped, caught = value
         for message, category in caught:
             warnings.warn(message, category, stacklevel=2)
-        roll = roll.mapped()
+        if mapped:
+            roll = roll.mapped()
         shutil.rmtree(self._folder, ignore_errors=True)  # the mappings stay
         return roll
 
@@ -218,8 +219,12 @@ def _trials_aside(send, config, cal, methods, folder: Path) -> None:
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
             roll = run_trials(config, cal, methods, progress=lambda n: send.send(("steps", n)))
-        roll = roll.to_files(folder)
-        send.send(("done", (roll, [(str(w.message), w.category) for w in caught])))
+        try:
+            roll, mapped = roll.to_files(folder), True
+        except OSError:  # a full or missing tmpfs (a container's 64 MB /dev/shm): the pipe
+            shutil.rmtree(folder, ignore_errors=True)
+            mapped = False
+        send.send(("done", (roll, mapped, [(str(w.message), w.category) for w in caught])))
     except BaseException as exc:  # noqa: BLE001 - the parent re-raises it
         try:
             pickle.dumps(exc)

@@ -8,6 +8,8 @@ import subprocess
 import sys
 import warnings
 
+import pytest
+
 from lf_bench.conditions import CONDITIONS
 from lf_bench.config import ProtocolConfig
 from lf_bench.report import assemble, calibrate, run_reproduction, run_trials
@@ -47,6 +49,10 @@ class Spy(report._TrialsAside):
         started.append(args[2])
         super().__init__(*args)
 report._TrialsAside = Spy
+if sys.argv[1] == "pipe":  # no room in /dev/shm: the rollout comes through the pipe
+    def full(self, folder):
+        raise OSError(28, "No space left on device")
+    report.Rollout.to_files = full
 if sys.argv[1] == "broken":
     run_trials = report.run_trials
     def broken(config, cal, methods, progress=None):
@@ -71,10 +77,12 @@ def _two_processes(case: str) -> subprocess.CompletedProcess:
     )
 
 
-def test_two_processes_give_the_numbers_of_one():
+@pytest.mark.parametrize("case", ["same", "pipe"])
+def test_two_processes_give_the_numbers_of_one(case):
     """reproduce --jobs 2 runs the trials of the methods calibrated offline in a forked
-    process beside the in-loop calibration (a certified and a closed-loop method here)."""
-    done = _two_processes("same")
+    process beside the in-loop calibration (a certified and a closed-loop method here); its
+    rollout comes back through /dev/shm, or through the pipe when that is full."""
+    done = _two_processes(case)
     assert done.returncode == 0, done.stderr
     out = json.loads(done.stdout)
     assert out["started"] == [["nominal", "global_low"]]  # jobs=2 only, the offline group

@@ -92,7 +92,7 @@ def run_reproduction(
         step_callback: Also called with the number of steps simulated since the last call.
         jobs: Processes. With 2 or more, the trials (and certification runs) of the methods
             whose calibrations are final after the offline fits run in a second process
-            while this one makes the in-loop calibrations (:func:`_TrialsAside`; not with
+            while this one makes the in-loop calibrations (:class:`_TrialsAside`; not with
             torch loaded, e.g. under a policy or the camera estimator). The numbers are
             the same either way: the rows are independent.
     """

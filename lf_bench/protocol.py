@@ -62,15 +62,20 @@ def collect(config: ProtocolConfig, progress: Callable[[int], None] | None = Non
 
 def in_loop_methods(config: ProtocolConfig) -> list[str]:
     """The methods of ``config.methods`` whose calibrations :func:`fit_calibrations` makes in
-    their own closed loop (the refined, closed-loop and certified ones); every other
-    method's is final after the offline fits."""
+    their own closed loop (the refined and the certified ones); every other method's is
+    final after the offline fits."""
+    refined = _refined(config)
+    return [m for m in config.methods if m in refined or m in CERTIFIED]
+
+
+def _refined(config: ProtocolConfig) -> list[str]:
+    """The margin methods the closed-loop refinement refits: with
+    ``config.calibration_iterations`` > 0 every one but the certified ones, else the
+    closed-loop ones."""
     margin = [m for m in config.methods if m in MARGIN_METHODS]
-    refined = (
-        [m for m in margin if m not in CERTIFIED]
-        if config.calibration_iterations
-        else [m for m in margin if m in CLOSED_LOOP]
-    )
-    return [m for m in margin if m in refined or m in CERTIFIED]
+    if config.calibration_iterations:
+        return [m for m in margin if m not in CERTIFIED]
+    return [m for m in margin if m in CLOSED_LOOP]
 
 
 def fit_calibrations(
@@ -120,7 +125,7 @@ def fit_calibrations(
     if offline_done is not None:
         offline_done(dict(by_method))
     certified_methods = [m for m in methods if m in CERTIFIED]
-    procedures = [_refinement_steps(config, methods, by_method, pairs, fit)]
+    procedures = [_refinement_steps(config, by_method, pairs, fit)]
     procedures += [certified_steps(config, m, by_method[m]) for m in certified_methods]
     _, *outcomes = run_together(config, procedures, progress)
     certified = {}
@@ -135,20 +140,16 @@ def fit_calibrations(
     return Calibrations(by_method, data, pairs, certified, timings)
 
 
-def _refinement_steps(config: ProtocolConfig, methods, by_method, pairs, fit):
+def _refinement_steps(config: ProtocolConfig, by_method, pairs, fit):
     """The closed-loop refinements of :func:`fit_calibrations` as steps of
     :func:`run_together`; refits ``by_method`` in place."""
     # Refinements pool their runs with the collector's: a shield that keeps its closed loop
     # out of the high-risk group collects no data there, and dropping the collector's runs
     # would leave that group without a certificate.
     source = {"runs": config.calibration_runs, "seed": config.seed}
-    refined = [m for m in methods if m not in CERTIFIED]
-    pooled = {m: [(list(t), list(e)) for t, e in pairs] for m in refined}
-    rounds = [(k, refined) for k in range(config.calibration_iterations)]
-    loop = [m for m in methods if m in CLOSED_LOOP]
-    if loop and not rounds:
-        rounds = [(0, loop)]
-    for k, refine in rounds:
+    refine = _refined(config)
+    pooled = {m: [(list(t), list(e)) for t, e in pairs] for m in refine}
+    for k in range(max(config.calibration_iterations, 1) if refine else 0):
         seeds = config.refinement_seeds(k + 1)
         answers = yield [(m, by_method[m], seeds) for m in refine]
         for m, (again, rows) in zip(refine, answers, strict=True):

@@ -29,7 +29,7 @@ __all__ = ["World"]
 # broadcast rings, second axis the world.
 _ROW_STATE = (
     "_world_key", "_episode", "_ep_key", "_poses", "_applied", "_speed", "_step", "_plan",
-    "_setpoint", "_regime", "_x", "_u_pred", "_bc_h", "_bc_age", "_bc_lost", "_trig",
+    "_setpoint", "_regime", "_u_pred", "_bc_h", "_bc_age", "_bc_lost", "_trig",
 )  # fmt: skip
 _RING_STATE = ("_bc_ring_u", "_bc_ring_h")
 
@@ -99,7 +99,6 @@ class World:
         self._plan = np.zeros((b, 2))
         self._setpoint = np.zeros((b, 2))
         self._regime = np.zeros(b, dtype=np.int64)
-        self._x = np.zeros((b, n, 3))
         # The predecessor's broadcast (lf_env.config.FaultConfig: delay and loss).
         self._bc_delay = cfg.faults.broadcast_delay_steps(cfg.dt_s)
         self._bc_loss = cfg.faults.broadcast_loss_rate > 0
@@ -370,7 +369,7 @@ class World:
             self._bc_age, self._bc_lost, self._bc_loss, draws, self._bc_start, self._bc_stop,
             t_s, plan, setpoint, regime, x, u_pred, bc_h, bc_age, bc_lost,
         )  # fmt: skip
-        self._plan, self._setpoint, self._regime, self._x = plan, setpoint, regime, x
+        self._plan, self._setpoint, self._regime = plan, setpoint, regime
         self._u_pred = u_pred
         if faulty:
             self._bc_h, self._bc_age, self._bc_lost = bc_h, bc_age, bc_lost

@@ -37,11 +37,17 @@ def _nan_where_not_states(x: np.ndarray, out: np.ndarray, core: int) -> np.ndarr
 
 
 @jit
-def _lie_rows(x, u_lead, d, omega_phi, lf, lg) -> None:
-    """L_f h ``[R, 4]`` and L_g h ``[R, 4, 2]``: the barriers are +-L and +-phi, so their Lie
-    derivatives are +-rows 0 and 2 of f and g (NaN rows where L <= 0)."""
+def _lie_rows(x, u_lead, d, omega_phi, d_min, d_max, psi, h, lf, lg) -> None:
+    """L_f h ``[R, 4]`` and L_g h ``[R, 4, 2]`` of each row: the barriers are +-L and +-phi,
+    so their Lie derivatives are +-rows 0 and 2 of f and g (NaN rows where L <= 0); and the
+    barriers ``h [R, 4]`` (:func:`lf_env.safe_set.barrier_values`) unless h has no rows."""
+    barriers = h.shape[0] > 0
     for i in range(lf.shape[0]):
         dist = x[i, 0]
+        if barriers:
+            h[i, 0], h[i, 1], h[i, 2], h[i, 3] = safe_set.barrier_values(
+                dist, x[i, 2], d_min, d_max, psi
+            )
         if not dist > 0.0:
             lf[i] = np.nan
             lg[i] = np.nan
@@ -120,19 +126,35 @@ class LeaderFollowerModel:
         return safe_set.barrier_gradients(x, check_values=False)
 
     def lie_derivatives(self, x: np.ndarray, u_lead: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Analytic L_f h ``[..., 4]`` and L_g h ``[..., 4, 2]`` (the shield's fast path).
+        """Analytic L_f h ``[..., 4]`` and L_g h ``[..., 4, 2]``.
 
         The barriers are +-L and +-phi, so their Lie derivatives are +-rows 0 and 2 of f and g.
         Rows whose state has L <= 0 are NaN.
         """
+        return self._lie(x, u_lead, barriers=False)[1:]
+
+    def barriers_and_lie_derivatives(
+        self, x: np.ndarray, u_lead: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`barriers` and :meth:`lie_derivatives` in one pass (the shield's fast path):
+        ``(h [..., 4], L_f h [..., 4], L_g h [..., 4, 2])``, the leading axes of ``x`` and
+        ``u_lead`` broadcast."""
+        return self._lie(x, u_lead, barriers=True)
+
+    def _lie(self, x, u_lead, barriers: bool):
         x, u_lead = check.batch(
             ("x", x, check.state), ("u_lead", u_lead, check.control), values=False
         )
         lead, (xr, ur) = as_rows(x, u_lead)
-        lf = np.empty((xr.shape[0], 4))
-        lg = np.empty((xr.shape[0], 4, 2))
-        _lie_rows(xr, ur, self.camera_offset_m, 0.0 if self.paper_phi_row else 1.0, lf, lg)
-        return lf.reshape(lead + (4,)), lg.reshape(lead + (4, 2))
+        n = xr.shape[0]
+        h, lf, lg = np.empty((n if barriers else 0, 4)), np.empty((n, 4)), np.empty((n, 4, 2))
+        cfg = self.safe_set
+        _lie_rows(
+            xr, ur, self.camera_offset_m, 0.0 if self.paper_phi_row else 1.0,
+            float(cfg.d_min_m), float(cfg.d_max_m), float(cfg.psi_max_rad), h, lf, lg,
+        )  # fmt: skip
+        shaped = (lf.reshape(lead + (4,)), lg.reshape(lead + (4, 2)))
+        return (h.reshape(lead + (4,)) if barriers else None, *shaped)
 
 
 class ProvidesControlAffineModel:

@@ -49,6 +49,10 @@ _BLOCK = 128  # instances per block of solve_cbf_qp's kernel (its scratch stays 
 class ControlAffineModel(Protocol):
     """What the shield needs to know of a system: x_dot = f(x, u_lead) + g(x) u, barriers.
 
+    A model may also have analytic fast paths, which the shield then uses:
+    ``lie_derivatives(x, u_lead) -> (L_f h, L_g h)`` and
+    ``barriers_and_lie_derivatives(x, u_lead) -> (h, L_f h, L_g h)`` (one pass).
+
     Attributes:
         lipschitz: ``[n_b]`` Lipschitz constants L_l of the barriers (Euclidean norm of x).
         u_min: ``[m]`` lower corner of the control box U.
@@ -128,6 +132,26 @@ def lie_derivatives(
         lf = lf + jac[..., k] * fx[:, None, k]
         lg = lg + jac[..., k, None] * gx[:, None, k, :]
     return lf, lg
+
+
+def _barriers_and_lie_derivatives(model: ControlAffineModel, x: np.ndarray, u_lead: np.ndarray):
+    """``(h, L_f h, L_g h)`` of the model's barriers: its own
+    ``barriers_and_lie_derivatives(x, u_lead)`` when it has one (one pass), else its
+    ``barriers`` and :func:`lie_derivatives`."""
+    fused = getattr(model, "barriers_and_lie_derivatives", None)
+    if callable(fused):
+        return fused(x, u_lead)
+    return (model.barriers(x), *lie_derivatives(model, x, u_lead))
+
+
+def _per_barrier(value, n_b: int) -> np.ndarray:
+    """A scalar or ``[n_b]`` value as a C-contiguous float ``[n_b]`` (no copy if it is one)."""
+    arr = np.asarray(value, dtype=float)
+    if arr.shape == (n_b,) and arr.flags.c_contiguous:
+        return arr
+    if arr.ndim == 0:
+        return np.full(n_b, float(arr))
+    return np.ascontiguousarray(np.broadcast_to(arr, (n_b,)))
 
 
 def cbf_constraints(
@@ -222,8 +246,8 @@ class _Terms:
     :func:`solve_cbf_qp` share."""
 
     def __init__(self, model, x_hat, u_lead, margin, cbf_gain) -> None:
-        h = np.ascontiguousarray(model.barriers(x_hat), dtype=float)
-        lf_h, lg_h = lie_derivatives(model, x_hat, u_lead)
+        h, lf_h, lg_h = _barriers_and_lie_derivatives(model, x_hat, u_lead)
+        h = np.ascontiguousarray(h, dtype=float)
         bsz, n_b = h.shape
         argmin = np.empty(bsz, dtype=np.intp)
         risk = np.empty(bsz)
@@ -231,10 +255,7 @@ class _Terms:
         q, dq = margin.margin(risk)
         q = np.asarray(q, dtype=float)
         dq = np.asarray(dq, dtype=float)
-        lip = np.ascontiguousarray(
-            np.broadcast_to(np.asarray(model.lipschitz, dtype=float), (n_b,))
-        )
-        gamma = np.ascontiguousarray(np.broadcast_to(np.asarray(cbf_gain, dtype=float), (n_b,)))
+        lip, gamma = _per_barrier(model.lipschitz, n_b), _per_barrier(cbf_gain, n_b)
         lg_h = np.ascontiguousarray(lg_h, dtype=float)
         # A scalar margin is the one column of every barrier.
         q_cols, dq_cols = (q, dq) if q.ndim == 2 else (q[:, None], dq[:, None])

@@ -309,7 +309,7 @@ class ConformalCBFShield:
                 f"{valid.shape} and {since.shape}"
             )
 
-        # A finite sum proves every entry finite; only otherwise is the per-row test run.
+        # One pass over the inputs; only where one is not finite is the per-row test run.
         if _all_finite(x_hat, u_nom, u_lead):
             bad = np.zeros(bsz, bool)
             any_bad = False
@@ -624,12 +624,17 @@ def _check_steps(value: object, name: str) -> int:
 
 
 def _all_finite(*arrays: np.ndarray) -> bool:
-    """Every entry of every array is finite (a finite sum proves it; cheaper than isfinite).
+    """Every entry of every array is finite."""
+    return all(_finite(np.ravel(a)) for a in arrays)
 
-    A sum can also be non-finite by overflow; callers then run the exact per-row test.
-    """
-    with np.errstate(over="ignore", invalid="ignore"):
-        return bool(np.isfinite(sum(float(a.sum()) for a in arrays)))
+
+@jit
+def _finite(flat: np.ndarray) -> bool:
+    # Branch-free (v - v is 0 for a finite v, NaN for inf and NaN), so the loop vectorises.
+    ok = True
+    for i in range(flat.shape[0]):
+        ok &= flat[i] - flat[i] == 0.0
+    return ok
 
 
 @jit
@@ -642,6 +647,13 @@ def _interventions(u: np.ndarray, u_nom: np.ndarray, out: np.ndarray) -> None:
 def _safe_state(x: np.ndarray) -> np.ndarray:
     """A finite stand-in for rows with NaN (only so that assembly can run; never used)."""
     return np.ones_like(x)
+
+
+def _as_slice(rows: np.ndarray) -> np.ndarray | slice:
+    """Sorted distinct indices as the slice they span when they are consecutive."""
+    if rows[-1] - rows[0] + 1 == rows.size:
+        return slice(int(rows[0]), int(rows[-1]) + 1)
+    return rows
 
 
 def _check_margin(margin: Any) -> MarginSource:
@@ -673,12 +685,15 @@ class RowMargins:
                 f"index must be [B] ints in 0..{len(self.sources) - 1}, got {self.index!r}"
             )
         self.thresholds: tuple[float, ...] = ()
-        # The instances of each source that has some, in order (found once, used per call).
+        # The instances of each source that has some, in order (found once, used per call):
+        # a slice where they are consecutive (lf-bench's blocks of rows), else their indices.
         self._parts = [
-            (src, rows)
+            (src, _as_slice(rows))
             for k, src in enumerate(self.sources)
             if (rows := np.flatnonzero(self.index == k)).size
         ]
+        # One source for every instance: its margins and groups are the batch's as they are.
+        self._whole = self._parts[0][0] if len(self._parts) == 1 else None
 
     def subset(self, rows: np.ndarray) -> RowMargins:
         """The same assignment for the instances ``rows`` only."""
@@ -688,6 +703,9 @@ class RowMargins:
         h = np.asarray(h, dtype=float)
         if h.shape != self.index.shape:
             raise ValueError(f"h must have shape {self.index.shape}, got {h.shape}")
+        if self._whole is not None:
+            q, dq = self._whole.margin(h)
+            return np.asarray(q, dtype=float), np.asarray(dq, dtype=float)
         parts = []
         for src, rows in self._parts:
             qk, dqk = (np.asarray(v, dtype=float) for v in src.margin(h[rows]))
@@ -704,6 +722,10 @@ class RowMargins:
         return q, dq
 
     def group(self, h: np.ndarray) -> np.ndarray:
+        if self._whole is not None and np.shape(h) == self.index.shape:
+            if callable(getattr(self._whole, "group", None)):
+                return np.asarray(self._whole.group(h)).astype(int, copy=False)
+            return np.zeros(self.index.shape, dtype=int)
         out = np.zeros(np.shape(h), dtype=int)
         for src, rows in self._parts:
             if callable(getattr(src, "group", None)):

@@ -97,6 +97,11 @@ CASES = {
     "model.barriers": (MODEL.barriers, ["state"], ()),
     "model.barrier_jacobian": (MODEL.barrier_jacobian, ["state"], ()),
     "model.lie_derivatives": (MODEL.lie_derivatives, ["state", "control"], ()),
+    "model.barriers_and_lie_derivatives": (
+        MODEL.barriers_and_lie_derivatives,
+        ["state", "control"],
+        (),
+    ),
     "FormationController": (POLICY, ["obs"], ()),
 }
 
@@ -337,6 +342,10 @@ MODEL_METHODS = {
     "model.barriers": (MODEL.barriers, [("x", "state")]),
     "model.barrier_jacobian": (MODEL.barrier_jacobian, [("x", "state")]),
     "model.lie_derivatives": (MODEL.lie_derivatives, [("x", "state"), ("u_lead", "control")]),
+    "model.barriers_and_lie_derivatives": (
+        MODEL.barriers_and_lie_derivatives,
+        [("x", "state"), ("u_lead", "control")],
+    ),
     "FormationController": (POLICY, [("obs", "obs")]),
 }
 ALL_SHAPED = {**CHECKED, **MODEL_METHODS}

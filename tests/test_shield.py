@@ -72,6 +72,36 @@ def test_model_fast_path_equals_generic_chain_rule(rng):
     np.testing.assert_allclose(lg_fast, lg_gen, atol=1e-12)
 
 
+def test_fused_barriers_and_lie_derivatives_are_the_models_own(rng):
+    """The shield's one-pass path gives the model's barriers and Lie derivatives bit for bit,
+    NaN and L <= 0 rows included, and the shield's constraints equal those of a model
+    without it."""
+    x = _states(rng, 300)
+    x[:3] = [[np.nan, 0.1, 0.2], [0.0, 0.1, 0.2], [-0.5, 0.3, 4.0]]
+    u_lead = np.column_stack([rng.uniform(0, 1, 300), rng.uniform(-1, 1, 300)])
+    with np.errstate(invalid="ignore"):
+        h, lf, lg = MODEL.barriers_and_lie_derivatives(x, u_lead)
+        lf_m, lg_m = MODEL.lie_derivatives(x, u_lead)
+        np.testing.assert_array_equal(h, MODEL.barriers(x))
+    np.testing.assert_array_equal(lf, lf_m)
+    np.testing.assert_array_equal(lg, lg_m)
+
+    class Unfused:  # the same model without the one-pass method
+        lipschitz, u_min, u_max = MODEL.lipschitz, MODEL.u_min, MODEL.u_max
+        f, g = staticmethod(MODEL.f), staticmethod(MODEL.g)
+        barriers, barrier_jacobian = (
+            staticmethod(MODEL.barriers),
+            staticmethod(MODEL.barrier_jacobian),
+        )
+        lie_derivatives = staticmethod(MODEL.lie_derivatives)
+
+    good = slice(3, None)
+    fused = cbf_constraints(MODEL, x[good], u_lead[good], CP, 3.0)
+    plain = cbf_constraints(Unfused(), x[good], u_lead[good], CP, 3.0)
+    for name in ("A", "b", "h", "h_tilde", "lf_h_tilde", "q_tilde"):
+        np.testing.assert_array_equal(getattr(fused, name), getattr(plain, name))
+
+
 def test_lie_derivatives_are_chain_rule_of_model(rng):
     x = _states(rng, 200)
     u_lead = np.column_stack([rng.uniform(0, 1, 200), rng.uniform(-1, 1, 200)])
@@ -282,20 +312,22 @@ def test_per_barrier_margin_through_the_shield_and_no_certificate():
     assert rep.fallback_names() == ["none", "no_certificate"]
 
 
-def test_margin_argument_of_filter_and_row_margins(rng):
+# Scattered rows, blocks of rows (read as slices) and one source for every row.
+@pytest.mark.parametrize("index", [[0, 1, 0, 1, 1, 0], [0, 0, 0, 1, 1, 1], [1] * 6])
+def test_margin_argument_of_filter_and_row_margins(rng, index):
     from safety_filters.shield import RowMargins
 
     x = _states(rng, 6)
     u_nom = np.column_stack([rng.uniform(0, 1, 6), rng.uniform(-1, 1, 6)])
     lead = np.zeros((6, 2))
     big = RiskAwareMondrianCP.from_quantiles((0.1, 0.45), 0.1, [0.4, 0.3, 0.2], 0.12)
-    rows = RowMargins([CP, big], [0, 1, 0, 1, 1, 0])
+    rows = RowMargins([CP, big], index)
     u, rep = ConformalCBFShield(MODEL).filter(x, u_nom, lead, margin=rows)
-    for i, src in enumerate([CP, big, CP, big, big, CP]):
+    for i, src in enumerate([(CP, big)[k] for k in index]):
         ui, ri = ConformalCBFShield(MODEL, src).filter(x[i : i + 1], u_nom[i : i + 1], lead[:1])
         np.testing.assert_array_equal(u[i], ui[0])
         assert rep.margin[i] == ri.margin[0] and rep.risk_group[i] == ri.risk_group[0]
-    np.testing.assert_array_equal(rows.subset(np.array([1, 2])).index, [1, 0])
+    np.testing.assert_array_equal(rows.subset(np.array([1, 2])).index, np.take(index, [1, 2]))
     with pytest.raises(ValueError, match="index must be"):
         RowMargins([CP], [0, 1])
     with pytest.raises(ValueError, match="margin must be a MarginSource"):

@@ -71,14 +71,18 @@ def _phi_of_norm(z: np.ndarray) -> np.ndarray:
     return 0.5 * special.erfc(-z / np.sqrt(2.0))
 
 
-def class_probabilities(
+def class_probability(
     center: np.ndarray,
     sigma: np.ndarray,
     p_slip: np.ndarray,
     psi: float,
     k: int,
+    cls: np.ndarray,
 ) -> np.ndarray:
-    """The surrogate's distribution ``[T, k]`` of the bearing class.
+    """The surrogate's probability ``[T]`` of bearing class ``cls`` (of its distribution over
+    the k classes: a Gaussian bearing quantised into k bins over the FOV, then a slip to a
+    neighbouring bin with probability ``p_slip``, split evenly; a slip past the first or
+    last bin stays there).
 
     Args:
         center: ``[T]`` bearing of the visible part's centre, rad.
@@ -86,20 +90,24 @@ def class_probabilities(
         p_slip: ``[T]`` one-bin slip probability.
         psi: Half FOV.
         k: Classes.
+        cls: ``[T]`` the classes, in ``0..k-1``.
     """
     edges = np.linspace(-psi, psi, k + 1)[1:-1]
-    z = (edges[None, :] - center[:, None]) / np.maximum(sigma[:, None], 1e-9)
-    cdf = np.concatenate(
-        [np.zeros((len(center), 1)), _phi_of_norm(z), np.ones((len(center), 1))], 1
-    )
-    p0 = np.diff(cdf, axis=1)
-    q = (1.0 - p_slip)[:, None] * p0
-    half = 0.5 * p_slip[:, None]
-    q[:, 1:] += half * p0[:, :-1]  # slip up from k-1
-    q[:, :-1] += half * p0[:, 1:]  # slip down from k+1
-    q[:, 0] += half[:, 0] * p0[:, 0]  # a slip below the first bin stays there
-    q[:, -1] += half[:, 0] * p0[:, -1]
-    return q
+    scale = np.maximum(sigma, 1e-9)
+
+    def cdf(j: np.ndarray) -> np.ndarray:  # P(bin < j): 0 below the first bin, 1 above the last
+        inner = _phi_of_norm((edges[np.clip(j - 1, 0, k - 2)] - center) / scale)
+        return np.where(j <= 0, 0.0, np.where(j >= k, 1.0, inner))
+
+    def p_bin(j: np.ndarray) -> np.ndarray:
+        return cdf(j + 1) - cdf(j)
+
+    half = 0.5 * p_slip
+    own = p_bin(cls)
+    q = (1.0 - p_slip) * own
+    q = np.where(cls >= 1, q + half * p_bin(cls - 1), q)  # slip up from cls - 1
+    q = np.where(cls <= k - 2, q + half * p_bin(cls + 1), q)  # slip down from cls + 1
+    return np.where((cls == 0) | (cls == k - 1), q + half * own, q)
 
 
 @dataclass
@@ -137,7 +145,6 @@ def fit_bearing(
     """
     half_widths = np.arange(0.08, 0.205, 0.01) if half_widths is None else half_widths
     cls = np.asarray(cls, dtype=np.int64)
-    rows = np.arange(len(cls))
     best: BearingFit | None = None
     for w in half_widths:
         center, frac = visibility(x, psi, float(w))
@@ -147,8 +154,8 @@ def fit_bearing(
             s0, s1 = np.exp(theta[0]), np.exp(theta[1])
             p0, p1 = special.expit(theta[2]), special.expit(theta[3])
             eps = special.expit(theta[4])
-            q = class_probabilities(center, s0 + s1 * cut, p0 + (p1 - p0) * cut, psi, k)
-            q = (1.0 - eps) * q[rows, cls] + eps / k
+            q = class_probability(center, s0 + s1 * cut, p0 + (p1 - p0) * cut, psi, k, cls)
+            q = (1.0 - eps) * q + eps / k
             return -np.sum(np.log(np.maximum(q, 1e-12)))
 
         res = _best_of_starts(

@@ -415,6 +415,30 @@ def test_pipeline_validation():
         pipe.run(np.zeros((72, 96, 3), np.uint8), np.zeros((72, 96)), [0.0], [0.0])
 
 
+def test_class_probability_is_the_quantised_gaussian_with_slips():
+    """Against the distribution built by its definition, bin by bin: each bin's Gaussian
+    mass, then half the slip probability to each neighbour (kept at the ends)."""
+    from scipy.stats import norm
+
+    from perception.fit import class_probability
+
+    rng = np.random.default_rng(3)
+    t, k = 400, 7
+    center = rng.uniform(-1.0, 1.0, t)
+    sigma = rng.uniform(0.01, 0.4, t)
+    p_slip = rng.uniform(0.0, 0.5, t)
+    edges = np.concatenate([[-np.inf], np.linspace(-PSI, PSI, k + 1)[1:-1], [np.inf]])
+    mass = np.diff(norm.cdf((edges[None, :] - center[:, None]) / sigma[:, None]), axis=1)
+    ref = (1.0 - p_slip)[:, None] * mass
+    for j in range(k):
+        for nb in (j - 1, j + 1):
+            ref[:, min(max(nb, 0), k - 1)] += 0.5 * p_slip * mass[:, j]
+    got = np.stack([class_probability(center, sigma, p_slip, PSI, k, np.full(t, j))
+                    for j in range(k)], axis=1)  # fmt: skip
+    np.testing.assert_allclose(got, ref, rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(got.sum(axis=1), 1.0, rtol=1e-12)
+
+
 def test_fit_recovers_known_surrogate_parameters():
     from lf_env.config import SafeSetConfig, SensorConfig
     from lf_env.sensors import NoiseState, perceive, visibility

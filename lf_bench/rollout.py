@@ -276,10 +276,17 @@ class Rollout:
         """Per row, one follower's (x ``[T_j, 3]``, x_hat ``[T_j, 3]``) up to (excluding) its
         first true violation (:meth:`cut_ends`); two lists in the order of ``rows``."""
         part = self.take(rows)
-        ends = part.cut_ends(range(part.num_rows), follower).tolist()
-        x, x_hat = part.x_true[:, :, follower], part.x_hat[:, :, follower]
-        trues = [x[:end, j] for j, end in enumerate(ends)]
-        ests = [x_hat[:end, j] for j, end in enumerate(ends)]
+        if not part.num_rows:
+            return [], []
+        ends = part.cut_ends(range(part.num_rows), follower)
+        # Each row's steps gathered into one block, a row after another: every trajectory
+        # is a contiguous view of it (a fit reads them all).
+        kept = np.arange(part.num_steps)[None, :] < ends[:, None]  # [k, T+1]
+        split = np.cumsum(ends)[:-1]
+        trues, ests = (
+            np.split(np.moveaxis(a[:, :, follower], 0, 1)[kept], split)
+            for a in (part.x_true, part.x_hat)
+        )
         return trues, ests
 
 

@@ -218,6 +218,29 @@ def test_trajectory_scores_zero_length_contributes_nothing():
     assert [s.size for s in scores] == [0, 0, 0]
 
 
+def test_trajectory_scores_of_ragged_runs_equal_a_per_trajectory_reference():
+    """Runs of different lengths (empty ones included) scored in one pass: each group's
+    maxima are those of a plain loop over each trajectory's own steps, bit for bit."""
+    rng = np.random.default_rng(11)
+    lengths = [0, 1, 7, 30, 0, 12, 3]
+    trues = [rng.uniform(0.0, 0.8, (t, 3)) for t in lengths]
+    ests = [x + rng.normal(0, 0.05, x.shape) for x in trues]
+    score = BarrierScore(lambda x: np.stack([x[:, 0], 1 - x[:, 2]], axis=-1), [1.0, 2.0])
+    for s in (None, score):
+        step = s or (lambda x, xh: np.linalg.norm(x - xh, axis=1))
+        expected = [[], [], []]
+        for x, xh in zip(trues, ests, strict=True):
+            if not len(x):
+                continue
+            g, e = risk_group(risk_first(xh), TAU), step(x, xh)
+            for r in range(3):
+                if (g == r).any():
+                    expected[r].append(e[g == r].max())
+        got = trajectory_scores(trues, ests, TAU, risk_first, score=s)
+        for r in range(3):
+            np.testing.assert_array_equal(got[r], expected[r])
+
+
 def _traj(t=4, n=3, fill=0.3):
     return np.full((t, n), fill)
 

@@ -22,7 +22,7 @@ import warnings
 from collections.abc import Callable, Mapping, Sequence
 from decimal import Decimal
 from pathlib import Path
-from typing import Any, ClassVar, Protocol, TypeVar, runtime_checkable
+from typing import Any, ClassVar, NamedTuple, Protocol, TypeVar, runtime_checkable
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -225,9 +225,19 @@ _LAYOUT = (
 )
 
 
+class _Pairs(NamedTuple):
+    """Checked trajectory pairs: the N pairs, and their steps concatenated (``x``, ``x_hat``
+    ``[M, n]``, ``lengths`` ``[N]`` the T_j)."""
+
+    pairs: list[tuple[np.ndarray, np.ndarray]]
+    x: np.ndarray
+    x_hat: np.ndarray
+    lengths: np.ndarray
+
+
 def _check_pairs(
     true_trajectories: Sequence[ArrayLike], estimated_trajectories: Sequence[ArrayLike]
-) -> list[tuple[np.ndarray, np.ndarray]]:
+) -> _Pairs:
     layout = _LAYOUT
     for name, given in (("true_trajectories", true_trajectories),
                         ("estimated_trajectories", estimated_trajectories)):  # fmt: skip
@@ -268,8 +278,14 @@ def _check_pairs(
                 f"the first trajectory's {dim}; {layout} (transposed [n, T_j] arrays: x.T)"
             )
         pairs.append((x, x_hat))
+    lengths = np.array([x.shape[0] for x, _ in pairs], dtype=np.intp)
+    if pairs:
+        x_all = np.concatenate([x for x, _ in pairs])
+        x_hat_all = np.concatenate([x_hat for _, x_hat in pairs])
+    else:
+        x_all = x_hat_all = np.zeros((0, 0))
     # One pass over every state; only when it fails is the first bad entry looked for.
-    if pairs and not np.isfinite(np.concatenate([a.reshape(-1) for p in pairs for a in p])).all():
+    if not (np.isfinite(x_all).all() and np.isfinite(x_hat_all).all()):
         for j, (x, x_hat) in enumerate(pairs):
             for label, arr in (("true", x), ("estimated", x_hat)):
                 bad = ~np.isfinite(arr)
@@ -279,14 +295,14 @@ def _check_pairs(
                         f"trajectory {j}: {label} state is not finite ({arr[t, i]}) at step "
                         f"{t}, component {i}"
                     )
-    steps = max((x.shape[0] for x, _ in pairs), default=0)
+    steps = int(lengths.max(initial=0))
     if dim is not None and dim > 3 and steps < dim:
         raise ValueError(
             f"every trajectory has fewer steps than state components (at most {steps} steps "
             f"of {dim}, trajectory 0 has shape {pairs[0][0].shape}): transposed [n, T_j] "
             f"arrays? {layout}; pass [x.T for x in trajectories]"
         )
-    return pairs
+    return _Pairs(pairs, x_all, x_hat_all, lengths)
 
 
 def _risk_of(risk_fn: RiskFn, x_hat: np.ndarray, j: int) -> np.ndarray:
@@ -311,7 +327,7 @@ def _risk_of(risk_fn: RiskFn, x_hat: np.ndarray, j: int) -> np.ndarray:
 
 
 def _group_maxima(
-    pairs: list[tuple[np.ndarray, np.ndarray]],
+    checked: _Pairs,
     tau: np.ndarray,
     risk_fn: RiskFn | None,
     step_fn: Callable[[np.ndarray, np.ndarray], np.ndarray],
@@ -324,15 +340,13 @@ def _group_maxima(
     group 0. The scores of all trajectories come from one call on their concatenated steps;
     risk_fn is called per trajectory.
     """
+    pairs, lengths = checked.pairs, checked.lengths
     n_groups = tau.size + 1
     best = np.full((len(pairs), n_groups) + (() if width is None else (width,)), -1.0)
-    lengths = np.array([x.shape[0] for x, _ in pairs], dtype=np.intp)
     if not lengths.sum():
         return best
     try:
-        step_scores = step_fn(
-            np.concatenate([x for x, _ in pairs]), np.concatenate([x_hat for _, x_hat in pairs])
-        )
+        step_scores = step_fn(checked.x, checked.x_hat)
     except ValueError:
         # Say which trajectory: the first one that fails on its own.
         for j, (x, x_hat) in enumerate(pairs):
@@ -341,16 +355,26 @@ def _group_maxima(
             except ValueError as err:
                 raise ValueError(f"trajectory {j}: {err}") from err
         raise
-    groups = [
-        np.zeros(x_hat.shape[0], dtype=np.intp)
-        if risk_fn is None
-        else _groups(_risk_of(risk_fn, x_hat, j), tau)
-        for j, (_, x_hat) in enumerate(pairs)
-        if x_hat.shape[0]
-    ]
+    if risk_fn is None:
+        groups = np.zeros(checked.x.shape[0], dtype=np.intp)
+    else:
+        h = [_risk_of(risk_fn, x_hat, j) for j, (_, x_hat) in enumerate(pairs) if x_hat.shape[0]]
+        groups = _groups(np.concatenate(h), tau)
     rows = np.repeat(np.arange(len(pairs)), lengths)
-    np.maximum.at(best, (rows, np.concatenate(groups)), step_scores)
+    scores = np.ascontiguousarray(step_scores, dtype=float).reshape(rows.size, -1)
+    _group_max_rows(scores, rows, groups, best.reshape(len(pairs), n_groups, -1))
     return best
+
+
+@jit
+def _group_max_rows(scores, rows, groups, best) -> None:
+    """``best[rows[i], groups[i]] = max(best[...], scores[i])`` for every step i (NaN
+    propagates, as ``np.maximum`` does)."""
+    for i in range(scores.shape[0]):
+        for l in range(scores.shape[1]):
+            v, b = scores[i, l], best[rows[i], groups[i], l]
+            if v > b or (v != v and b == b):
+                best[rows[i], groups[i], l] = v
 
 
 def _visited(best: np.ndarray) -> list[np.ndarray]:
@@ -987,7 +1011,7 @@ class RiskAwareMondrianCP(_MondrianCP):
         pairs = _check_pairs(true_trajectories, estimated_trajectories)
         scores = _visited(_group_maxima(pairs, self._tau, risk_fn, score))
         self._record(*self._group_quantiles(scores), score.name, scores, src, world=fingerprint)
-        self.report_["n_trajectories"] = len(pairs)
+        self.report_["n_trajectories"] = pairs.lengths.size
         return self
 
     @classmethod
@@ -1172,13 +1196,13 @@ class PerBarrierMondrianCP(_MondrianCP):
         pairs = _check_pairs(true_trajectories, estimated_trajectories)
         maxima = _group_maxima(pairs, self._tau, risk_fn, score.per_barrier, score.n_barriers)
         visited = maxima[:, :, 0] >= 0  # [N, R]; every barrier's maximum is >= 0 when visited
-        even = np.arange(len(pairs)) % 2 == 0
+        even = np.arange(pairs.lengths.size) % 2 == 0
         scales, scale_counts = self._scales(maxima[even], visited[even])
         normalised = (maxima[~even] / scales).max(axis=-1)  # [N_odd, R]
         odd_visits = visited[~even]
         scores = [normalised[odd_visits[:, r], r] for r in range(self.n_groups)]
         self._set(*self._group_quantiles(scores), scales, scale_counts, scores, src, fingerprint)
-        self.report_["n_trajectories"] = len(pairs)
+        self.report_["n_trajectories"] = pairs.lengths.size
         self.report_["n_scale_trajectories"] = int(even.sum())
         self.report_["n_calibration_trajectories"] = int((~even).sum())
         return self

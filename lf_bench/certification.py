@@ -27,7 +27,7 @@ from lf_env.safe_set import barriers_and_min
 from safety_filters import BarrierScore, Certificate, ConformalWarning, in_loop
 from safety_filters.conformal import MarginSource
 from safety_filters.conformal.certificate import (
-    Trajectory,
+    TrajectoryBatch,
     calibration_data,
     certify_trajectories,
     json_margins,
@@ -49,7 +49,7 @@ PAC_CONFIDENCE = 0.95
 
 def trajectories(
     roll: Rollout, rows: Sequence[int], follower: int, calibration: MarginSource, seeds
-) -> list[Trajectory]:
+) -> TrajectoryBatch:
     """One follower's runs on some rows of a rollout, as its shield saw them.
 
     A row's run is its filtered steps (the shield ran until the row failed or the horizon
@@ -67,29 +67,25 @@ def trajectories(
         seeds: The rows' world seeds, in order.
 
     Returns:
-        One :class:`~safety_filters.conformal.certificate.Trajectory` per row.
+        The runs, run j of row ``rows[j]``
+        (:class:`~safety_filters.conformal.certificate.TrajectoryBatch`; ``runs[j]`` is its
+        :class:`~safety_filters.conformal.certificate.Trajectory`).
     """
     ran = roll.take(rows).fallback[:, :, follower] >= 0  # [T+1, k]; a prefix of each row
     ends = ran.sum(axis=0)
-    part = roll.take(rows, stop=int(ends.max(initial=0)) + 1)  # the steps some run reaches
-    h = part.risk[:, :, follower]  # [t_max + 1, k]
+    steps = int(ends.max(initial=0))
+    part = roll.take(rows, stop=steps + 1)  # the steps some run reaches
+    h = part.risk[:steps, :, follower]  # [t_max, k]
     bad = np.isnan(h)
-    margin, _ = calibration.margin(np.where(bad, 0.0, h))  # [T+1, k] or [T+1, k, n_b]
+    margin, _ = calibration.margin(np.where(bad, 0.0, h))  # [t_max, k] or [t_max, k, n_b]
     margin = np.where(bad[..., None] if margin.ndim == 3 else bad, np.nan, margin)
     group = np.where(bad, 0, calibration.group(np.where(bad, 0.0, h)))
     x = part.x_true[:, :, follower]  # [t_max + 1, k, 3]
     x_hat = part.x_hat[:, :, follower]
-    safe = barriers_and_min(x, roll.safe_set, check_values=False)[1] >= 0  # [T+1, k]
-    out = []
-    for j, seed in enumerate(seeds):
-        t = int(ends[j])
-        out.append(
-            Trajectory(
-                x[: t + 1, j], x_hat[: t + 1, j], safe[: t + 1, j], margin[:t, j],
-                group[:t, j].astype(int), int(seed),
-            )
-        )  # fmt: skip
-    return out
+    safe = barriers_and_min(x, roll.safe_set, check_values=False)[1] >= 0  # [t_max + 1, k]
+    return TrajectoryBatch(
+        *(np.moveaxis(a, 0, 1) for a in (x, x_hat, safe, margin, group)), ends, list(seeds)
+    )
 
 
 def _score(calibration: MarginSource, model: LeaderFollowerModel) -> BarrierScore | None:
@@ -235,7 +231,7 @@ def certified_steps(config: ProtocolConfig, method: str, initial: Sequence[Margi
     model = LeaderFollowerModel.from_config(config.world_config())
     source = {"collector": f"{method} (its own loop)", "seed": config.seed}
 
-    def fit(runs: list[list[Trajectory]]) -> list[MarginSource]:
+    def fit(runs: list[TrajectoryBatch]) -> list[MarginSource]:
         # A group the shielded loop visits too rarely has no finite quantile: expected, and
         # the monotone update keeps its last finite margin.
         with warnings.catch_warnings():

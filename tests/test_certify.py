@@ -41,6 +41,7 @@ from safety_filters.conformal import CalibrationFileError, conformal_rank
 from safety_filters.conformal.certificate import (
     CertificateFileError,
     Trajectory,
+    TrajectoryBatch,
     calibration_data,
     certify_trajectories,
     check_seed_blocks,
@@ -455,6 +456,127 @@ def test_certify_trajectories_validates_its_input():
         Trajectory(x, x, np.ones(3), np.zeros(2), np.zeros(2, int))
     with pytest.raises(ValueError, match=r"group must be \[T\] = \[2\] non-negative ints"):
         Trajectory(x, x, np.ones(3, bool), np.zeros(2), np.zeros(2))
+
+
+def _random_runs(rng, lengths, width=None, n=3):
+    """Runs of the given lengths with cuts, infinite and NaN margins and lost estimates."""
+    runs = []
+    for j, t in enumerate(lengths):
+        x = rng.uniform(0.0, 1.0, (t + 1, n))
+        x_hat = x + rng.normal(0.0, 0.1, x.shape)
+        x_hat[rng.random(t + 1) < 0.05] = np.nan
+        safe = rng.random(t + 1) > 0.02
+        margin = rng.uniform(0.0, 0.25, (t,) if width is None else (t, width))
+        margin[rng.random(t) < 0.05] = np.inf
+        margin[rng.random(t) < 0.05] = np.nan
+        runs.append(Trajectory(x, x_hat, safe, margin, rng.integers(0, 3, t), 100 + j))
+    return runs
+
+
+def _padded(runs, time_major):
+    """The runs as one TrajectoryBatch, NaN padding, stored run- or time-major."""
+    horizon = max(r.steps for r in runs)
+
+    def pad(name, size, fill):
+        out = np.full((horizon + size,) + getattr(runs[0], name).shape[1:] + (len(runs),), fill)
+        out = np.moveaxis(out, -1, 0 if not time_major else 1)
+        out = np.ascontiguousarray(out) if not time_major else out
+        rows = np.moveaxis(out, 1, 0) if time_major else out
+        for j, r in enumerate(runs):
+            a = getattr(r, name)
+            rows[j, : a.shape[0]] = a
+        return np.moveaxis(out, 1, 0) if time_major else out
+
+    arrays = [pad("x_true", 1, np.nan), pad("x_hat", 1, np.nan), pad("safe", 1, False),
+              pad("margin", 0, np.nan), pad("group", 0, 0).astype(int)]  # fmt: skip
+    return TrajectoryBatch(*arrays, np.array([r.steps for r in runs]), [r.seed for r in runs])
+
+
+@pytest.mark.parametrize("time_major", [False, True])
+def test_a_batch_of_runs_gives_the_certificate_and_data_of_its_trajectories(time_major):
+    """A TrajectoryBatch is its runs: the same certificates (norm, barrier and per-barrier
+    scores, cuts, infinite and NaN margins, lost estimates), the same calibration data and
+    each run as its Trajectory, bit for bit, whatever the memory order."""
+    rng = np.random.default_rng(4)
+    lengths = [0, 5, 40, 1, 33, 17, 0, 40]
+    score = BarrierScore(lambda x: np.stack([x[:, 0], 1 - x[:, 2]], axis=-1), [1.0, 0.5])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ConformalWarning)
+        pb = PerBarrierMondrianCP.from_quantiles(TAU, DELTAS, [1, 1, 1], [[0.1, 0.2]] * 3, BUFFER)
+    barrier = RiskAwareMondrianCP.from_quantiles(TAU, DELTAS, [0.2, 0.15, 0.1], BUFFER,
+                                                 score="barrier")  # fmt: skip
+    for cal, width, sc in ((quantiles([0.2, 0.15, 0.1]), None, None), (barrier, None, score),
+                           (pb, 2, score)):  # fmt: skip
+        runs = _random_runs(rng, lengths, width)
+        batch = _padded(runs, time_major)
+        assert (batch.x_true.strides[0] < batch.x_true.strides[1]) == time_major
+        assert len(batch) == len(runs)
+        assert certify_trajectories(batch, cal, score=sc) == certify_trajectories(
+            runs, cal, score=sc
+        )
+        for a, b in zip(calibration_data(batch), calibration_data(runs), strict=True):
+            assert len(a) == len(b)
+            for x, y in zip(a, b, strict=True):
+                np.testing.assert_array_equal(x, y)
+        for a, b in zip(batch, runs, strict=True):
+            for name in ("x_true", "x_hat", "safe", "margin", "group"):
+                np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
+            assert a.seed == b.seed and a.cut == b.cut
+        np.testing.assert_array_equal(batch.cuts, [r.cut for r in runs])
+
+
+def test_a_batch_of_runs_validates_its_input():
+    x = np.zeros((2, 4, 3))
+    safe, margin, group = np.ones((2, 4), bool), np.zeros((2, 3)), np.zeros((2, 3), int)
+    steps = np.array([3, 1])
+    TrajectoryBatch(x, x, safe, margin, group, steps)  # padding past a run is never read
+    bad_x = x.copy()
+    bad_x[1, 2] = np.nan  # run 1 ends at step 1: padding
+    TrajectoryBatch(bad_x, x, safe, margin, group, steps)
+    bad_x[1, 1] = np.nan
+    with pytest.raises(ValueError, match="run 1: x_true is not finite at step 1"):
+        TrajectoryBatch(bad_x, x, safe, margin, group, steps)
+    with pytest.raises(ValueError, match=r"\[N, T \+ 1, n\] arrays of one shape"):
+        TrajectoryBatch(x, x[:, :3], safe, margin, group, steps)
+    with pytest.raises(ValueError, match=r"steps must be \[N\] = \[2\] ints"):
+        TrajectoryBatch(x, x, safe, margin, group, np.array([3.0, 1.0]))
+    with pytest.raises(ValueError, match=r"steps must be in 0..T = 0..3, got \[4, 1\]"):
+        TrajectoryBatch(x, x, safe, margin, group, np.array([4, 1]))
+    with pytest.raises(ValueError, match=r"safe must be \[N, T \+ 1\] = \[2, 4\] bools"):
+        TrajectoryBatch(x, x, safe.astype(int), margin, group, steps)
+    negative = margin.copy()
+    negative[1, 2] = -1.0  # padding: allowed
+    TrajectoryBatch(x, x, safe, negative, group, steps)
+    negative[0, 2] = -1.0
+    with pytest.raises(ValueError, match=r"margin must be \[N, T\] or \[N, T, n_b\]"):
+        TrajectoryBatch(x, x, safe, negative, group, steps)
+    with pytest.raises(ValueError, match=r"group must be \[N, T\] = \[2, 3\] non-negative"):
+        TrajectoryBatch(x, x, safe, margin, group.astype(float), steps)
+    with pytest.raises(ValueError, match="one seed per run"):
+        TrajectoryBatch(x, x, safe, margin, group, steps, [1])
+    with pytest.raises(ValueError, match="a seed must be an int or None, got True"):
+        TrajectoryBatch(x, x, safe, margin, group, steps, [1, True])
+    batch = TrajectoryBatch(x, x, safe, margin, group, steps, [7, None])
+    assert batch[-1].seed is None and batch[0].steps == 3 and batch[1].steps == 1
+    with pytest.raises(IndexError, match="run 2 of a batch of 2"):
+        batch[2]
+    assert not batch.x_true.flags.writeable and x.flags.writeable  # a read-only view
+    cal = quantiles([0.1, 0.1, 0.1])
+    with pytest.raises(ValueError, match=r"margins have shape \(2, 3\), expected \[N, T, 2\]"):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", ConformalWarning)
+            pb = PerBarrierMondrianCP.from_quantiles(TAU, DELTAS, [1, 1, 1], [[1, 1]] * 3, BUFFER)
+        certify_trajectories(batch, pb, score=BarrierScore(lambda x: x[:, :2], [1.0, 1.0]))
+    far = group.copy()
+    far[1, 0] = 3
+    with pytest.raises(ValueError, match=r"trajectory 1: group 3 out of range for 3 risk"):
+        certify_trajectories(TrajectoryBatch(x, x, safe, margin, far, steps), cal)
+    far[1, 0], far[1, 2] = 0, 3  # padding
+    certify_trajectories(TrajectoryBatch(x, x, safe, margin, far, steps), cal)
+    empty = TrajectoryBatch(x[:0], x[:0], safe[:0], margin[:0], group[:0], steps[:0])
+    with pytest.raises(ValueError, match="needs at least one run"):
+        certify_trajectories(empty, cal)
+    assert calibration_data(empty) == ([], [])
 
 
 # ------------------------------------------------------------------------ certificate file

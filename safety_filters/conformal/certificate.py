@@ -3,7 +3,8 @@
 A calibration's coverage holds only for runs of the closed loop its data came from. A
 certificate checks it on fresh runs of the loop that USES the calibration's shield
 (docs/conventions.md §11): :class:`Trajectory` records one run as the shield saw it (true
-state, estimate, applied margin, risk group); :func:`certify_trajectories` counts per risk
+state, estimate, applied margin, risk group), :class:`TrajectoryBatch` N of them in padded
+arrays; :func:`certify_trajectories` counts per risk
 group the runs that visit the group and those whose score exceeds the applied margin there,
 and applies an exact one-sided binomial test of coverage or rarity against the target
 delta_r; :class:`Certificate` holds the counts, the verdicts, the union bound and the safety
@@ -24,7 +25,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from fractions import Fraction
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -45,6 +46,7 @@ __all__ = [
     "CertificateFileError",
     "GroupCertificate",
     "Trajectory",
+    "TrajectoryBatch",
     "calibration_data",
     "certify_trajectories",
     "check_seed_blocks",
@@ -130,8 +132,131 @@ class Trajectory:
         return self.x_true[: self.cut], self.x_hat[: self.cut]
 
 
-def calibration_data(trajectories: Sequence[Trajectory]) -> tuple[list, list]:
+@dataclass(frozen=True, eq=False)
+class TrajectoryBatch(Sequence):
+    """N runs of one shielded closed loop in padded arrays, as the shield saw them: run j is
+    the :class:`Trajectory` ``batch[j]`` of its first ``steps[j]`` control steps, checked
+    once for the whole batch (no N objects to build). The arrays are kept as given, as
+    read-only views (not copies); what lies past a run's end is padding, never read.
+
+    Attributes:
+        x_true: ``[N, T + 1, n]`` true states; run j's are ``x_true[j, : steps[j] + 1]``.
+        x_hat: ``[N, T + 1, n]`` estimates.
+        safe: ``[N, T + 1]`` bool, the true state is in the safe set.
+        margin: ``[N, T]`` or ``[N, T, n_b]`` the margins the shield applied (as
+            :attr:`Trajectory.margin`).
+        group: ``[N, T]`` ints, the calibration's risk groups of the estimates.
+        steps: ``[N]`` ints in ``0..T``, each run's control steps T_j.
+        seeds: The N runs' seeds (ints or None), or None for none.
+    """
+
+    x_true: np.ndarray
+    x_hat: np.ndarray
+    safe: np.ndarray
+    margin: np.ndarray
+    group: np.ndarray
+    steps: np.ndarray
+    seeds: Sequence[int | None] | None = None
+
+    def __post_init__(self) -> None:
+        x, x_hat = (np.asarray(a, dtype=float) for a in (self.x_true, self.x_hat))
+        if x.ndim != 3 or x.shape != x_hat.shape or x.shape[1] < 1:
+            raise ValueError(
+                f"x_true and x_hat must be [N, T + 1, n] arrays of one shape, got {x.shape} "
+                f"and {x_hat.shape}"
+            )
+        runs, horizon = x.shape[0], x.shape[1] - 1
+        steps = np.asarray(self.steps)
+        if steps.shape != (runs,) or steps.dtype.kind not in "iu":
+            raise ValueError(
+                f"steps must be [N] = [{runs}] ints, got {steps.shape} ({steps.dtype})"
+            )
+        if runs and not (0 <= steps.min() and steps.max() <= horizon):
+            raise ValueError(f"steps must be in 0..T = 0..{horizon}, got {steps.tolist()}")
+        instants = np.arange(horizon + 1)[None, :] <= steps[:, None]  # [N, T + 1] in a run
+        bad = ~np.isfinite(x).all(axis=-1) & instants
+        if bad.any():
+            j, t = (int(v) for v in np.argwhere(bad)[0])
+            raise ValueError(
+                f"run {j}: x_true is not finite at step {t}: the true state must be known"
+            )
+        safe = np.asarray(self.safe)
+        if safe.shape != (runs, horizon + 1) or safe.dtype != bool:
+            raise ValueError(
+                f"safe must be [N, T + 1] = [{runs}, {horizon + 1}] bools, got {safe.shape} "
+                f"({safe.dtype})"
+            )
+        margin = np.asarray(self.margin, dtype=float)
+        ran = instants[:, 1:]  # [N, T] the control steps of each run
+        negative = (margin < 0) & (ran if margin.ndim == 2 else ran[..., None])
+        if margin.shape[:2] != (runs, horizon) or margin.ndim not in (2, 3) or negative.any():
+            raise ValueError(
+                f"margin must be [N, T] or [N, T, n_b] with N = {runs}, T = {horizon} and "
+                f"values >= 0 in each run (+inf, NaN allowed), got shape {margin.shape}"
+            )
+        group = np.asarray(self.group)
+        if (
+            group.shape != (runs, horizon)
+            or group.dtype.kind not in "iu"
+            or ((group < 0) & ran).any()
+        ):
+            raise ValueError(
+                f"group must be [N, T] = [{runs}, {horizon}] non-negative ints, got "
+                f"{group.shape} ({group.dtype})"
+            )
+        seeds = None if self.seeds is None else list(self.seeds)
+        if seeds is not None:
+            if len(seeds) != runs:
+                raise ValueError(f"seeds must hold one seed per run ({runs}), got {len(seeds)}")
+            for s in seeds:
+                if s is not None and (isinstance(s, bool) or not isinstance(s, numbers.Integral)):
+                    raise ValueError(f"a seed must be an int or None, got {s!r}")
+            seeds = tuple(None if s is None else int(s) for s in seeds)
+        arrays = {"x_true": x, "x_hat": x_hat, "safe": safe, "margin": margin, "group": group,
+                  "steps": steps}  # fmt: skip
+        for name, arr in arrays.items():
+            view = arr.view()
+            view.flags.writeable = False
+            object.__setattr__(self, name, view)
+        object.__setattr__(self, "seeds", seeds)
+
+    def __len__(self) -> int:
+        return self.x_true.shape[0]
+
+    def __getitem__(self, j: int) -> Trajectory:
+        """Run j as a :class:`Trajectory` (its own checked copies)."""
+        if isinstance(j, bool) or not isinstance(j, numbers.Integral):
+            raise TypeError(f"a run is indexed by an int, got {j!r}")
+        if not -len(self) <= j < len(self):
+            raise IndexError(f"run {j} of a batch of {len(self)}")
+        j = int(j) % len(self)
+        t = int(self.steps[j])
+        seed = None if self.seeds is None else self.seeds[j]
+        return Trajectory(
+            self.x_true[j, : t + 1], self.x_hat[j, : t + 1], self.safe[j, : t + 1],
+            self.margin[j, :t], self.group[j, :t], seed,
+        )  # fmt: skip
+
+    @property
+    def cuts(self) -> np.ndarray:
+        """``[N]`` each run's :attr:`Trajectory.cut`: its first unsafe instant (T_j + 1 if
+        none)."""
+        horizon = self.safe.shape[1] - 1
+        unsafe = ~self.safe & (np.arange(horizon + 1)[None, :] <= self.steps[:, None])
+        return np.where(unsafe.any(axis=1), unsafe.argmax(axis=1), self.steps + 1)
+
+
+def calibration_data(trajectories: Sequence[Trajectory] | TrajectoryBatch) -> tuple[list, list]:
     """The cut ``(trues, ests)`` pairs of runs, ready for a calibration's ``fit``."""
+    if isinstance(trajectories, TrajectoryBatch):
+        batch = trajectories
+        cuts = batch.cuts
+        kept = np.arange(batch.x_true.shape[1])[None, :] < cuts[:, None]  # [N, T + 1]
+        # One block of every run's steps, a run after another: each pair is a view of it.
+        split = np.cumsum(cuts)[:-1]
+        trues, ests = (list(np.split(a[kept], split)) if len(batch) else []
+                       for a in (batch.x_true, batch.x_hat))  # fmt: skip
+        return trues, ests
     trues, ests = [], []
     for j, tr in enumerate(trajectories):
         if not isinstance(tr, Trajectory):
@@ -554,7 +679,7 @@ def _check_score(calibration: Any, score: Score | None) -> Score:
 
 
 def certify_trajectories(
-    trajectories: Sequence[Trajectory],
+    trajectories: Sequence[Trajectory] | TrajectoryBatch,
     calibration: Any,
     *,
     score: Score | None = None,
@@ -605,7 +730,9 @@ def certify_trajectories(
     needs the error spent over the candidates (:func:`safety_filters.in_loop.certify_inflations`).
 
     Args:
-        trajectories: N :class:`Trajectory` runs of ONE closed loop under this calibration.
+        trajectories: N runs of ONE closed loop under this calibration: :class:`Trajectory`
+            objects, or one :class:`TrajectoryBatch` (the same certificate, without N
+            objects).
         calibration: The calibration the shield applied (its targets delta_r, its groups,
             its score).
         score: The calibration's score: None for the norm score, a
@@ -625,32 +752,9 @@ def certify_trajectories(
     deltas = _targets(calibration)
     per_barrier = margins.ndim == 2
     score = _check_score(calibration, score)
-    trajs = list(trajectories)
-    for j, tr in enumerate(trajs):
-        if not isinstance(tr, Trajectory):
-            raise ValueError(f"trajectory {j} must be a Trajectory, got {type(tr).__name__}")
-    if not trajs:
-        raise ValueError("certify_trajectories needs at least one run")
     width = margins.shape[1] if per_barrier else None
-    expected = f"[T, {width}] (one per barrier)" if per_barrier else "[T]"
-    for j, tr in enumerate(trajs):
-        got = tr.margin.shape[1] if tr.margin.ndim == 2 else None
-        if got != width:
-            raise ValueError(
-                f"trajectory {j}: margins of shape {tr.margin.shape}, expected {expected} for "
-                "this calibration"
-            )
-        if tr.group.size and tr.group.max() >= len(deltas):
-            raise ValueError(
-                f"trajectory {j}: group {int(tr.group.max())} out of range for "
-                f"{len(deltas)} risk group(s)"
-            )
-    used = [min(tr.cut, tr.steps) for tr in trajs]
-    run = np.repeat(np.arange(len(trajs)), used)
-    x = np.concatenate([tr.x_true[:m] for tr, m in zip(trajs, used, strict=True)])
-    x_hat = np.concatenate([tr.x_hat[:m] for tr, m in zip(trajs, used, strict=True)])
-    q = np.concatenate([tr.margin[:m] for tr, m in zip(trajs, used, strict=True)])
-    group = np.concatenate([tr.group[:m] for tr, m in zip(trajs, used, strict=True)])
+    read = _batch_steps if isinstance(trajectories, TrajectoryBatch) else _list_steps
+    run, x, x_hat, q, group, seeds, safe_runs = read(trajectories, width, len(deltas))
     known = np.isfinite(x_hat).all(axis=-1)  # [M]
     x_est = np.where(known[:, None], x_hat, x)  # a finite stand-in; those steps exceed anyway
     if per_barrier:
@@ -662,15 +766,13 @@ def certify_trajectories(
         s = score(x, x_est)  # [M]
         exceed = (s > q) | np.isnan(q)
     exceed |= ~known
-    n_groups = len(deltas)
-    visits = np.zeros((len(trajs), n_groups), dtype=bool)
+    n_groups, runs = len(deltas), len(seeds)
+    visits = np.zeros((runs, n_groups), dtype=bool)
     visits[run, group] = True
     exceeded = np.zeros_like(visits)
     exceeded[run[exceed], group[exceed]] = True
     groups = tuple(
-        GroupCertificate(
-            r, len(trajs), int(visits[:, r].sum()), int(exceeded[:, r].sum()), d, confidence
-        )
+        GroupCertificate(r, runs, int(visits[:, r].sum()), int(exceeded[:, r].sum()), d, confidence)
         for r, d in enumerate(deltas)
     )
     return Certificate(
@@ -680,10 +782,92 @@ def certify_trajectories(
         thresholds=tuple(float(t) for t in calibration.thresholds),
         margins=_nested(margins),
         confidence=float(confidence),
-        seeds=tuple(tr.seed for tr in trajs),
-        safe_runs=int(sum(bool(tr.safe.all()) for tr in trajs)),
+        seeds=seeds,
+        safe_runs=safe_runs,
         groups=groups,
         provenance=provenance,
+    )
+
+
+class _Steps(NamedTuple):
+    """The control steps a certificate counts, of every run (up to its cut, as calibration
+    data are cut): ``run`` ``[M]`` the run of each, ``x``, ``x_hat`` ``[M, n]``, ``q`` ``[M]``
+    or ``[M, n_b]`` the applied margins, ``group`` ``[M]``; the runs' seeds and how many of
+    them stayed safe to their end."""
+
+    run: np.ndarray
+    x: np.ndarray
+    x_hat: np.ndarray
+    q: np.ndarray
+    group: np.ndarray
+    seeds: tuple[int | None, ...]
+    safe_runs: int
+
+
+def _list_steps(trajectories: Sequence[Trajectory], width: int | None, n_groups: int) -> _Steps:
+    trajs = list(trajectories)
+    for j, tr in enumerate(trajs):
+        if not isinstance(tr, Trajectory):
+            raise ValueError(f"trajectory {j} must be a Trajectory, got {type(tr).__name__}")
+    if not trajs:
+        raise ValueError("certify_trajectories needs at least one run")
+    expected = f"[T, {width}] (one per barrier)" if width is not None else "[T]"
+    for j, tr in enumerate(trajs):
+        got = tr.margin.shape[1] if tr.margin.ndim == 2 else None
+        if got != width:
+            raise ValueError(
+                f"trajectory {j}: margins of shape {tr.margin.shape}, expected {expected} for "
+                "this calibration"
+            )
+        if tr.group.size and tr.group.max() >= n_groups:
+            raise ValueError(
+                f"trajectory {j}: group {int(tr.group.max())} out of range for "
+                f"{n_groups} risk group(s)"
+            )
+    used = [min(tr.cut, tr.steps) for tr in trajs]
+    return _Steps(
+        np.repeat(np.arange(len(trajs)), used),
+        *(
+            np.concatenate([getattr(tr, name)[:m] for tr, m in zip(trajs, used, strict=True)])
+            for name in ("x_true", "x_hat", "margin", "group")
+        ),
+        tuple(tr.seed for tr in trajs),
+        int(sum(bool(tr.safe.all()) for tr in trajs)),
+    )
+
+
+def _batch_steps(batch: TrajectoryBatch, width: int | None, n_groups: int) -> _Steps:
+    if not len(batch):
+        raise ValueError("certify_trajectories needs at least one run")
+    got = batch.margin.shape[2] if batch.margin.ndim == 3 else None
+    if got != width:
+        expected = f"[N, T, {width}] (one per barrier)" if width is not None else "[N, T]"
+        raise ValueError(
+            f"the runs' margins have shape {batch.margin.shape}, expected {expected} for this "
+            "calibration"
+        )
+    horizon = batch.group.shape[1]
+    ran = np.arange(horizon)[None, :] < batch.steps[:, None]  # [N, T]
+    out_of_range = ran & (batch.group >= n_groups)
+    if out_of_range.any():
+        j = int(np.flatnonzero(out_of_range.any(axis=1))[0])
+        raise ValueError(
+            f"trajectory {j}: group {int(batch.group[j][ran[j]].max())} out of range for "
+            f"{n_groups} risk group(s)"
+        )
+    cuts = batch.cuts
+    counted = np.arange(horizon)[None, :] < np.minimum(cuts, batch.steps)[:, None]  # [N, T]
+    arrays = (batch.x_true[:, :horizon], batch.x_hat[:, :horizon], batch.margin, batch.group)
+    time_major = batch.x_true.strides[0] < batch.x_true.strides[1]
+    if time_major:
+        # Time-major memory (a step of every run, then the next): gathered in that order,
+        # which reads memory in sequence; the counts do not depend on the order of steps.
+        counted = counted.T
+        arrays = tuple(np.moveaxis(a, 0, 1) for a in arrays)
+    run = np.nonzero(counted)[1 if time_major else 0]
+    seeds = batch.seeds if batch.seeds is not None else (None,) * len(batch)
+    return _Steps(
+        run, *(a[counted] for a in arrays), tuple(seeds), int((cuts == batch.steps + 1).sum())
     )
 
 

@@ -92,9 +92,10 @@ def run_reproduction(
         step_callback: Also called with the number of steps simulated since the last call.
         jobs: Processes. With 2 or more, the trials (and certification runs) of the methods
             whose calibrations are final after the offline fits run in a second process
-            while this one makes the in-loop calibrations (:class:`_TrialsAside`; not with
-            torch loaded, e.g. under a policy or the camera estimator). The numbers are
-            the same either way: the rows are independent.
+            while this one makes the in-loop calibrations, and their certificates are made
+            there while this one computes the trials' metrics (:class:`_TrialsAside`; not
+            with torch loaded, e.g. under a policy or the camera estimator). The numbers
+            are the same either way: the rows are independent.
     """
     from tqdm.auto import tqdm
 
@@ -122,19 +123,21 @@ def run_reproduction(
             f"test: {len(config.methods)} methods x {config.trials} trials"
             + (f" + {config.certify_runs} certification runs" if config.certify_runs else "")
         )
+        certified_aside: list = []
         if aside:  # the methods calibrated offline are running beside
             rest = [m for m in config.methods if m not in aside[0].methods]
             own = [run_trials(config, cal, rest, progress=update)] if rest else []
             parts, groups = [aside[0].result(), *own], [aside[0].methods] + ([rest] if rest else [])
+            certified_aside = [aside[0].certificates]
         else:
             parts, groups = [run_trials(config, cal, config.methods, update)], [config.methods]
         t2 = time.perf_counter()
+        return _assemble(config, cal, parts, groups, certified_aside, {
+            "calibration": t1 - t0, "trials": t2 - t1})  # fmt: skip
     finally:
         for worker in aside:
             worker.close()
         bar.close()
-    timings = {"calibration": t1 - t0, "trials": t2 - t1}
-    return assemble(config, cal, parts, timings, groups=groups)
 
 
 def _can_fork(config: ProtocolConfig) -> bool:
@@ -146,9 +149,11 @@ def _can_fork(config: ProtocolConfig) -> bool:
 
 
 class _TrialsAside:
-    """The trials of ``methods`` (:func:`run_trials`) in a forked process, started at once;
-    :meth:`result` waits for their rollout. Its progress reaches ``update`` as it goes
-    (a thread of this process reads it), its warnings are re-emitted here."""
+    """The trials of ``methods`` (:func:`run_trials`) in a forked process, started at once,
+    then their certificates (:func:`_certificates`, on the certification rows) while this
+    process reads the trials: :meth:`result` waits for the rollout, :meth:`certificates`
+    for the certificates. Its progress reaches ``update`` as it goes (a thread of this
+    process reads it), its warnings are re-emitted here."""
 
     def __init__(self, config, margins: dict, methods: list[str], update) -> None:
         import multiprocessing as mp
@@ -166,7 +171,8 @@ class _TrialsAside:
         self._proc.daemon = True
         self._proc.start()
         send.close()
-        self._outcome: list = []
+        self._outcome: dict = {}  # "rollout", "certificates" or "error" -> what came
+        self._rolled = threading.Event()
         self._reader = threading.Thread(target=self._read, args=(receive, update), daemon=True)
         self._reader.start()
 
@@ -176,29 +182,43 @@ class _TrialsAside:
                 kind, value = receive.recv()
                 if kind == "steps":
                     update(value)
+                    continue
+                self._outcome[kind] = value
+                if kind == "rollout":
+                    self._rolled.set()
                 else:
-                    self._outcome[:] = [kind, value]
                     return
         except EOFError:
-            self._outcome[:] = ["error", RuntimeError("the trials' process died (out of memory?)")]
+            self._outcome["error"] = RuntimeError("the trials' process died (out of memory?)")
         finally:
+            self._rolled.set()
             receive.close()
+
+    def _received(self, kind: str):
+        import warnings
+
+        if kind not in self._outcome:
+            raise self._outcome["error"]
+        *value, caught = self._outcome.pop(kind)
+        for message, category in caught:
+            warnings.warn(message, category, stacklevel=3)
+        return value
 
     def result(self) -> Rollout:
         """The trials' rollout (re-raises the process's error)."""
-        import warnings
-
-        self._reader.join()
-        kind, value = self._outcome
-        if kind == "error":
-            raise value
-        roll, mapped, caught = value
-        for message, category in caught:
-            warnings.warn(message, category, stacklevel=2)
+        self._rolled.wait()
+        roll, mapped = self._received("rollout")
         if mapped:
             roll = roll.mapped()
         shutil.rmtree(self._folder, ignore_errors=True)  # the mappings stay
         return roll
+
+    def certificates(self) -> dict[str, list[Certificate]]:
+        """The certificates of the methods' certification rows (re-raises the process's
+        error)."""
+        self._reader.join()
+        (certificates,) = self._received("certificates")
+        return certificates
 
     def close(self) -> None:
         """Stop the process if it still runs (an error or Ctrl-C here)."""
@@ -215,16 +235,25 @@ def _trials_aside(send, config, cal, methods, folder: Path) -> None:
     import warnings
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+    def caught_text(caught) -> list:
+        return [(str(w.message), w.category) for w in caught]
+
     try:
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
             roll = run_trials(config, cal, methods, progress=lambda n: send.send(("steps", n)))
         try:
-            roll, mapped = roll.to_files(folder), True
+            sent, mapped = roll.to_files(folder), True
         except OSError:  # a full or missing tmpfs (a container's 64 MB /dev/shm): the pipe
             shutil.rmtree(folder, ignore_errors=True)
-            mapped = False
-        send.send(("done", (roll, mapped, [(str(w.message), w.category) for w in caught])))
+            sent, mapped = roll, False
+        send.send(("rollout", (sent, mapped, caught_text(caught))))
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            row_methods, _, is_trial = batch_rows(config, methods)
+            certificates = _certificates(config, cal, roll, row_methods, is_trial, methods)
+        send.send(("certificates", (certificates, caught_text(caught))))
     except BaseException as exc:  # noqa: BLE001 - the parent re-raises it
         try:
             pickle.dumps(exc)
@@ -310,26 +339,20 @@ def assemble(
     Every calibrated method is certified on its certification rows; its calibrations carry
     their certificates from then on (a certified method's carry its own already).
     """
-    t0 = time.perf_counter()
     if groups is None:
         groups = [config.methods] if len(trials) == 1 else [[m] for m in config.methods]
-    if len(groups) != len(trials) or sorted(m for g in groups for m in g) != sorted(config.methods):
-        raise ValueError(f"{len(trials)} rollouts for the method groups {groups}")
-    layouts = [batch_rows(config, g) for g in groups]
-    row_methods = [m for layout in layouts for m in layout[0]]
-    row_seeds = [s for layout in layouts for s in layout[1]]
-    is_trial = np.concatenate([layout[2] for layout in layouts])
-    full = Rollout.concat(trials)
-    if full.num_rows != len(row_methods):
-        raise ValueError(f"the trials have {full.num_rows} rows, the protocol {len(row_methods)}")
-    rank = {m: i for i, m in enumerate(config.methods)}
-    rows = np.array(sorted(np.flatnonzero(is_trial), key=lambda b: rank[row_methods[b]]), int)
-    trials = (
-        full if is_trial.all() and np.array_equal(rows, np.arange(rows.size)) else (full.take(rows))
-    )
-    methods = [row_methods[b] for b in rows]
-    seeds = [row_seeds[b] for b in rows]
-    table = trial_table(trials, methods, seeds)
+    return _assemble(config, cal, trials, groups, [], timings)
+
+
+def _metrics_of_trials(config: ProtocolConfig, cal: Calibrations, roll: Rollout, methods):
+    """The table, summary entries and coverage tests of the trials of ``methods``' batch
+    ``roll`` (:func:`batch_rows`), the trials in ``config.methods`` order."""
+    row_methods, row_seeds, is_trial = batch_rows(config, methods)
+    if roll.num_rows != len(row_methods):
+        raise ValueError(f"the trials have {roll.num_rows} rows, the protocol {len(row_methods)}")
+    trials, rows = _trial_rows(config, roll, row_methods, is_trial)
+    methods_of = np.array([row_methods[b] for b in rows])
+    seeds_of = [row_seeds[b] for b in rows]
     margins = {m: cal.by_method[m] for m in config.methods if m in cal.by_method}
     # Per-group deltas of the Mondrian-type calibrations (their union bound, Theorem 1).
     deltas = {
@@ -337,9 +360,62 @@ def assemble(
         for m, srcs in cal.by_method.items()
         if isinstance(srcs[0].miscoverage, tuple)
     }
-    summary = summarise(table, trials, methods, margins, config.thresholds, deltas)
-    certificates = _certificates(config, cal, full, row_methods, is_trial)
-    tests = _coverage_tests(config, cal, trials, methods, seeds)
+    tables, summary, tests = [], {}, {}
+    for m in dict.fromkeys(methods_of.tolist()):  # a method's trials: a block of rows
+        block = np.flatnonzero(methods_of == m)
+        part = trials.take(block)
+        for name in _READ:  # assembled once: every reading below is a view of these
+            part.array(name)
+        names, seeds = [m] * block.size, [seeds_of[j] for j in block]
+        tables.append(trial_table(part, names, seeds))
+        summary |= summarise(tables[-1], part, names, margins, config.thresholds, deltas)
+        tests |= _coverage_tests(config, cal, part, names, seeds)
+    return _joined(tables), summary, tests
+
+
+#: The arrays of a method's trials the metrics read.
+_READ = ("x_true", "x_hat", "valid", "setpoint", "margin", "risk", "fallback", "intervention",
+         "alive")  # fmt: skip
+
+
+def _joined(tables: list[TrialTable]) -> TrialTable:
+    """The rows of ``tables`` one table after another."""
+    fields = TrialTable.__dataclass_fields__
+    return TrialTable(*(np.concatenate([getattr(t, name) for t in tables]) for name in fields))
+
+
+def _trial_rows(config, roll: Rollout, row_methods, is_trial) -> tuple[Rollout, np.ndarray]:
+    """The trials of a batch in ``config.methods`` order, and their rows in it."""
+    rank = {m: i for i, m in enumerate(config.methods)}
+    rows = np.array(sorted(np.flatnonzero(is_trial), key=lambda b: rank[row_methods[b]]), int)
+    whole = is_trial.all() and np.array_equal(rows, np.arange(rows.size))
+    return (roll if whole else roll.take(rows)), rows
+
+
+def _assemble(config, cal: Calibrations, parts: list[Rollout], groups, certified: list,
+              timings: dict | None) -> Run:  # fmt: skip
+    """:func:`assemble`, the certificates of some groups made elsewhere: ``certified[k]``,
+    where given, returns those of ``parts[k]`` (:meth:`_TrialsAside.certificates`)."""
+    t0 = time.perf_counter()
+    if len(groups) != len(parts) or sorted(m for g in groups for m in g) != sorted(config.methods):
+        raise ValueError(f"{len(parts)} rollouts for the method groups {groups}")
+    certified = list(certified) + [None] * (len(parts) - len(certified))
+    made = [_metrics_of_trials(config, cal, roll, g) for roll, g in zip(parts, groups, strict=True)]
+    certificates: dict[str, list[Certificate]] = {}
+    for roll, methods, given in zip(parts, groups, certified, strict=True):
+        if given is None:
+            row_methods, _, is_trial = batch_rows(config, methods)
+            certificates |= _certificates(config, cal, roll, row_methods, is_trial, methods)
+    for given in certified:
+        if given is not None:  # made elsewhere: these calibrations carry them from now on
+            for m, certs in given().items():
+                if m not in cal.certified:
+                    for c, cert in zip(cal.by_method[m], certs, strict=True):
+                        c.set_certificate(cert)
+                certificates[m] = certs
+    certificates = {m: certificates[m] for m in config.methods if m in certificates}
+    summary = {m: part[1][m] for m in config.methods for part in made if m in part[1]}
+    tests = {m: t for part in made for m, t in part[2].items()}
     for m, entry in summary.items():
         entry["coverage_test"] = tests.get(m)
         certs = certificates.get(m)
@@ -348,6 +424,19 @@ def assemble(
         entry["certification"] = cal.certified.get(m)
         entry["validity"] = validity_verdict(entry)
         entry["stated_bound"] = _stated_bound(entry, cal.by_method.get(m))
+    layouts = [batch_rows(config, g) for g in groups]
+    row_methods = [m for layout in layouts for m in layout[0]]
+    row_seeds = [s for layout in layouts for s in layout[1]]
+    is_trial = np.concatenate([layout[2] for layout in layouts])
+    trials, rows = _trial_rows(config, Rollout.concat(parts), row_methods, is_trial)
+    # Each group's table is in config.methods order: so is their concatenation, once each
+    # method's block is taken in that order.
+    rank = {m: i for i, m in enumerate(config.methods)}
+    joined = _joined([part[0] for part in made])
+    order = np.argsort([rank[m] for m in joined.method], kind="stable")
+    table = TrialTable(*(getattr(joined, name)[order] for name in TrialTable.__dataclass_fields__))
+    methods = [row_methods[b] for b in rows]
+    seeds = [row_seeds[b] for b in rows]
     timings = {**(timings or {}), **cal.timings_s, "metrics": time.perf_counter() - t0}
     return Run(config, cal, trials, methods, seeds, table, summary, certificates, timings)
 
@@ -380,11 +469,13 @@ def _coverage_tests(config, cal: Calibrations, trials: Rollout, methods, seeds) 
     return out
 
 
-def _certificates(config, cal: Calibrations, full: Rollout, row_methods, is_trial) -> dict:
-    """Every calibrated method's certificate per follower (its own for a certified one)."""
+def _certificates(config, cal: Calibrations, full: Rollout, row_methods, is_trial,
+                  methods) -> dict:  # fmt: skip
+    """Every calibrated method of ``methods``' certificate per follower (its own for a
+    certified one)."""
     out = {}
     seeds = config.certification_seeds()
-    for m in config.methods:
+    for m in methods:
         if m in cal.certified:
             out[m] = [c.certificate_ for c in cal.by_method[m]]
             continue

@@ -138,6 +138,8 @@ class Rollout:
     num_followers: int
     _segments: list[_Segment] = field(repr=False)
     _tails: list[_Tail] = field(default_factory=list, repr=False)
+    #: The rollout this one was taken from and its rows there (:meth:`take`).
+    _source: tuple[Rollout, slice | np.ndarray] | None = field(default=None, repr=False)
     _arrays: dict[str, np.ndarray] = field(default_factory=dict, init=False, repr=False)
 
     x_true = _Recorded()
@@ -166,10 +168,23 @@ class Rollout:
         return self.fail_step.shape[0]
 
     def array(self, name: str) -> np.ndarray:
-        """The recorded array ``name`` ``[T+1, B, ...]`` (assembled once, then kept)."""
+        """The recorded array ``name`` ``[T+1, B, ...]`` (assembled once, then kept; taken
+        from the rollout this one was taken from when that one has it)."""
         if name not in self._arrays:
-            self._arrays[name] = self._assemble(name)
+            kept = self._kept(name)
+            self._arrays[name] = self._assemble(name) if kept is None else kept
         return self._arrays[name]
+
+    def _kept(self, name: str) -> np.ndarray | None:
+        """The array ``name`` from the rollouts this one was taken from, if one of them has
+        it already (a view where the rows are consecutive), else None."""
+        if self._source is None:
+            return None
+        source, rows = self._source
+        whole = source._arrays.get(name)
+        if whole is None:
+            whole = source._kept(name)
+        return None if whole is None else whole[: self.num_steps, rows]
 
     def _assemble(self, name: str) -> np.ndarray:
         steps, bsz = self.num_steps, self.num_rows
@@ -215,7 +230,8 @@ class Rollout:
     def take(self, rows: Sequence[int], stop: int | None = None) -> Rollout:
         """The rollout of the rows ``rows`` only (distinct), in that order, and of its steps
         before ``stop`` (default all). Nothing is assembled: it shares these arrays (views
-        where it can), so treat both as read-only."""
+        where it can; the arrays this one has assembled already, too), so treat both as
+        read-only."""
         rows = np.asarray(rows, dtype=int).reshape(-1)
         where = np.full(self.num_rows, -1)
         where[rows] = np.arange(rows.size)
@@ -233,9 +249,11 @@ class Rollout:
             if keep.size:
                 tails.append(tail.take(keep, pos[keep]))
         steps = self.num_steps if stop is None else min(int(stop), self.num_steps)
+        consecutive = rows.size and np.all(np.diff(rows) == 1)
+        at = slice(int(rows[0]), int(rows[-1]) + 1) if consecutive else rows
         return Rollout(
             self.fail_step[rows], self.violated[rows], self.infeasible[rows], self.dt_s,
-            self.safe_set, steps, self.num_followers, segments, tails,
+            self.safe_set, steps, self.num_followers, segments, tails, (self, at),
         )  # fmt: skip
 
     def to_files(self, folder: Path) -> Rollout:

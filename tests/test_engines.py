@@ -53,6 +53,13 @@ if sys.argv[1] == "pipe":  # no room in /dev/shm: the rollout comes through the 
     def full(self, folder):
         raise OSError(28, "No space left on device")
     report.Rollout.to_files = full
+if sys.argv[1] == "broken_certificates":
+    certificates = report._certificates
+    def broken(config, cal, full, row_methods, is_trial, methods):
+        if "global_low" in methods:  # the forked process's group
+            raise RuntimeError("certificates broke")
+        return certificates(config, cal, full, row_methods, is_trial, methods)
+    report._certificates = broken
 if sys.argv[1] == "broken":
     run_trials = report.run_trials
     def broken(config, cal, methods, progress=None):
@@ -64,7 +71,7 @@ methods = ("nominal", "global_low", "risk_aware_closed_loop", "risk_aware_certif
 config = ProtocolConfig(trials=3, calibration_runs=10, methods=methods, seed=4, certify_runs=8,
                         world=WorldConfig(horizon_s=6.0))
 warnings.simplefilter("ignore")
-jobs = (2,) if sys.argv[1] == "broken" else (1, 2)
+jobs = (2,) if sys.argv[1].startswith("broken") else (1, 2)
 runs = [report.run_reproduction(config, progress=False, jobs=j) for j in jobs]
 print(json.dumps({"started": started, "summaries": [r.summary for r in runs],
                   "tables": [r.table.rows() for r in runs]}, default=str))
@@ -90,10 +97,12 @@ def test_two_processes_give_the_numbers_of_one(case):
     assert _same(out["tables"][1], out["tables"][0])
 
 
-def test_an_error_in_the_second_process_reaches_the_caller():
-    done = _two_processes("broken")
+@pytest.mark.parametrize("stage", ["trials", "certificates"])
+def test_an_error_in_the_second_process_reaches_the_caller(stage):
+    """In its trials or in its certificates (made while this process reads the trials)."""
+    done = _two_processes("broken" if stage == "trials" else "broken_certificates")
     assert done.returncode != 0
-    assert "RuntimeError: trials broke" in done.stderr
+    assert f"RuntimeError: {stage} broke" in done.stderr
     assert "_trials_aside" not in done.stderr  # re-raised here, not a child's traceback
 
 

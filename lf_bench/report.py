@@ -270,13 +270,13 @@ def protocol_steps(config: ProtocolConfig) -> int:
     iterations and inflation steps run together, batch k holding step k of each:
     :func:`lf_bench.protocol.run_together`), the trials with the certification runs."""
     from lf_bench.methods import CERTIFIED, CLOSED_LOOP
-    from lf_env.core import World
+    from lf_env.core import horizon_steps
     from safety_filters.in_loop import DEFAULT_INFLATIONS
 
     rounds = config.calibration_iterations or int(any(m in CLOSED_LOOP for m in config.methods))
     certified = any(m in CERTIFIED for m in config.methods)
     per_certified = config.certified_find_iterations + len(DEFAULT_INFLATIONS) if certified else 0
-    return (2 + max(rounds, per_certified)) * World(config.world_config()).horizon_steps
+    return (2 + max(rounds, per_certified)) * horizon_steps(config.world_config())
 
 
 def calibrate(config: ProtocolConfig, progress: Callable[[int], None] | None = None):

@@ -19,7 +19,7 @@ from lf_env.config import (
     WorldConfig,
 )
 from lf_env.controllers import formation_control
-from lf_env.core import World
+from lf_env.core import World, horizon_steps
 from lf_env.geometry import relative_state
 from lf_env.sensors import NoiseState, perceive, visibility
 
@@ -281,3 +281,14 @@ def test_reset_validation():
         w.reset(seeds=[1, -3])
     with pytest.raises(ValueError, match=r"mask must have shape \(2,\)"):
         w.reset(mask=np.ones(3, bool))
+
+
+@pytest.mark.parametrize("horizon_s", [None, 6.0, 0.07])
+def test_horizon_steps_of_a_config_are_its_worlds(horizon_s):
+    """horizon_steps(config) is the world's episode length without building a world (the
+    scenario's duration when horizon_s is None)."""
+    cfg = WorldConfig(horizon_s=horizon_s)
+    world = World(cfg)
+    assert horizon_steps(cfg) == world.horizon_steps
+    duration = world.script.duration_s if horizon_s is None else horizon_s
+    assert horizon_steps(cfg) == round(duration / cfg.dt_s)

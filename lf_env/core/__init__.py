@@ -8,6 +8,6 @@ a lone world seeded alike.
 from __future__ import annotations
 
 from lf_env.core.observation import OBS_DIM, OBS_FIELDS, OBS_INDEX, Snapshot
-from lf_env.core.world import World
+from lf_env.core.world import World, horizon_steps
 
-__all__ = ["OBS_DIM", "OBS_FIELDS", "OBS_INDEX", "Snapshot", "World"]
+__all__ = ["OBS_DIM", "OBS_FIELDS", "OBS_INDEX", "Snapshot", "World", "horizon_steps"]

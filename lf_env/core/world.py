@@ -23,7 +23,7 @@ from lf_env.scenarios import Script, script_at
 # step runs the math core's formulas in three compiled passes over the worlds (_advance,
 # _truth_pass, _observe_pass) without the public functions' value checks.
 
-__all__ = ["World"]
+__all__ = ["World", "horizon_steps"]
 
 # The world's per-world state, first axis the world (what World.keep subsets), and the
 # broadcast rings, second axis the world.
@@ -37,6 +37,17 @@ _RING_STATE = ("_bc_ring_u", "_bc_ring_h")
 _OBS_FIELDS = ("x_hat", "valid", "heading_imu", "heading_pred", "u_pred", "setpoint")
 _OBS_START = np.array([OBS_INDEX[name].start for name in _OBS_FIELDS])
 _NO_DRAWS = np.zeros((0, 0))
+
+
+def horizon_steps(config: WorldConfig, script: Script | None = None) -> int:
+    """The control steps of an episode of ``config``: its ``horizon_s`` (the scenario's
+    duration when None) over ``dt_s``, rounded, at least 1 (``script``: the scenario's
+    :class:`~lf_env.scenarios.Script`, when already built)."""
+    if config.horizon_s is not None:
+        horizon_s = config.horizon_s
+    else:
+        horizon_s = (script or Script(config.scenario)).duration_s
+    return max(1, int(round(horizon_s / config.dt_s)))
 
 
 class World:
@@ -70,8 +81,7 @@ class World:
         self.leader_mode = leader_mode
         self.script = Script(self.config.scenario)
         cfg = self.config
-        horizon_s = cfg.horizon_s if cfg.horizon_s is not None else self.script.duration_s
-        self.horizon_steps = max(1, int(round(horizon_s / cfg.dt_s)))
+        self.horizon_steps = horizon_steps(cfg, self.script)
         self._thresholds = np.asarray(cfg.risk_thresholds, dtype=float)
         self._f_lo = np.asarray(cfg.follower_limits.lower, dtype=float)
         self._f_hi = np.asarray(cfg.follower_limits.upper, dtype=float)

@@ -6,8 +6,8 @@ split-conformal rank of a calibration (:func:`conformal_rank`), the training-con
 (PAC) rank (:func:`pac_conformal_rank`) and the exact one-sided binomial test a certificate
 applies (:func:`max_certified_exceedances`, :func:`min_certification_size`) share one exact
 tail sum, and so does the binomial CDF a coverage test reports (:func:`binomial_cdf`). The
-Clopper–Pearson bounds are the reported numbers (the beta quantiles, ``scipy.special``); a
-verdict is always the exact count comparison.
+Clopper–Pearson bounds are the reported numbers (the beta quantiles, ``scipy.special``,
+imported on first use); a verdict is always the exact count comparison.
 """
 
 from __future__ import annotations
@@ -20,7 +20,6 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike
-from scipy import special
 
 __all__ = [
     "binomial_cdf",
@@ -297,6 +296,8 @@ def clopper_pearson_upper(k: ArrayLike, n: ArrayLike, confidence: float) -> np.n
     Raises:
         ValueError: counts that are not integers with ``0 <= k <= n``; confidence not in (0, 1).
     """
+    from scipy import special  # here: importing it costs more than the rest of the package
+
     k, n, alpha = _bound_args(k, n, confidence)
     full = k >= n
     with np.errstate(invalid="ignore", divide="ignore"):
@@ -322,6 +323,8 @@ def clopper_pearson_lower(k: ArrayLike, n: ArrayLike, confidence: float) -> np.n
     Raises:
         ValueError: as for :func:`clopper_pearson_upper`.
     """
+    from scipy import special
+
     k, n, alpha = _bound_args(k, n, confidence)
     none = k <= 0
     with np.errstate(invalid="ignore", divide="ignore"):

@@ -296,7 +296,7 @@ def clopper_pearson_upper(k: ArrayLike, n: ArrayLike, confidence: float) -> np.n
     Raises:
         ValueError: counts that are not integers with ``0 <= k <= n``; confidence not in (0, 1).
     """
-    from scipy import special  # here: importing it costs more than the rest of the package
+    from scipy import special  # on first use: a large import only these bounds need
 
     k, n, alpha = _bound_args(k, n, confidence)
     full = k >= n

@@ -13,7 +13,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy import ndimage
 
 from lf_env import checks as check
 
@@ -198,6 +197,8 @@ def detect_mask(candidates: np.ndarray, min_area_px: int = 3) -> Detections:
     Returns:
         The detections.
     """
+    from scipy import ndimage  # on first use: lf-bench reads this package's presets without it
+
     cand = np.asarray(candidates, dtype=bool)
     b = cand.shape[0]
     labels, num = ndimage.label(cand, structure=_STRUCTURE)

@@ -15,6 +15,7 @@
 
 from __future__ import annotations
 
+import copy
 import time
 import warnings
 from collections.abc import Callable
@@ -84,7 +85,8 @@ def fit_calibrations(
     progress: Callable[[int], None] | None = None,
     offline_done: Callable[[dict[str, list[MarginSource]]], None] | None = None,
 ) -> Calibrations:
-    """Fit every margin method of ``config.methods`` per follower (:mod:`lf_bench.methods`).
+    """Fit every margin method of ``config.methods`` per follower (:mod:`lf_bench.methods`;
+    the methods whose first calibration comes from the same recipe get copies of one fit).
 
     The offline methods are fitted on the collector's cut calibration trajectories. A
     closed-loop method (``risk_aware_closed_loop``) then collects fresh runs under its own
@@ -115,8 +117,15 @@ def fit_calibrations(
         return cal
 
     by_method: dict[str, list[MarginSource]] = {}
+    first: dict[str, str] = {}  # recipe -> the first method fitted with it
     for m in methods:
         recipe = CLOSED_LOOP.get(m, CERTIFIED.get(m, m))
+        if recipe in first:  # the same recipe on the same data: a copy of that fit
+            by_method[m] = [copy.deepcopy(c) for c in by_method[first[recipe]]]
+            for i in range(config.followers):
+                notes[(m, i + 1)] = list(notes[(first[recipe], i + 1)])
+            continue
+        first[recipe] = m
         by_method[m] = [
             fit(m, recipe, t, e, i + 1, {**source, "iteration": 0})
             for i, (t, e) in enumerate(pairs)

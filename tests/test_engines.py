@@ -142,3 +142,34 @@ def test_cli_sweep_on_ray_writes_the_local_sweeps_files(local_ray, tmp_path):
         b = json.loads((tmp_path / "r" / f"seed{seed}" / "summary.json").read_text())
         assert _same(a["methods"], b["methods"]) and _same(a["calibration"], b["calibration"])
     assert (tmp_path / "r" / "sweep.json").exists()
+
+
+def test_methods_sharing_a_recipe_start_from_copies_of_one_fit():
+    """risk_aware, risk_aware_closed_loop and risk_aware_certified start from the same
+    recipe on the same data: one fit, copied (distinct objects, equal to a fit of their
+    own)."""
+    import numpy as np
+
+    from lf_bench.methods import fit_margin
+    from lf_bench.protocol import collect, fit_calibrations
+    from lf_env.model import LeaderFollowerModel
+
+    methods = ("risk_aware", "risk_aware_closed_loop", "risk_aware_certified")
+    config = ProtocolConfig(**{**TINY, "methods": methods}, seed=5, certify_runs=8)
+    offline: dict = {}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        data = collect(config)
+        fit_calibrations(config, data, offline_done=offline.update)
+        model = LeaderFollowerModel.from_config(config.world_config())
+        own = fit_margin("risk_aware", config, *data.cut_pairs(range(data.num_rows), 0), model,
+                         {"collector": config.collector, "runs": config.calibration_runs,
+                          "seed": config.seed, "iteration": 0, "follower": 1})  # fmt: skip
+    (a,), (b,), (c,) = (offline[m] for m in methods)
+    assert a is not b and b is not c and a is not c
+    for cal in (a, b, c):
+        np.testing.assert_array_equal(cal.quantiles_, own.quantiles_)
+        np.testing.assert_array_equal(cal.counts_, own.counts_)
+        for s, t in zip(cal.scores_, own.scores_, strict=True):
+            np.testing.assert_array_equal(s, t)
+        assert (cal.source_, cal.world_, cal.report_) == (own.source_, own.world_, own.report_)

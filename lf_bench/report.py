@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import functools
 import json
 import os
 import shutil
@@ -92,10 +93,11 @@ def run_reproduction(
         step_callback: Also called with the number of steps simulated since the last call.
         jobs: Processes. With 2 or more, the trials (and certification runs) of the methods
             whose calibrations are final after the offline fits run in a second process
-            while this one makes the in-loop calibrations, and their certificates are made
-            there while this one computes the trials' metrics (:class:`_TrialsAside`; not
-            with torch loaded, e.g. under a policy or the camera estimator). The numbers
-            are the same either way: the rows are independent.
+            while this one makes the in-loop calibrations, then their certificates there
+            while this one computes the trials' metrics and makes the certificates that
+            process has not reached (:class:`_TrialsAside`; not with torch loaded, e.g.
+            under a policy or the camera estimator). The numbers are the same either way:
+            the rows are independent.
     """
     from tqdm.auto import tqdm
 
@@ -150,10 +152,12 @@ def _can_fork(config: ProtocolConfig) -> bool:
 
 class _TrialsAside:
     """The trials of ``methods`` (:func:`run_trials`) in a forked process, started at once,
-    then their certificates (:func:`_certificates`, on the certification rows) while this
-    process reads the trials: :meth:`result` waits for the rollout, :meth:`certificates`
-    for the certificates. Its progress reaches ``update`` as it goes (a thread of this
-    process reads it), its warnings are re-emitted here."""
+    then their certificates there, one method after another (the longest runs first,
+    :func:`_certification_order`), while this process computes the trials' metrics:
+    :meth:`result` waits for the rollout, :meth:`certificates` takes the certificates made
+    there and makes the others here (the shortest first), so neither process waits for
+    the other. Its progress reaches ``update`` as it goes (a thread of this process reads
+    it), its warnings are re-emitted here."""
 
     def __init__(self, config, margins: dict, methods: list[str], update) -> None:
         import multiprocessing as mp
@@ -171,8 +175,10 @@ class _TrialsAside:
         self._proc.daemon = True
         self._proc.start()
         send.close()
-        self._outcome: dict = {}  # "rollout", "certificates" or "error" -> what came
-        self._rolled = threading.Event()
+        # What came ("rollout", "error", the certificates by method) and whether the
+        # process is over; the reader notifies each change.
+        self._got: dict = {"certificates": {}, "over": False}
+        self._changed = threading.Condition()
         self._reader = threading.Thread(target=self._read, args=(receive, update), daemon=True)
         self._reader.start()
 
@@ -183,49 +189,67 @@ class _TrialsAside:
                 if kind == "steps":
                     update(value)
                     continue
-                self._outcome[kind] = value
-                if kind == "rollout":
-                    self._rolled.set()
-                else:
+                with self._changed:
+                    if kind == "certificate":
+                        self._got["certificates"][value[0]] = value[1:]
+                    else:
+                        self._got[kind] = value
+                    self._changed.notify_all()
+                if kind in ("certified", "error"):
                     return
         except EOFError:
-            self._outcome["error"] = RuntimeError("the trials' process died (out of memory?)")
+            with self._changed:
+                self._got["error"] = RuntimeError("the trials' process died (out of memory?)")
         finally:
-            self._rolled.set()
+            with self._changed:
+                self._got["over"] = True
+                self._changed.notify_all()
             receive.close()
-
-    def _received(self, kind: str):
-        import warnings
-
-        if kind not in self._outcome:
-            raise self._outcome["error"]
-        *value, caught = self._outcome.pop(kind)
-        for message, category in caught:
-            warnings.warn(message, category, stacklevel=3)
-        return value
 
     def result(self) -> Rollout:
         """The trials' rollout (re-raises the process's error)."""
-        self._rolled.wait()
-        roll, mapped = self._received("rollout")
+        with self._changed:
+            self._changed.wait_for(lambda: "rollout" in self._got or self._got["over"])
+            if "rollout" not in self._got:
+                raise self._got["error"]
+            roll, mapped, caught = self._got.pop("rollout")
+        _rewarn(caught)
         if mapped:
             roll = roll.mapped()
         shutil.rmtree(self._folder, ignore_errors=True)  # the mappings stay
         return roll
 
-    def certificates(self) -> dict[str, list[Certificate]]:
-        """The certificates of the methods' certification rows (re-raises the process's
-        error)."""
-        self._reader.join()
-        (certificates,) = self._received("certificates")
-        return certificates
+    def certificates(self, order: list[str], here) -> dict[str, list[Certificate]]:
+        """The certificates of the methods, in the process's ``order``: those it has made,
+        the others made here with ``here(method)``, from the last one on (re-raises the
+        process's error)."""
+        out = {}
+        for m in reversed(order):
+            with self._changed:
+                if "error" in self._got:
+                    raise self._got["error"]
+                got = self._got["certificates"].pop(m, None)
+            if got is None:
+                out[m] = here(m)
+            else:
+                out[m], caught = got
+                _rewarn(caught)
+        return {m: out[m] for m in order}
 
     def close(self) -> None:
-        """Stop the process if it still runs (an error or Ctrl-C here)."""
+        """Stop the process if it still runs (its work done here, an error or Ctrl-C)."""
         if self._proc.is_alive():
             self._proc.terminate()
         self._proc.join(timeout=5)
         shutil.rmtree(self._folder, ignore_errors=True)
+
+
+def _rewarn(caught: list) -> None:
+    """Re-emit warnings another process caught (message, category)."""
+    import warnings
+
+    for message, category in caught:
+        warnings.warn(message, category, stacklevel=3)
 
 
 def _trials_aside(send, config, cal, methods, folder: Path) -> None:
@@ -235,10 +259,6 @@ def _trials_aside(send, config, cal, methods, folder: Path) -> None:
     import warnings
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-
-    def caught_text(caught) -> list:
-        return [(str(w.message), w.category) for w in caught]
-
     try:
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
@@ -248,12 +268,14 @@ def _trials_aside(send, config, cal, methods, folder: Path) -> None:
         except OSError:  # a full or missing tmpfs (a container's 64 MB /dev/shm): the pipe
             shutil.rmtree(folder, ignore_errors=True)
             sent, mapped = roll, False
-        send.send(("rollout", (sent, mapped, caught_text(caught))))
-        with warnings.catch_warnings(record=True) as caught:
-            warnings.simplefilter("always")
-            row_methods, _, is_trial = batch_rows(config, methods)
-            certificates = _certificates(config, cal, roll, row_methods, is_trial, methods)
-        send.send(("certificates", (certificates, caught_text(caught))))
+        send.send(("rollout", (sent, mapped, [(str(w.message), w.category) for w in caught])))
+        row_methods, _, is_trial = batch_rows(config, methods)
+        for m in _certification_order(cal, roll, row_methods, is_trial, methods):
+            with warnings.catch_warnings(record=True) as caught:
+                warnings.simplefilter("always")
+                certs = _row_certificates(config, cal, roll, row_methods, is_trial, m)
+            send.send(("certificate", (m, certs, [(str(w.message), w.category) for w in caught])))
+        send.send(("certified", None))
     except BaseException as exc:  # noqa: BLE001 - the parent re-raises it
         try:
             pickle.dumps(exc)
@@ -394,25 +416,30 @@ def _trial_rows(config, roll: Rollout, row_methods, is_trial) -> tuple[Rollout, 
 
 def _assemble(config, cal: Calibrations, parts: list[Rollout], groups, certified: list,
               timings: dict | None) -> Run:  # fmt: skip
-    """:func:`assemble`, the certificates of some groups made elsewhere: ``certified[k]``,
-    where given, returns those of ``parts[k]`` (:meth:`_TrialsAside.certificates`)."""
+    """:func:`assemble`, the certificates of some groups made elsewhere too:
+    ``certified[k](order, here)``, where given, returns those of ``parts[k]``'s methods
+    (:func:`_certification_order`), made there or with ``here(method)``
+    (:meth:`_TrialsAside.certificates`)."""
     t0 = time.perf_counter()
     if len(groups) != len(parts) or sorted(m for g in groups for m in g) != sorted(config.methods):
         raise ValueError(f"{len(parts)} rollouts for the method groups {groups}")
     certified = list(certified) + [None] * (len(parts) - len(certified))
     made = [_metrics_of_trials(config, cal, roll, g) for roll, g in zip(parts, groups, strict=True)]
-    certificates: dict[str, list[Certificate]] = {}
-    for roll, methods, given in zip(parts, groups, certified, strict=True):
-        if given is None:
-            row_methods, _, is_trial = batch_rows(config, methods)
-            certificates |= _certificates(config, cal, roll, row_methods, is_trial, methods)
-    for given in certified:
-        if given is not None:  # made elsewhere: these calibrations carry them from now on
-            for m, certs in given().items():
-                if m not in cal.certified:
-                    for c, cert in zip(cal.by_method[m], certs, strict=True):
-                        c.set_certificate(cert)
-                certificates[m] = certs
+    certificates = {m: [c.certificate_ for c in cal.by_method[m]] for m in cal.certified}
+    # Here first, then with the groups whose certificates are being made elsewhere.
+    for k in sorted(range(len(parts)), key=lambda k: certified[k] is not None):
+        row_methods, _, is_trial = batch_rows(config, groups[k])
+        here = functools.partial(_row_certificates, config, cal, parts[k], row_methods, is_trial)
+        if certified[k] is None:
+            todo = _certified_in_rows(cal, row_methods, is_trial, groups[k])
+            certificates |= {m: here(m) for m in todo}
+        else:
+            order = _certification_order(cal, parts[k], row_methods, is_trial, groups[k])
+            certificates |= certified[k](order, here)
+    for m, certs in certificates.items():  # the calibrations carry them from now on
+        if m not in cal.certified:
+            for c, cert in zip(cal.by_method[m], certs, strict=True):
+                c.set_certificate(cert)
     certificates = {m: certificates[m] for m in config.methods if m in certificates}
     summary = {m: part[1][m] for m in config.methods for part in made if m in part[1]}
     tests = {m: t for part in made for m, t in part[2].items()}
@@ -469,24 +496,35 @@ def _coverage_tests(config, cal: Calibrations, trials: Rollout, methods, seeds) 
     return out
 
 
-def _certificates(config, cal: Calibrations, full: Rollout, row_methods, is_trial,
-                  methods) -> dict:  # fmt: skip
-    """Every calibrated method of ``methods``' certificate per follower (its own for a
-    certified one)."""
-    out = {}
-    seeds = config.certification_seeds()
-    for m in methods:
-        if m in cal.certified:
-            out[m] = [c.certificate_ for c in cal.by_method[m]]
-            continue
-        rows = [b for b, (rm, t) in enumerate(zip(row_methods, is_trial, strict=True))
-                if rm == m and not t]  # fmt: skip
-        if rows:
-            out[m] = row_certificates(config, full, rows, seeds, m, cal.by_method[m],
-                                      {"block": "certification"})  # fmt: skip
-            for c, cert in zip(cal.by_method[m], out[m], strict=True):
-                c.set_certificate(cert)
-    return out
+def _certified_in_rows(cal: Calibrations, row_methods, is_trial, methods) -> list[str]:
+    """The methods of ``methods`` certified on their certification rows of a batch: the
+    calibrated ones that have such rows (a certified method carries its own)."""
+    with_rows = {m for m, t in zip(row_methods, is_trial, strict=True) if not t}
+    return [m for m in methods if m in with_rows and m not in cal.certified]
+
+
+def _certification_order(cal: Calibrations, roll: Rollout, row_methods, is_trial, methods):
+    """:func:`_certified_in_rows` by the work of their certificates, the most first (ties in
+    ``methods`` order): the steps their certification rows ran, times the margins a step
+    compares (one per barrier for a margin per barrier)."""
+    todo = _certified_in_rows(cal, row_methods, is_trial, methods)
+    ran = np.minimum(roll.fail_step, roll.num_steps - 1) + 1  # [B] steps each row ran
+    work = {m: 0 for m in todo}
+    for m, t, n in zip(row_methods, is_trial, ran.tolist(), strict=True):
+        if not t and m in work:
+            work[m] += n
+    for m in todo:
+        margins = cal.by_method[m][0].margins_
+        work[m] *= margins.shape[1] if margins.ndim == 2 else 1
+    return sorted(todo, key=lambda m: -work[m])
+
+
+def _row_certificates(config, cal: Calibrations, full: Rollout, row_methods, is_trial, method):
+    """``method``'s certificate per follower from its certification rows of the batch."""
+    rows = [b for b, (rm, t) in enumerate(zip(row_methods, is_trial, strict=True))
+            if rm == method and not t]  # fmt: skip
+    return row_certificates(config, full, rows, config.certification_seeds(), method,
+                            cal.by_method[method], {"block": "certification"})  # fmt: skip
 
 
 def calibration_json(run: Run) -> list[dict]:

@@ -39,7 +39,7 @@ def test_per_method_pieces_give_the_whole_batchs_numbers():
 #: reproduce with one and two processes in a fresh interpreter (no torch loaded, so the
 #: second process is forked), counting the second processes started.
 _TWO_PROCESSES = """
-import json, sys, warnings
+import json, os, sys, time, warnings
 from lf_bench import report
 from lf_bench.config import ProtocolConfig
 from lf_env.config import WorldConfig
@@ -53,13 +53,23 @@ if sys.argv[1] == "pipe":  # no room in /dev/shm: the rollout comes through the 
     def full(self, folder):
         raise OSError(28, "No space left on device")
     report.Rollout.to_files = full
+made_here = []  # the aside group's certificates made in this process
+parent = os.getpid()
+row_certificates = report._row_certificates
+def spied(config, cal, full, row_methods, is_trial, method):
+    if os.getpid() != parent and sys.argv[1] == "slow":  # the second process lags
+        time.sleep(600)
+    if os.getpid() == parent and method == "global_low":
+        made_here.append(method)
+    return row_certificates(config, cal, full, row_methods, is_trial, method)
+report._row_certificates = spied
 if sys.argv[1] == "broken_certificates":
-    certificates = report._certificates
-    def broken(config, cal, full, row_methods, is_trial, methods):
-        if "global_low" in methods:  # the forked process's group
+    certificates = report._row_certificates
+    def broken(config, cal, full, row_methods, is_trial, method):
+        if method == "global_low":  # of the forked process's group
             raise RuntimeError("certificates broke")
-        return certificates(config, cal, full, row_methods, is_trial, methods)
-    report._certificates = broken
+        return certificates(config, cal, full, row_methods, is_trial, method)
+    report._row_certificates = broken
 if sys.argv[1] == "broken":
     run_trials = report.run_trials
     def broken(config, cal, methods, progress=None):
@@ -74,7 +84,8 @@ warnings.simplefilter("ignore")
 jobs = (2,) if sys.argv[1].startswith("broken") else (1, 2)
 runs = [report.run_reproduction(config, progress=False, jobs=j) for j in jobs]
 print(json.dumps({"started": started, "summaries": [r.summary for r in runs],
-                  "tables": [r.table.rows() for r in runs]}, default=str))
+                  "tables": [r.table.rows() for r in runs], "made_here": made_here},
+                 default=str))
 """
 
 
@@ -84,17 +95,20 @@ def _two_processes(case: str) -> subprocess.CompletedProcess:
     )
 
 
-@pytest.mark.parametrize("case", ["same", "pipe"])
+@pytest.mark.parametrize("case", ["same", "pipe", "slow"])
 def test_two_processes_give_the_numbers_of_one(case):
     """reproduce --jobs 2 runs the trials of the methods calibrated offline in a forked
     process beside the in-loop calibration (a certified and a closed-loop method here); its
-    rollout comes back through /dev/shm, or through the pipe when that is full."""
+    rollout comes back through /dev/shm, or through the pipe when that is full; their
+    certificates are made there, or here when that process lags ("slow")."""
     done = _two_processes(case)
     assert done.returncode == 0, done.stderr
     out = json.loads(done.stdout)
     assert out["started"] == [["nominal", "global_low"]]  # jobs=2 only, the offline group
     assert _same(out["summaries"][1], out["summaries"][0])
     assert _same(out["tables"][1], out["tables"][0])
+    if case == "slow":  # once with one process, once because the second one lagged
+        assert out["made_here"] == ["global_low", "global_low"]
 
 
 @pytest.mark.parametrize("stage", ["trials", "certificates"])

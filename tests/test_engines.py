@@ -39,7 +39,7 @@ def test_per_method_pieces_give_the_whole_batchs_numbers():
 #: reproduce with one and two processes in a fresh interpreter (no torch loaded, so the
 #: second process is forked), counting the second processes started.
 _TWO_PROCESSES = """
-import json, sys, warnings
+import json, os, sys, time, warnings
 from lf_bench import report
 from lf_bench.config import ProtocolConfig
 from lf_env.config import WorldConfig
@@ -53,6 +53,23 @@ if sys.argv[1] == "pipe":  # no room in /dev/shm: the rollout comes through the 
     def full(self, folder):
         raise OSError(28, "No space left on device")
     report.Rollout.to_files = full
+made_here = []  # the aside group's certificates made in this process
+parent = os.getpid()
+row_certificates = report._row_certificates
+def spied(config, cal, full, row_methods, is_trial, method):
+    if os.getpid() != parent and sys.argv[1] == "slow":  # the second process lags
+        time.sleep(600)
+    if os.getpid() == parent and method == "global_low":
+        made_here.append(method)
+    return row_certificates(config, cal, full, row_methods, is_trial, method)
+report._row_certificates = spied
+if sys.argv[1] == "broken_certificates":
+    certificates = report._row_certificates
+    def broken(config, cal, full, row_methods, is_trial, method):
+        if method == "global_low":  # of the forked process's group
+            raise RuntimeError("certificates broke")
+        return certificates(config, cal, full, row_methods, is_trial, method)
+    report._row_certificates = broken
 if sys.argv[1] == "broken":
     run_trials = report.run_trials
     def broken(config, cal, methods, progress=None):
@@ -64,10 +81,11 @@ methods = ("nominal", "global_low", "risk_aware_closed_loop", "risk_aware_certif
 config = ProtocolConfig(trials=3, calibration_runs=10, methods=methods, seed=4, certify_runs=8,
                         world=WorldConfig(horizon_s=6.0))
 warnings.simplefilter("ignore")
-jobs = (2,) if sys.argv[1] == "broken" else (1, 2)
+jobs = (2,) if sys.argv[1].startswith("broken") else (1, 2)
 runs = [report.run_reproduction(config, progress=False, jobs=j) for j in jobs]
 print(json.dumps({"started": started, "summaries": [r.summary for r in runs],
-                  "tables": [r.table.rows() for r in runs]}, default=str))
+                  "tables": [r.table.rows() for r in runs], "made_here": made_here},
+                 default=str))
 """
 
 
@@ -77,23 +95,28 @@ def _two_processes(case: str) -> subprocess.CompletedProcess:
     )
 
 
-@pytest.mark.parametrize("case", ["same", "pipe"])
+@pytest.mark.parametrize("case", ["same", "pipe", "slow"])
 def test_two_processes_give_the_numbers_of_one(case):
     """reproduce --jobs 2 runs the trials of the methods calibrated offline in a forked
     process beside the in-loop calibration (a certified and a closed-loop method here); its
-    rollout comes back through /dev/shm, or through the pipe when that is full."""
+    rollout comes back through /dev/shm, or through the pipe when that is full; their
+    certificates are made there, or here when that process lags ("slow")."""
     done = _two_processes(case)
     assert done.returncode == 0, done.stderr
     out = json.loads(done.stdout)
     assert out["started"] == [["nominal", "global_low"]]  # jobs=2 only, the offline group
     assert _same(out["summaries"][1], out["summaries"][0])
     assert _same(out["tables"][1], out["tables"][0])
+    if case == "slow":  # once with one process, once because the second one lagged
+        assert out["made_here"] == ["global_low", "global_low"]
 
 
-def test_an_error_in_the_second_process_reaches_the_caller():
-    done = _two_processes("broken")
+@pytest.mark.parametrize("stage", ["trials", "certificates"])
+def test_an_error_in_the_second_process_reaches_the_caller(stage):
+    """In its trials or in its certificates (made while this process reads the trials)."""
+    done = _two_processes("broken" if stage == "trials" else "broken_certificates")
     assert done.returncode != 0
-    assert "RuntimeError: trials broke" in done.stderr
+    assert f"RuntimeError: {stage} broke" in done.stderr
     assert "_trials_aside" not in done.stderr  # re-raised here, not a child's traceback
 
 
@@ -133,3 +156,34 @@ def test_cli_sweep_on_ray_writes_the_local_sweeps_files(local_ray, tmp_path):
         b = json.loads((tmp_path / "r" / f"seed{seed}" / "summary.json").read_text())
         assert _same(a["methods"], b["methods"]) and _same(a["calibration"], b["calibration"])
     assert (tmp_path / "r" / "sweep.json").exists()
+
+
+def test_methods_sharing_a_recipe_start_from_copies_of_one_fit():
+    """risk_aware, risk_aware_closed_loop and risk_aware_certified start from the same
+    recipe on the same data: one fit, copied (distinct objects, equal to a fit of their
+    own)."""
+    import numpy as np
+
+    from lf_bench.methods import fit_margin
+    from lf_bench.protocol import collect, fit_calibrations
+    from lf_env.model import LeaderFollowerModel
+
+    methods = ("risk_aware", "risk_aware_closed_loop", "risk_aware_certified")
+    config = ProtocolConfig(**{**TINY, "methods": methods}, seed=5, certify_runs=8)
+    offline: dict = {}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        data = collect(config)
+        fit_calibrations(config, data, offline_done=offline.update)
+        model = LeaderFollowerModel.from_config(config.world_config())
+        own = fit_margin("risk_aware", config, *data.cut_pairs(range(data.num_rows), 0), model,
+                         {"collector": config.collector, "runs": config.calibration_runs,
+                          "seed": config.seed, "iteration": 0, "follower": 1})  # fmt: skip
+    (a,), (b,), (c,) = (offline[m] for m in methods)
+    assert a is not b and b is not c and a is not c
+    for cal in (a, b, c):
+        np.testing.assert_array_equal(cal.quantiles_, own.quantiles_)
+        np.testing.assert_array_equal(cal.counts_, own.counts_)
+        for s, t in zip(cal.scores_, own.scores_, strict=True):
+            np.testing.assert_array_equal(s, t)
+        assert (cal.source_, cal.world_, cal.report_) == (own.source_, own.world_, own.report_)

@@ -105,15 +105,12 @@ class Trajectory:
                 f"group must be [T] = [{steps}] non-negative ints, got {group.shape} "
                 f"({group.dtype})"
             )
-        if self.seed is not None and (
-            isinstance(self.seed, bool) or not isinstance(self.seed, numbers.Integral)
-        ):
-            raise ValueError(f"seed must be an int or None, got {self.seed!r}")
+        seed = _seed(self.seed, "seed")
         arrays = {"x_true": x, "x_hat": x_hat, "safe": safe, "margin": margin, "group": group}
         for name, arr in arrays.items():
             arr.flags.writeable = False
             object.__setattr__(self, name, arr)
-        object.__setattr__(self, "seed", None if self.seed is None else int(self.seed))
+        object.__setattr__(self, "seed", seed)
 
     @property
     def steps(self) -> int:
@@ -130,6 +127,13 @@ class Trajectory:
         """``(x_true, x_hat)`` up to (excluding) the first unsafe state, as calibration data
         are cut (:func:`~safety_filters.collect_calibration_data`)."""
         return self.x_true[: self.cut], self.x_hat[: self.cut]
+
+
+def _seed(value: Any, what: str) -> int | None:
+    """A run's seed as an int (or None), else a ValueError naming ``what``."""
+    if value is not None and (isinstance(value, bool) or not isinstance(value, numbers.Integral)):
+        raise ValueError(f"{what} must be an int or None, got {value!r}")
+    return None if value is None else int(value)
 
 
 @dataclass(frozen=True, eq=False)
@@ -208,10 +212,7 @@ class TrajectoryBatch(Sequence):
         if seeds is not None:
             if len(seeds) != runs:
                 raise ValueError(f"seeds must hold one seed per run ({runs}), got {len(seeds)}")
-            for s in seeds:
-                if s is not None and (isinstance(s, bool) or not isinstance(s, numbers.Integral)):
-                    raise ValueError(f"a seed must be an int or None, got {s!r}")
-            seeds = tuple(None if s is None else int(s) for s in seeds)
+            seeds = tuple(_seed(s, "a seed") for s in seeds)
         arrays = {"x_true": x, "x_hat": x_hat, "safe": safe, "margin": margin, "group": group,
                   "steps": steps}  # fmt: skip
         for name, arr in arrays.items():
